@@ -1,0 +1,37 @@
+"""Shared fixtures: isolated shared-memory namespaces and the spec's data folder."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+
+import pytest
+
+_counter = itertools.count()
+
+#: ../shared/spec/data next to the repository (read-only test data).
+SPEC_DATA = Path(__file__).resolve().parents[2] / "shared" / "spec" / "data"
+
+
+def unique_prefix(tag: str = "t") -> str:
+    """A segment-name prefix no other test or process uses."""
+    return f"{tag}{os.getpid()}x{next(_counter)}_"
+
+
+@pytest.fixture
+def shm_prefix() -> str:
+    """A fresh prefix; leftovers of it in /dev/shm are removed after the test."""
+    prefix = unique_prefix()
+    yield prefix
+    shm_dir = Path("/dev/shm")
+    if shm_dir.is_dir():
+        for leftover in shm_dir.glob(prefix + "*"):
+            leftover.unlink(missing_ok=True)
+
+
+@pytest.fixture
+def spec_data() -> Path:
+    if not SPEC_DATA.is_dir():
+        pytest.skip(f"spec data folder not found at {SPEC_DATA}")
+    return SPEC_DATA

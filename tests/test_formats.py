@@ -1,0 +1,73 @@
+"""The C header and rinions/formats.py must state the same numbers, and both the spec's."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from rinions import formats
+from rinions._native import ffi, lib
+
+CSRC = Path(__file__).resolve().parents[1] / "csrc"
+
+
+def test_segment_names_match_c_and_spec_order() -> None:
+    names = [ffi.string(lib.rj_segment_name(i)).decode() for i in range(formats.JOINT_COUNT)]
+    assert names == list(formats.SEGMENT_NAMES)
+    assert ffi.string(lib.rj_segment_name(lib.RJ_INDEX_SEGMENT)).decode() == "AnimationIndex"
+    assert lib.rj_segment_name(lib.RJ_SEGMENT_COUNT) == ffi.NULL
+    assert names[0] == "mPelvis" and names[33] == "Avatar" and names[19] == "mFingertipRight"
+    assert len(names) == 34
+
+
+def test_sizes_and_offsets_match() -> None:
+    pairs = {
+        "RJ_JOINT_COUNT": formats.JOINT_COUNT,
+        "RJ_CHANNEL_COUNT": formats.CHANNEL_COUNT,
+        "RJ_VIEWER_CHANNEL_COUNT": formats.VIEWER_CHANNEL_COUNT,
+        "RJ_LOCAL_CHANNEL": formats.LOCAL_CHANNEL,
+        "RJ_FIRST_NETWORK_CHANNEL": formats.FIRST_NETWORK_CHANNEL,
+        "RJ_LAST_NETWORK_CHANNEL": formats.LAST_NETWORK_CHANNEL,
+        "RJ_RECORD_SIZE": formats.RECORD_SIZE,
+        "RJ_INDEX_RECORD_SIZE": formats.INDEX_RECORD_SIZE,
+        "RJ_UUID_LENGTH": formats.UUID_LENGTH,
+        "RJ_SEGMENT_SIZE": formats.SEGMENT_SIZE,
+        "RJ_INDEX_SEGMENT_SIZE": formats.INDEX_SEGMENT_SIZE,
+        "RJ_REC_OFF_FLAGS": formats.REC_OFF_FLAGS,
+        "RJ_REC_OFF_NUMBER": formats.REC_OFF_NUMBER,
+        "RJ_REC_OFF_SEQ": formats.REC_OFF_SEQ,
+        "RJ_REC_OFF_POSITION": formats.REC_OFF_POSITION,
+        "RJ_REC_OFF_ROTATION": formats.REC_OFF_ROTATION,
+    }
+    for c_name, value in pairs.items():
+        assert getattr(lib, c_name) == value, c_name
+    assert ffi.sizeof("rj_record") == formats.RECORD_SIZE == formats.RECORD_STRUCT.size
+    assert ffi.offsetof("rj_record", "flags") == formats.REC_OFF_FLAGS
+    assert ffi.offsetof("rj_record", "number") == formats.REC_OFF_NUMBER
+    assert ffi.offsetof("rj_record", "seq") == formats.REC_OFF_SEQ
+    assert ffi.offsetof("rj_record", "position") == formats.REC_OFF_POSITION
+    assert ffi.offsetof("rj_record", "rotation") == formats.REC_OFF_ROTATION
+    assert formats.INDEX_RECORD_STRUCT.size == formats.INDEX_RECORD_SIZE
+
+
+def test_spec_sizes() -> None:
+    # spec 1.1: 1408/880 bytes created by Rinions, 1344/840 mapped by the viewer
+    assert (formats.SEGMENT_SIZE, formats.INDEX_SEGMENT_SIZE) == (1408, 880)
+    assert (formats.VIEWER_SEGMENT_SIZE, formats.VIEWER_INDEX_SEGMENT_SIZE) == (1344, 840)
+    assert len(formats.VIEWER_JOINTS) == 19
+
+
+def test_flag_bits_match() -> None:
+    for flag in formats.Flag:
+        assert getattr(lib, f"RJ_FLAG_{flag.name}") == flag.value, flag.name
+    assert formats.Flag.TRACKING == 0x0100 and formats.Flag.AVATAR_TRAILER == 0x2000
+
+
+def test_every_header_define_is_declared_for_cffi() -> None:
+    header = (CSRC / "shm_joint.h").read_text()
+    cdef = (CSRC / "shm_joint.cdef").read_text()
+    defined = set(re.findall(r"^#define (RJ_\w+) ", header, re.M))
+    declared = set(re.findall(r"^#define (RJ_\w+) \.\.\.", cdef, re.M))
+    assert defined == declared
+    for fn in re.findall(r"^\w[\w *]*?\b(rj_\w+)\(", header, re.M):
+        assert fn + "(" in cdef, fn
