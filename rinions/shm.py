@@ -34,6 +34,7 @@ from rinions.formats import (
 from rinions.frame import PoseFrame
 
 PREFIX_ENV = "RINIONS_SHM_PREFIX"
+_JOINT_BITS = np.arange(JOINT_COUNT, dtype=np.uint64)
 
 
 def default_prefix() -> str:
@@ -243,7 +244,7 @@ class SegmentSet:
         """read_channel plus the joint-number words and which segments are missing."""
         missing = self.read_into_buffers(channel)
         frame = PoseFrame(self._r_rot.copy(), self._r_pos.copy(), self._r_flags.copy())
-        bits = np.array([(missing >> j) & 1 for j in range(JOINT_COUNT)], bool)
+        bits = ((missing >> _JOINT_BITS) & 1).astype(bool)
         return ChannelSnapshot(frame, self._r_numbers.copy(), bits)
 
     def read_into_buffers(self, channel: int) -> int:
