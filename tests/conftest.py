@@ -7,6 +7,13 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# A noisy 2-core machine: no per-example deadlines, a bounded number of examples.
+settings.register_profile(
+    "rinions", deadline=None, max_examples=200, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rinions"))
 
 _counter = itertools.count()
 
