@@ -1,0 +1,501 @@
+"""Effective settings of ``rinions run``: defaults < TOML file < ``RINIONS_*`` < command line.
+
+Every setting is one field of :class:`RunConfig`; the field's metadata carries its parser
+and help text, so the command-line flags, the environment variable names, the TOML keys and
+``rinions config show`` all come from that one table. A value from any source goes through
+the same parser, and a bad one raises a single :class:`~rinions.errors.ConfigError` that
+names the key and where the value came from.
+
+The TOML file holds the keys at top level (or under a ``[run]`` table); it is the file given
+with ``--config`` (or ``$RINIONS_CONFIG``), else ``config.toml`` in the user's config folder
+when it exists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import platformdirs
+
+from rinions import formats
+from rinions.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python < 3.11 only
+    import tomli as tomllib
+
+ENV_PREFIX = "RINIONS_"
+CONFIG_ENV = "RINIONS_CONFIG"
+CONFIG_FILE_NAME = "config.toml"
+OUTPUTS = ("auto", "shm", "net", "both")
+FILTERS = ("oneeuro", "sma", "wma", "ema", "none")
+
+DEFAULT = "default"
+COMMAND_LINE = "command line"
+
+_UUID_RE = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$", re.I)
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]*$")
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
+
+
+# -- value parsers: each takes a str (env, command line) or a TOML value -----------------
+
+
+def _text(value: Any) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"expected text, got {type(value).__name__}")
+    return value
+
+
+def _optional_text(value: Any) -> str | None:
+    text = _text(value).strip()
+    return text or None
+
+
+def parse_bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = _text(value).strip().lower()
+    if text in _TRUE:
+        return True
+    if text in _FALSE:
+        return False
+    raise ValueError("expected true or false")
+
+
+def _number(value: Any, kind: type) -> float:
+    if isinstance(value, bool):
+        raise ValueError("expected a number, got a boolean")
+    try:
+        number = kind(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected {'an integer' if kind is int else 'a number'}") from None
+    if kind is float and number != number:  # NaN
+        raise ValueError("expected a number")
+    return number
+
+
+def _ranged(kind: type, low: float, high: float) -> Callable[[Any], Any]:
+    def parse(value: Any) -> Any:
+        number = _number(value, kind)
+        if not low <= number <= high:
+            raise ValueError(f"must be between {low:g} and {high:g}")
+        return number
+
+    return parse
+
+
+def _optional(parse: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    def parse_optional(value: Any) -> Any:
+        if value is None or (isinstance(value, str) and value.strip().lower() in {"", "none"}):
+            return None
+        return parse(value)
+
+    return parse_optional
+
+
+def _choice(choices: tuple[str, ...]) -> Callable[[Any], str]:
+    def parse(value: Any) -> str:
+        text = _text(value).strip().lower()
+        if text not in choices:
+            raise ValueError(f"must be one of {', '.join(choices)}")
+        return text
+
+    return parse
+
+
+def parse_uuid(value: Any) -> str:
+    """An animation asset UUID: 36 characters, 8-4-4-4-12 hex digits."""
+    text = _text(value).strip()
+    if len(text) != formats.UUID_LENGTH or not _UUID_RE.match(text):
+        raise ValueError(
+            "must be the 36-character animation UUID, e.g. " + formats.DEFAULT_UUID
+        )
+    return text.lower()
+
+
+def _group(value: Any) -> str:
+    text = _text(value).strip()
+    if not 1 <= len(text) <= formats.KEY_LENGTH or not text.isascii() or not text.isprintable():
+        raise ValueError(f"must be 1 to {formats.KEY_LENGTH} printable ASCII characters")
+    return text
+
+
+def _user_name(value: Any) -> str:
+    text = _text(value).strip()
+    if not 1 <= len(text) <= formats.MAX_USER_NAME or not text.isascii():
+        raise ValueError(f"must be 1 to {formats.MAX_USER_NAME} ASCII characters")
+    return text
+
+
+def _name(value: Any) -> str:
+    text = _text(value).strip()
+    if not text or not _NAME_RE.match(text):
+        raise ValueError("must be a name of letters, digits, '_', '.' or '-'")
+    return text
+
+
+def _shm_prefix(value: Any) -> str:
+    text = _text(value).strip()
+    if len(text) > 64 or not _NAME_RE.match(text):
+        raise ValueError("must be at most 64 letters, digits, '_', '.' or '-'")
+    return text
+
+
+def parse_relay(value: Any) -> tuple[str, int]:
+    """``HOST[:PORT]`` (IPv6 as ``[::1]:8200``) -> (host, port); port defaults to 8200."""
+    text = _text(value).strip()
+    port_text = ""
+    if text.startswith("["):
+        host, sep, rest = text[1:].partition("]")
+        if not sep or (rest and not rest.startswith(":")):
+            raise ValueError("expected HOST[:PORT], IPv6 as [ADDR]:PORT")
+        port_text = rest[1:]
+    elif text.count(":") == 1:
+        host, port_text = text.split(":")
+    else:
+        host = text
+    if not host or any(c.isspace() for c in host):
+        raise ValueError("expected HOST[:PORT]")
+    port = formats.DEFAULT_LOGIN_PORT
+    if port_text:
+        if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+            raise ValueError("port must be 1..65535")
+        port = int(port_text)
+    return host, port
+
+
+def _relay(value: Any) -> str:
+    host, port = parse_relay(value)
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+def _existing_file(value: Any) -> str:
+    text = _text(value).strip()
+    if not Path(text).expanduser().is_file():
+        raise ValueError(f"no such file: {text}")
+    return str(Path(text).expanduser())
+
+
+def _bvh_output(value: Any) -> str:
+    text = _text(value).strip()
+    path = Path(text).expanduser()
+    if path.suffix.lower() != ".bvh":
+        raise ValueError("must be a file name ending in .bvh")
+    if not path.parent.is_dir():
+        raise ValueError(f"folder does not exist: {path.parent}")
+    return str(path)
+
+
+def _output_file(value: Any) -> str:
+    path = Path(_text(value).strip()).expanduser()
+    if not path.parent.is_dir():
+        raise ValueError(f"folder does not exist: {path.parent}")
+    return str(path)
+
+
+def _limits(value: Any) -> str:
+    text = _text(value).strip()
+    if text.lower() in {"default", "off"}:
+        return text.lower()
+    return _existing_file(text)
+
+
+def _driver_options(value: Any) -> dict[str, str]:
+    """``{"k": "v"}`` (TOML table) or ``"k=v,k2=v2"`` / a list of ``"k=v"`` strings."""
+    if isinstance(value, Mapping):
+        items = [(str(k), v) for k, v in value.items()]
+    else:
+        parts = value if isinstance(value, (list, tuple)) else _text(value).split(",")
+        items = []
+        for part in parts:
+            key, sep, val = _text(part).partition("=")
+            if not sep or not key.strip():
+                raise ValueError(f"expected KEY=VALUE, got {part!r}")
+            items.append((key.strip(), _literal(val.strip())))
+    return {k: v if isinstance(v, (bool, int, float)) else str(v) for k, v in items}
+
+
+def _literal(text: str) -> bool | int | float | str:
+    """``on``/``off``/``true``/``3``/``2.5`` typed as TOML would; anything else stays text."""
+    lowered = text.lower()
+    if lowered in _TRUE - {"1"}:
+        return True
+    if lowered in _FALSE - {"0"}:
+        return False
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+# -- the table -----------------------------------------------------------------------------
+
+
+def _option(
+    default: Any,
+    parse: Callable[[Any], Any],
+    help: str,
+    *,
+    metavar: str | None = None,
+    flag: str | None = None,
+    cli: bool = True,
+) -> Any:
+    meta = {"parse": parse, "help": help, "metavar": metavar, "flag": flag, "cli": cli}
+    if isinstance(default, dict):
+        return field(default_factory=dict, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Every setting of ``rinions run``; see ``rinions config show`` for the effective values."""
+
+    driver: str = _option("auto", _name, "input driver: auto (a sensor, else the demo), "
+                          "demo, synthetic, file, openni2, kinect or a plugin", metavar="NAME")
+    input: str | None = _option(None, _optional(_existing_file),
+                                "motion file for the file driver (.bvh or positions file)",
+                                metavar="PATH")
+    driver_options: dict = _option({}, _driver_options,
+                                   "extra driver option KEY=VALUE (repeatable)",
+                                   metavar="KEY=VALUE", flag="--driver-option")
+    uuid: str = _option(formats.DEFAULT_UUID, parse_uuid,
+                        "UUID of your uploaded target animation (36 characters)")
+    relay: str | None = _option(None, _optional(_relay),
+                                "animation relay server to join, HOST[:PORT] (port 8200)",
+                                metavar="HOST[:PORT]")
+    group: str = _option("NSL_TEST", _group, "group key shared by everyone who should see "
+                         "each other (up to 16 characters)", metavar="KEY")
+    user_name: str = _option("Rinions_User", _user_name, "your name in the group's logs",
+                             metavar="NAME")
+    output: str = _option("auto", _choice(OUTPUTS),
+                          "where frames go: shm (this viewer), net (relay only; the viewer "
+                          "sees the echo), both; auto = net with --relay, else shm",
+                          metavar="auto|shm|net|both")
+    fps: float = _option(30.0, _ranged(float, 0.0, 1000.0),
+                         "output frame-rate cap, frames per second (0 = no cap)")
+    mirror: bool = _option(True, parse_bool, "mirror the motion like a mirror image")
+    send_positions: bool = _option(False, parse_bool,
+                                   "also send joint positions other than the root")
+    filter: str = _option("oneeuro", _choice(FILTERS),
+                          "position smoothing: oneeuro, sma/wma/ema moving averages, none",
+                          metavar="NAME")
+    window: int = _option(3, _ranged(int, 1, 15), "moving-average window, frames (1-15)",
+                          metavar="N")
+    min_cutoff: float = _option(1.2, _ranged(float, 1e-3, 100.0),
+                                "One Euro minimum cut-off frequency, Hz", metavar="HZ")
+    beta: float = _option(6.0, _ranged(float, 0.0, 1000.0), "One Euro speed coefficient",
+                          metavar="B")
+    rotation_smoothing: str = _option("none", _choice(("none", "ema", "sma", "wma")),
+                                      "quaternion smoothing over 'window' frames: none, "
+                                      "ema, sma, wma", metavar="NAME")
+    bone_lengths: bool = _option(True, parse_bool,
+                                 "drop joints at impossible bone lengths (learned per user)")
+    confidence: float | None = _option(None, _optional(_ranged(float, 0.0, 1.0)),
+                                       "joint confidence threshold 0-1 (default: the "
+                                       "SDK's own, 0.7 for NiTE)", metavar="C")
+    hold: float = _option(0.5, _ranged(float, 0.0, 60.0),
+                          "seconds a lost joint keeps its last value", metavar="S")
+    canceller: bool = _option(True, parse_bool, "vibration canceller (joint constraints)")
+    limits: str = _option("default", _limits,
+                          "joint rotation limits: default, off or a joint_restriction.txt file",
+                          metavar="default|off|FILE")
+    rotation_frame: str = _option("parent", _choice(("parent", "root")),
+                                  "rotations relative to the parent joint (viewer) or the "
+                                  "root (the original's exact form)", flag="--frame",
+                                  metavar="parent|root")
+    record: str | None = _option(None, _optional(_bvh_output), "record the motion to a BVH file",
+                                 metavar="OUT.bvh")
+    seconds: float | None = _option(None, _optional(_ranged(float, 0.0, 1e9)),
+                                    "stop after this many seconds", metavar="N")
+    quiet: bool = _option(False, parse_bool, "no status line, only errors", flag="--quiet")
+    json_status: str | None = _option(None, _optional(_output_file),
+                                      "append the status figures as JSON lines to FILE",
+                                      metavar="FILE")
+    shm_prefix: str = _option("", _shm_prefix,
+                              "shared-memory name prefix (empty = the viewer's names)",
+                              metavar="PREFIX")
+    client_port: int = _option(formats.DEFAULT_CLIENT_PORT, _ranged(int, 0, 65535),
+                               "local UDP port for relay data (0 = any free port)",
+                               metavar="PORT")
+    keepalive: float = _option(20.0, _ranged(float, 1.0, 600.0),
+                               "seconds between keep-alives to the relay", metavar="S")
+    max_kbps: int = _option(formats.DEFAULT_MAX_KBPS, _ranged(int, 1, 2000),
+                            "maximum incoming bandwidth, kbit/s", metavar="KBPS")
+
+    @property
+    def relay_address(self) -> tuple[str, int] | None:
+        return parse_relay(self.relay) if self.relay else None
+
+    @property
+    def effective_output(self) -> str:
+        """``output`` with ``auto`` resolved."""
+        if self.output == "auto":
+            return "net" if self.relay else "shm"
+        return self.output
+
+    @property
+    def writes_shm(self) -> bool:
+        return self.effective_output in ("shm", "both")
+
+    @property
+    def uses_network(self) -> bool:
+        return self.effective_output in ("net", "both")
+
+
+KEYS: tuple[str, ...] = tuple(f.name for f in fields(RunConfig))
+BOOLEAN_KEYS = frozenset(f.name for f in fields(RunConfig) if f.type in ("bool", bool))
+
+
+def env_name(key: str) -> str:
+    return ENV_PREFIX + key.upper()
+
+
+@dataclass(frozen=True)
+class Effective:
+    """The merged configuration and, per key, where its value came from."""
+
+    config: RunConfig
+    sources: Mapping[str, str]
+    file: Path | None = None
+
+
+def default_config_path() -> Path:
+    """``config.toml`` in the user's config folder (platform-specific)."""
+    return platformdirs.user_config_path("rinions", appauthor=False) / CONFIG_FILE_NAME
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: {exc}") from None
+    run = data.pop("run", {})
+    if not isinstance(run, dict):
+        raise ConfigError(f"config file {path}: [run] must be a table")
+    merged = {k: v for k, v in data.items() if not isinstance(v, dict) or k == "driver_options"}
+    merged.update(run)
+    unknown = sorted(set(merged) - set(KEYS))
+    if unknown:
+        raise ConfigError(
+            f"config file {path}: unknown key {unknown[0]!r} (known keys: {', '.join(KEYS)})"
+        )
+    return merged
+
+
+def _config_file(explicit: str | os.PathLike | None, environ: Mapping[str, str]) -> Path | None:
+    if explicit:
+        path = Path(explicit).expanduser()
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        return path
+    if environ.get(CONFIG_ENV):
+        path = Path(environ[CONFIG_ENV]).expanduser()
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path} (from {CONFIG_ENV})")
+        return path
+    path = default_config_path()
+    return path if path.is_file() else None
+
+
+def _parse(key: str, value: Any, source: str) -> Any:
+    parse = RunConfig.__dataclass_fields__[key].metadata["parse"]
+    try:
+        return parse(value)
+    except ValueError as exc:
+        raise ConfigError(f"bad value for {key!r} from {source}: {value!r}: {exc}") from None
+
+
+def load(
+    cli: Mapping[str, Any] | None = None,
+    *,
+    config_file: str | os.PathLike | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> Effective:
+    """Merge defaults, the TOML file, ``RINIONS_*`` variables and ``cli`` (in that order).
+
+    ``cli`` holds only the options the user actually gave. Raises ConfigError naming the
+    key on the first bad value.
+    """
+    environ = os.environ if environ is None else environ
+    values = {f.name: getattr(RunConfig(), f.name) for f in fields(RunConfig)}
+    sources = dict.fromkeys(KEYS, DEFAULT)
+    path = _config_file(config_file, environ)
+    layers: list[tuple[str, Mapping[str, Any]]] = []
+    if path is not None:
+        layers.append((f"config file {path}", _read_toml(path)))
+    env_layer = {k: environ[env_name(k)] for k in KEYS if env_name(k) in environ}
+    layers.append(("environment", env_layer))
+    layers.append((COMMAND_LINE, {k: v for k, v in (cli or {}).items() if k in values}))
+    for origin, layer in layers:
+        for key, raw in layer.items():
+            source = f"{env_name(key)}" if origin == "environment" else origin
+            values[key] = _parse(key, raw, source)
+            sources[key] = source
+    config = RunConfig(**values)
+    _check_combination(config, sources)
+    return Effective(config, sources, path)
+
+
+def _check_combination(config: RunConfig, sources: Mapping[str, str]) -> None:
+    if config.output in ("net", "both") and not config.relay:
+        raise ConfigError(
+            f"bad value for 'output' from {sources['output']}: {config.output!r} needs a "
+            "relay (set 'relay', e.g. --relay HOST[:PORT])"
+        )
+    if config.driver == "file" and not config.input and "path" not in config.driver_options:
+        raise ConfigError("the file driver needs 'input' (--input PATH)")
+
+
+def replace(effective: Effective, **changes: Any) -> Effective:
+    """A copy with some values changed (by the program, not the user)."""
+    sources = dict(effective.sources)
+    sources.update(dict.fromkeys(changes, "program"))
+    return Effective(dataclasses.replace(effective.config, **changes), sources, effective.file)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, dict):
+        inner = ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items())
+        return "{ " + inner + " }" if inner else "{}"
+    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def render(effective: Effective) -> str:
+    """The effective configuration as TOML (a valid config file), each key's source noted."""
+    lines = [f"# config file: {effective.file or f'none (default place: {default_config_path()})'}"]
+    for key in KEYS:
+        value = getattr(effective.config, key)
+        source = effective.sources[key]
+        if value is None:
+            lines.append(f"# {key} is not set ({source})")
+        else:
+            lines.append(f"{key} = {_toml_value(value)}  # {source}")
+    return "\n".join(lines) + "\n"
+
+
+def as_dict(effective: Effective) -> dict[str, Any]:
+    """JSON-friendly view: values and sources."""
+    return {
+        "file": str(effective.file) if effective.file else None,
+        "values": {k: getattr(effective.config, k) for k in KEYS},
+        "sources": dict(effective.sources),
+    }

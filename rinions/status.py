@@ -1,0 +1,157 @@
+"""The live status of ``rinions run``: one figure set, shown three ways.
+
+:class:`Status` holds the figures (driver, tracked user, input fps, solve time, output fps,
+network kbit/s, round-trip delay, channels in use, drops). The pipeline refreshes it a few
+times a second, never per frame, and hands it to every sink: a rich status line when
+stderr is a terminal, a plain line every few seconds otherwise, and JSON lines for scripts
+(``--json-status FILE``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import IO, Protocol
+
+
+@dataclass
+class Status:
+    """One snapshot of the pipeline's figures."""
+
+    driver: str = ""
+    tracking: bool = False
+    user: int | None = None
+    elapsed_s: float = 0.0
+    frames_in: int = 0
+    frames_out: int = 0
+    input_fps: float = 0.0
+    output_fps: float = 0.0
+    solve_ms: float = 0.0
+    output: str = "shm"
+    net_state: str = ""
+    net_out_kbps: float = 0.0
+    net_in_kbps: float = 0.0
+    rtt_ms: float | None = None
+    channels_in_use: int = 0
+    drops: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def line(self) -> str:
+        """The figures as one short plain-text line."""
+        user = "-" if not self.tracking else ("yes" if self.user is None else str(self.user))
+        parts = [
+            f"{self.driver}",
+            f"user {user}",
+            f"in {self.input_fps:5.1f} fps",
+            f"solve {self.solve_ms:.3f} ms",
+            f"out {self.output_fps:5.1f} fps",
+        ]
+        if self.net_state:
+            rtt = "-" if self.rtt_ms is None else f"{self.rtt_ms:.1f} ms"
+            parts.append(
+                f"net {self.net_state} up {self.net_out_kbps:.1f} / down "
+                f"{self.net_in_kbps:.1f} kbit/s rtt {rtt}"
+            )
+        parts.append(f"channels {self.channels_in_use}")
+        dropped = sum(self.drops.values())
+        parts.append(f"drops {dropped}")
+        return " | ".join(parts)
+
+
+class StatusSink(Protocol):
+    def show(self, status: Status) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class PlainSink:
+    """A plain line at most every ``interval`` seconds (logs, pipes, CI)."""
+
+    def __init__(self, stream: IO[str] | None = None, interval: float = 5.0) -> None:
+        self._stream = stream
+        self._interval = interval
+        self._next = 0.0
+        self._pending: Status | None = None
+
+    def show(self, status: Status) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            self._pending = status
+            return
+        self._next = now + self._interval
+        self._pending = None
+        print(status.line(), file=self._stream or sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """Print the last figures if the rate limit held them back."""
+        if self._pending is not None:
+            print(self._pending.line(), file=self._stream or sys.stderr, flush=True)
+            self._pending = None
+
+
+class RichSink:
+    """A single self-updating status line on a terminal."""
+
+    def __init__(self, stream: IO[str] | None = None) -> None:
+        from rich.console import Console
+        from rich.live import Live
+
+        self._console = Console(file=stream or sys.stderr)
+        self._live = Live("", console=self._console, auto_refresh=False, transient=False)
+        self._live.start()
+
+    def show(self, status: Status) -> None:
+        from rich.text import Text
+
+        self._live.update(Text(status.line(), style="bold cyan"), refresh=True)
+
+    def close(self) -> None:
+        self._live.stop()
+
+
+class JsonLinesSink:
+    """Appends one JSON object per update to a file (for scripts and tests)."""
+
+    def __init__(self, path: str) -> None:
+        self._file = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+
+    def show(self, status: Status) -> None:
+        record = status.as_dict()
+        record["time"] = time.time()
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class StatusBoard:
+    """Fans one Status out to the sinks chosen by the user's options."""
+
+    def __init__(self, sinks: list[StatusSink]) -> None:
+        self.sinks = sinks
+
+    @classmethod
+    def for_options(
+        cls, *, quiet: bool, json_path: str | None, stream: IO[str] | None = None
+    ) -> StatusBoard:
+        stream = stream or sys.stderr
+        sinks: list[StatusSink] = []
+        if not quiet:
+            is_tty = hasattr(stream, "isatty") and stream.isatty()
+            sinks.append(RichSink(stream) if is_tty else PlainSink(stream))
+        if json_path:
+            sinks.append(JsonLinesSink(json_path))
+        return cls(sinks)
+
+    def show(self, status: Status) -> None:
+        for sink in self.sinks:
+            sink.show(status)
+
+    def close(self) -> None:
+        for sink in self.sinks:
+            sink.close()
