@@ -1,0 +1,210 @@
+"""Motion files as input: BVH of any skeleton, positions files, and the bundled demo.
+
+The type is read from the file itself: ``HIERARCHY`` starts a BVH (rotations: frames carry
+a finished :class:`PoseFrame` retargeted onto the SL avatar, :mod:`rinions.bvh`), a JSON
+header starts a positions file and ``NI_JOINTS_TEXT_FILE`` an original JText recording
+(joint positions for the solver, :mod:`rinions.positions_file`). Everything is decoded
+once at :meth:`FileDriver.open` (vectorised over all frames); playback then only indexes.
+Options follow the original's file player (spec 6.7): loop, speed, start/end, mirror,
+plus real-time pacing.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Iterator
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from rinions.drivers.base import FILE, SYNTHETIC, Driver, require_option
+from rinions.errors import DriverError, MotionFileError
+from rinions.formats import JOINT, SEGMENT_NAMES
+from rinions.frame import PoseFrame, SensorFrame
+
+log = logging.getLogger(__name__)
+
+POSE_JOINT_SET = "generic"  #: joint_set of frames that carry a PoseFrame (SL joints)
+DEMO_MOTION = "demo_motion.bvh"
+MAX_LAG = 0.5  #: seconds behind schedule after which pacing restarts instead of bursting
+
+
+def detect_type(path: str) -> str:
+    """'bvh', 'positions' or 'jtext' from the first bytes; MotionFileError otherwise."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except OSError as exc:
+        raise MotionFileError(path, None, f"cannot read: {exc.strerror}") from exc
+    text = head.decode("utf-8", errors="replace").lstrip("\ufeff \t\r\n")
+    if not text:
+        raise MotionFileError(path, 1, "empty file")
+    if text.upper().startswith("HIERARCHY"):
+        return "bvh"
+    if text.startswith("{"):
+        return "positions"
+    if text.startswith("NI_JOINTS_TEXT_FILE"):
+        return "jtext"
+    raise MotionFileError(
+        path, 1, "not a BVH (HIERARCHY ...), positions file ({...}) nor JText recording"
+    )
+
+
+def _mirror_permutation() -> np.ndarray:
+    from rinions.jointsets import mirror_name
+
+    return np.array([JOINT[mirror_name(n)] for n in SEGMENT_NAMES], dtype=np.intp)
+
+
+class FileDriver(Driver):
+    """Play a BVH or positions file."""
+
+    name = "file"
+    kind = FILE
+    options = {
+        "path": "the motion file (BVH, positions file or the original's JText)",
+        "loop": "start again at the end (default off)",
+        "speed": "time scale, 2 = twice as fast (default 1)",
+        "start": "first second of the file to play (default 0)",
+        "end": "second of the file where playback stops or loops (default: its end)",
+        "mirror": "play rotation files mirrored: left <-> right (default off)",
+        "name_map": "BVH joint-name map file in bvh_joint_name.txt syntax",
+        "scheme": "BVH naming scheme: sl, qavimator, common, cmu, motionbuilder (default: auto)",
+        "ignore_unknown": "skip BVH joints no map knows instead of failing (default off)",
+        "scale": "metres per BVH unit for the hip translation (default 0.0254, inches)",
+        "keep_reference": "also play BVH frame 0, which SL treats as reference (default off)",
+        "pace": "real-time pacing by the frame times (default on)",
+    }
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        self.speed = float(self.config.get("speed", 1.0))
+        if not self.speed > 0:
+            raise DriverError(f"speed must be positive, not {self.speed}")
+        self.loop = bool(self.config.get("loop", False))
+        self.pace = bool(self.config.get("pace", True))
+        self.start = float(self.config.get("start") or 0.0)
+        end = self.config.get("end")
+        self.end = None if end is None else float(end)
+        if self.start < 0 or (self.end is not None and self.end <= self.start):
+            raise DriverError(f"start/end must satisfy 0 <= start < end, got {self.start}/{end}")
+        self.type = ""
+        self._times = np.zeros(0)
+        self._period = 0.0
+        self._make_frame: Any = None
+
+    def _path(self) -> str:
+        return os.fspath(require_option(self, "path"))
+
+    def open(self) -> None:
+        path = self._path()
+        self.type = detect_type(path)
+        opener = {"bvh": self._open_bvh, "positions": self._open_positions,
+                  "jtext": self._open_positions}[self.type]  # fmt: skip
+        times = opener(path)
+        keep = (times >= self.start - 1e-9) & (
+            times < (np.inf if self.end is None else self.end) - 1e-9
+        )
+        self._index = np.flatnonzero(keep)
+        if self._index.size == 0:
+            raise DriverError(f"{path}: no frames between {self.start} s and {self.end} s")
+        self._times = (times[self._index] - times[self._index[0]]) / self.speed
+        step = np.median(np.diff(self._times)) if self._index.size > 1 else 1.0 / 30.0
+        self._period = float(self._times[-1] + step)
+        self._opened = True
+
+    def _open_bvh(self, path: str) -> np.ndarray:
+        from rinions import bvh, bvh_names
+
+        name_map = self.config.get("name_map")
+        user_map = bvh_names.read_map_file(name_map) if name_map else None
+        scale = self.config.get("scale")
+        motion = bvh.read_sl_motion(
+            path, scheme=self.config.get("scheme"), user_map=user_map,
+            ignore_unknown=bool(self.config.get("ignore_unknown", False)),
+            scale=bvh.INCH if scale is None else float(scale),
+        )  # fmt: skip
+        rotations, root = motion.rotations, motion.root_positions
+        if bool(self.config.get("mirror", False)):
+            perm = _mirror_permutation()
+            rotations = rotations[:, perm] * np.array([-1.0, 1.0, -1.0, 1.0])
+            root = root * np.array([1.0, -1.0, 1.0])
+        first = 0 if (motion.frame_count == 1 or self.config.get("keep_reference")) else 1
+        rotations, root = rotations[first:], root[first:]
+        flags = motion.flags()
+        pelvis = JOINT["mPelvis"]
+
+        def make(i: int, timestamp: float) -> SensorFrame:
+            pose = PoseFrame(rotations[i].copy(), np.zeros((len(flags), 3)), flags.copy(),
+                             timestamp)  # fmt: skip
+            pose.positions[pelvis] = root[i]
+            return SensorFrame(timestamp, POSE_JOINT_SET, pose=pose)
+
+        self._make_frame = make
+        return np.arange(len(rotations)) * motion.frame_time
+
+    def _open_positions(self, path: str) -> np.ndarray:
+        from rinions.positions_file import read_jtext, read_positions
+
+        recording = (read_jtext if self.type == "jtext" else read_positions)(path)
+        if self.config.get("mirror"):
+            log.warning("%s: positions files are mirrored by the solver's mirror setting", path)
+
+        def make(i: int, timestamp: float) -> SensorFrame:
+            return recording.frame(i, timestamp)
+
+        self._make_frame = make
+        return recording.times
+
+    def frames(self) -> Iterator[SensorFrame]:
+        if not self._opened:
+            raise DriverError("FileDriver.frames() before open()")
+        origin = time.monotonic()
+        cycle = 0
+        while self._opened:
+            for k, t in zip(self._index, self._times):
+                timestamp = cycle * self._period + float(t)
+                if self.pace:
+                    delay = origin + timestamp - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    elif delay < -MAX_LAG:
+                        origin -= delay  # fell behind (paused consumer): no burst
+                yield self._make_frame(int(k), timestamp)
+                if not self._opened:
+                    return
+            if not self.loop:
+                return
+            cycle += 1
+
+    def close(self) -> None:
+        self._opened = False
+
+
+def demo_motion_path() -> str:
+    """The bundled demo motion (made by ``tools/make_demo_motion.py``)."""
+    return str(resources.files("rinions") / "data" / DEMO_MOTION)
+
+
+class DemoDriver(FileDriver):
+    """The bundled demo motion, looped: motion with nothing attached."""
+
+    name = "demo"
+    kind = SYNTHETIC
+    options = {k: v for k, v in FileDriver.options.items() if k != "path"}
+
+    def __init__(self, **options: Any) -> None:
+        options.setdefault("loop", True)
+        super().__init__(**options)
+
+    @classmethod
+    def availability(cls) -> tuple[bool, str]:
+        if os.path.isfile(demo_motion_path()):
+            return True, ""
+        return False, f"the bundled demo motion {demo_motion_path()} is missing"
+
+    def _path(self) -> str:
+        return demo_motion_path()
