@@ -1,0 +1,341 @@
+"""Relay fan-out benchmark: one group of 21 receivers, 504-byte TRANSFERs on loopback.
+
+For the relay (``python -m rinions.relay`` in its own process) and, in the same run, a
+minimal C forwarder (``rn_forward_loop`` in csrc/fanout.c: recvmmsg + sendmmsg to the same
+21 addresses, the ceiling), the feeder sends at increasing rates; a step is lossless when
+the forwarder received every datagram (and the relay sent 21 copies of each). Printed:
+datagrams forwarded per second at the highest lossless rate, side by side and as a ratio,
+and the forwarding delay p50/p99 (feeder send -> last receiver) at half that rate.
+
+Receivers other than the timed one are not drained (their kernel queues drop once full);
+that costs the forwarder the same as delivery and is the same for both forwarders.
+
+Usage: python benchmarks/bench_relay.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from rinions import protocol  # noqa: E402
+from rinions.formats import Flag  # noqa: E402
+from rinions.frame import PoseFrame  # noqa: E402
+
+RECEIVERS = 21
+REPEATS = 3  #: delay runs per forwarder (the median is printed)
+HOST = "127.0.0.1"
+ROT15 = [0, 1, 2, 3, 4, 10, 11, 12, 13, 15, 16, 17, 18, 20, 21]
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind((HOST, 0))
+        return s.getsockname()[1]
+
+
+def paper_frame() -> PoseFrame:
+    f = PoseFrame()
+    f.flags[ROT15] = Flag.ROTATION | Flag.TRACKING | Flag.AVATAR_TRAILER
+    f.flags[0] |= Flag.POSITION
+    return f
+
+
+def packets(key: bytes, uuid: bytes, nat_port: int) -> list[bytes]:
+    """65536 TRANSFERs whose msec field carries a sequence number (timing)."""
+    base = bytearray(protocol.encode_transfer(key, uuid, nat_port, 0, paper_frame(), reserved=True))
+    assert len(base) == 504
+    out = []
+    for seq in range(65536):
+        base[2:4] = seq.to_bytes(2, "big")
+        out.append(bytes(base))
+    return out
+
+
+def make_receivers() -> list[socket.socket]:
+    socks = []
+    for _ in range(RECEIVERS):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        s.bind((HOST, 0))
+        socks.append(s)
+    return socks
+
+
+def fine_timer_slack() -> None:
+    """Let short sleeps end on time (Linux timer slack is 50 us by default)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK, 1 ns
+    except (OSError, AttributeError):
+        pass
+
+
+def pin(pid: int, cpus: set[int]) -> None:
+    """Forwarder on one core, feeder and timed receiver on the other (2-core machine)."""
+    if hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >= 2:
+        os.sched_setaffinity(pid, cpus)
+
+
+def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: float,
+         count: int, stamps: np.ndarray | None = None) -> float:  # fmt: skip
+    """Send ``count`` datagrams paced at ``rate``/s; returns the achieved rate.
+
+    Timed runs (``stamps``) sleep between datagrams so that the feeder leaves the CPU to
+    the timed receiver; throughput runs spin for exact pacing."""
+    interval = 1.0 / rate
+    clock = time.perf_counter
+    send = sock.sendto
+    t0 = clock()
+    i = 0
+    while i < count:
+        now = clock()
+        due = t0 + i * interval
+        if now < due:
+            if stamps is not None or due - now > 0.0015:
+                time.sleep(max(due - now - (0.00002 if stamps is not None else 0.001), 0))
+            continue
+        while i < count and t0 + i * interval <= now:
+            if stamps is not None:
+                stamps[i] = time.perf_counter_ns()
+            send(pkts[i & 0xFFFF], dest)
+            i += 1
+    return count / (clock() - t0)
+
+
+def timed_receiver(sock: socket.socket, count: int, conn) -> None:  # pragma: no cover
+    """Child process: arrival time (ns) of each sequence number on one receiver."""
+    arrivals = np.zeros(count, np.int64)
+    sock.settimeout(2.0)
+    got = 0
+    try:
+        while got < count:
+            data = sock.recv(2048)
+            t = time.perf_counter_ns()
+            seq = int.from_bytes(data[2:4], "big")
+            if seq < count:
+                arrivals[seq] = t
+                got += 1
+    except OSError:
+        pass
+    conn.send(arrivals)
+
+
+def drain(sock: socket.socket) -> None:
+    sock.setblocking(False)
+    try:
+        while True:
+            sock.recv(2048)
+    except OSError:
+        pass
+    sock.setblocking(True)
+
+
+class Relay:
+    """``python -m rinions.relay`` in a child process; counters via SIGUSR1."""
+
+    def __init__(self, native: bool, spin_us: int = 0) -> None:
+        self.login_port = free_port()
+        low = 30000 + os.getpid() % 20000
+        args = [sys.executable, "-m", "rinions.relay", "-p", str(self.login_port),
+                "--bind", HOST, "--min-port", str(low), "--max-port", str(low + 50)]  # fmt: skip
+        if not native:
+            args.append("--no-native")
+        args += ["--spin-us", str(spin_us)]
+        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True)  # fmt: skip
+        pin(self.proc.pid, {0})
+
+    def stats(self) -> dict:
+        self.proc.send_signal(signal.SIGUSR1)
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(10)
+
+
+def join_group(relay: Relay, receivers: list[socket.socket]) -> tuple[bytes, int]:
+    s = receivers[0]
+    s.settimeout(0.5)
+    for _ in range(40):  # the relay may still be starting on a busy machine
+        s.sendto(protocol.login("BENCH"), (HOST, relay.login_port))
+        try:
+            h = protocol.decode_header(s.recv(2048))
+            break
+        except socket.timeout:
+            continue
+    else:
+        raise SystemExit("relay did not answer LOGIN")
+    time.sleep(0.1)
+    for i, r in enumerate(receivers):
+        r.settimeout(2)
+        r.sendto(protocol.regist(h.key, f"{i:036d}"), (HOST, h.port))
+        assert protocol.decode_header(r.recv(2048)).reply == 1
+    return h.key, h.port
+
+
+def start_c_forwarder(dests: list[tuple[str, int]], count: int) -> tuple[subprocess.Popen, int]:
+    """The C ceiling forwarder in a child process on core 0, for ``count`` datagrams."""
+    port = free_port()
+    code = (
+        "import socket,sys;from rinions._native import ffi,lib;import numpy as np\n"
+        f"s=socket.socket(socket.AF_INET,socket.SOCK_DGRAM);s.setsockopt(1,8,{4 << 20})\n"
+        f"s.bind(('{HOST}',{port}));s.setblocking(False)\n"
+        f"d={dests!r}\n"
+        "ip=np.array([int.from_bytes(socket.inet_aton(a),'little') for a,_ in d],np.uint32)\n"
+        "pt=np.array([socket.htons(p) for _,p in d],np.uint16)\n"
+        "print('ready',flush=True);sent=ffi.new('long*')\n"
+        f"n=lib.rn_forward_loop(s.fileno(),ffi.from_buffer('uint32_t[]',ip),"
+        f"ffi.from_buffer('uint16_t[]',pt),{len(dests)},{count},700,sent)\n"
+        "print(n,sent[0],flush=True)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    pin(proc.pid, {0})
+    proc.stdout.readline()
+    return proc, port
+
+
+def c_forwarder_step(dests: list[tuple[str, int]], count: int, rate: float, pkts) -> tuple:
+    """One ramp step against the C ceiling forwarder."""
+    proc, port = start_c_forwarder(dests, count)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        achieved = feed(tx, (HOST, port), pkts, rate, count)
+    received, sent = map(int, proc.stdout.readline().split())
+    proc.wait(10)
+    return received, sent, achieved
+
+
+def measure_delay(timed: socket.socket, dest: tuple[str, int], pkts, rate: float,
+                  count: int) -> tuple[float, float, int]:  # fmt: skip
+    """p50/p99 (us) from the feeder's send to the timed receiver's arrival."""
+    stamps = np.zeros(count, np.int64)
+    parent, child = mp.Pipe()
+    proc = mp.Process(target=timed_receiver, args=(timed, count, child))
+    proc.start()
+    time.sleep(0.3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        feed(tx, dest, pkts, rate, count, stamps)
+    arrivals = parent.recv()
+    proc.join(5)
+    ok = arrivals > 0
+    if not ok.any():
+        return float("nan"), float("nan"), 0
+    p50, p99 = np.percentile((arrivals[ok] - stamps[ok]) / 1000.0, [50, 99])
+    return float(p50), float(p99), int(ok.sum())
+
+
+def ramp(steps: dict, rates: list[float], seconds: float) -> dict[str, tuple[float, float]]:
+    """Highest lossless (input rate, forwarded/s) per forwarder; the forwarders take turns
+    at each rate so that machine noise hits both alike."""
+    best = {name: (0.0, 0.0) for name in steps}
+    live = dict(steps)
+    for rate in rates:
+        if not live:
+            break
+        count = int(rate * seconds)
+        for name, step in list(live.items()):
+            received, sent, achieved = step(rate, count)
+            lossless = received == count and sent == count * RECEIVERS
+            print(f"  {name:8} in {rate:7.0f}/s (fed {achieved:7.0f}/s): received"
+                  f" {received:6d}/{count:<6d} forwarded {sent / seconds:8.0f}/s"
+                  f" {'ok' if lossless else 'LOSS'}")  # fmt: skip
+            if not lossless or achieved < 0.97 * rate:
+                del live[name]
+            else:
+                best[name] = (rate, sent / seconds)
+    return best
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short steps")
+    parser.add_argument("--no-native", action="store_true", help="relay without the C core")
+    args = parser.parse_args()
+    seconds = 0.5 if args.quick else 1.5
+    rates = [1000.0 * k for k in range(2, 80)]
+
+    fine_timer_slack()
+    pin(0, {1})
+    receivers = make_receivers()
+    dests = [r.getsockname() for r in receivers]
+    print(f"{RECEIVERS} receivers, 504-byte TRANSFERs, {seconds} s per rate step")
+
+    cpkts = packets(b"K" * 16, b"0" * 36, dests[0][1])
+    relay = Relay(native=not args.no_native)
+    try:
+        key, port = join_group(relay, receivers)
+        pkts = packets(key, f"{0:036d}".encode(), dests[0][1])
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        def relay_step(rate: float, count: int) -> tuple[int, int, float]:
+            before = relay.stats()
+            achieved = feed(tx, (HOST, port), pkts, rate, count)
+            time.sleep(0.3)
+            after = relay.stats()
+            for r in receivers:
+                drain(r)
+            return (after["datagrams_in"] - before["datagrams_in"],
+                    after["datagrams_out"] - before["datagrams_out"], achieved)  # fmt: skip
+
+        def c_step(rate: float, count: int) -> tuple[int, int, float]:
+            result = c_forwarder_step(dests, count, rate, cpkts)
+            for r in receivers:
+                drain(r)
+            return result
+
+        print(f"relay: {'sendmmsg' if not args.no_native else 'python'} fan-out;"
+              " C: rn_forward_loop (recvmmsg + sendmmsg)")  # fmt: skip
+        best = ramp({"relay": relay_step, "C": c_step}, rates, seconds)
+        (r_rate, r_fwd), (c_rate, c_fwd) = best["relay"], best["C"]
+
+        half = max(r_rate / 2, 500.0)
+        count = min(int(half * 2.0), 60000)
+        timed = receivers[-1]  # the last one of the fan-out: the longest delay
+        relay_runs, c_runs = [], []
+        for _ in range(REPEATS):  # alternate: machine noise hits both alike
+            relay_runs.append(measure_delay(timed, (HOST, port), pkts, half, count))
+            drain(timed)
+            proc, cport = start_c_forwarder(dests, count)
+            c_runs.append(measure_delay(timed, (HOST, cport), cpkts, half, count))
+            proc.wait(10)
+            drain(timed)
+    finally:
+        relay.close()
+    p50, p99 = (float(np.median([run[k] for run in relay_runs])) for k in (0, 1))
+    c50, c99 = (float(np.median([run[k] for run in c_runs])) for k in (0, 1))
+    timed_n = min(run[2] for run in relay_runs)
+
+    print()
+    print(f"{'':34}{'relay':>14}{'C ceiling':>14}{'ratio':>8}")
+    ratio = r_fwd / c_fwd if c_fwd else float("nan")
+    print(f"{'forwarded datagrams/s (lossless)':34}{r_fwd:14.0f}{c_fwd:14.0f}{ratio:8.2f}")
+    print(f"{'input TRANSFERs/s (lossless)':34}{r_rate:14.0f}{c_rate:14.0f}")
+    print(f"{'delay p50 at half rate, us':34}{p50:14.0f}{c50:14.0f}")
+    print(f"{'delay p99 at half rate, us':34}{p99:14.0f}{c99:14.0f}")
+    runs = ", ".join(f"{r[1]:.0f}/{c[1]:.0f}" for r, c in zip(relay_runs, c_runs))
+    print(f"(half rate = {half:.0f} TRANSFERs/s in, {timed_n}/{count} timed at the last receiver;"
+          f" median of {REPEATS} runs, p99 relay/C per run: {runs} us)")  # fmt: skip
+    print(f"targets: >= 400000/s {'met' if r_fwd >= 400000 else 'NOT met'}, "
+          f">= 0.7x C {'met' if ratio >= 0.7 else 'NOT met'}, "
+          f"p99 < 1 ms {'met' if p99 < 1000 else 'NOT met'}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+/* Batched UDP fan-out for the animation relay (rinions/relay.py).
+ *
+ * Plain C99, no Python. Addresses are IPv4 in network byte order, exactly what a
+ * sockaddr_in holds, so the relay's destination tables are passed without conversion.
+ * On Linux sendmmsg/recvmmsg move a whole batch per system call; elsewhere a plain
+ * sendto/recvfrom loop gives the same results.
+ */
+#ifndef RINIONS_FANOUT_H
+#define RINIONS_FANOUT_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define RN_FANOUT_SLOT 2048 /* receive slot: the original's 2048-byte buffer */
+#define RN_FANOUT_BATCH 64  /* datagrams per receive call */
+
+/* Send one datagram to n destinations (or to the n destinations idx[0..n-1] when idx is
+ * not NULL). Returns the number sent; a negative errno when nothing could be sent. */
+int rn_fanout_send(intptr_t fd, const unsigned char *data, size_t len,
+                   const uint32_t *ip_be, const uint16_t *port_be,
+                   const int32_t *idx, int n);
+
+/* Receive up to max datagrams without blocking into buf (max slots of `slot` bytes).
+ * lens[i] is the datagram size, or -1 when it was larger than a slot (truncated).
+ * Returns the number received (0 when none is waiting) or a negative errno. */
+int rn_recv_batch(intptr_t fd, unsigned char *buf, size_t slot, int max,
+                  int32_t *lens, uint32_t *ip_be, uint16_t *port_be);
+
+/* Like rn_recv_batch, but waits: first spins (non-blocking receives) for up to spin_us
+ * microseconds, then blocks up to timeout_ms for the socket to become readable. Returns 0
+ * on timeout. Called without the GIL, so a relay thread can wait here cheaply. */
+int rn_recv_wait(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t *lens,
+                 uint32_t *ip_be, uint16_t *port_be, int spin_us, int timeout_ms);
+
+/* Benchmark ceiling: receive and send every datagram to the n destinations, for up to
+ * `limit` received datagrams or until `idle_ms` pass without one. Returns the number of
+ * datagrams received; *sent gets the number sent. */
+long rn_forward_loop(intptr_t fd, const uint32_t *ip_be, const uint16_t *port_be, int n,
+                     long limit, int idle_ms, long *sent);
+
+#endif

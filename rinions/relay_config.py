@@ -1,0 +1,198 @@
+"""The relay's settings: the original ``anm_server.conf`` file and the hosts allow list.
+
+Facts: ``RINIONS_SPEC.md`` 5.10. Config file: ``Key value`` per line, ``#`` comments, a
+last line without a newline still counts. Allow list: full address, truncated address
+(``192.168.27`` = /24), address with a dotted mask (possibly truncated, ``255.255.`` =
+/16), address with a prefix length, or a host name (resolved once, optionally with a
+mask or prefix length).
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from rinions.errors import ConfigError
+from rinions.formats import (
+    DEFAULT_DATA_PORT_MAX,
+    DEFAULT_DATA_PORT_MIN,
+    DEFAULT_LOGIN_PORT,
+    DEFAULT_MAX_IDLE_TIME,
+    KEY_LENGTH,
+)
+
+#: Registrants expire after this many seconds without TRANSFER or ALIVE: well above the
+#: original client's 3-minute keep-alive.
+DEFAULT_REGISTRANT_TIMEOUT = 600.0
+DEFAULT_CONFIG_FILE = "/usr/local/etc/anm_server/anm_server.conf"
+DEFAULT_TEMP_DIR = "/var/anm_server/"
+DEFAULT_ALLOW_FILE = "/usr/local/etc/anm_server/hosts_access.allow"
+
+_FULL_MASK = 0xFFFFFFFF
+
+
+@dataclass(frozen=True)
+class RelayConfig:
+    """Everything the relay needs; ``from_file`` + ``replace`` for command-line overrides."""
+
+    bind: str = "0.0.0.0"
+    login_port: int = DEFAULT_LOGIN_PORT
+    min_data_port: int = DEFAULT_DATA_PORT_MIN
+    max_data_port: int = DEFAULT_DATA_PORT_MAX
+    max_idle_time: float = float(DEFAULT_MAX_IDLE_TIME)  #: seconds an empty group lives
+    registrant_timeout: float = DEFAULT_REGISTRANT_TIMEOUT
+    group_key_prefix: bytes = b""
+    hosts_allow_file: str | None = None
+    temp_file_dir: str = DEFAULT_TEMP_DIR
+    allow: AllowList | None = None  #: None: no access control
+    max_registrants: int = 64  #: per group; bounds the fan-out amplification (9.3.7)
+    datalog_dir: str | None = None  #: the original's ``-ld``
+    housekeeping_interval: float = 1.0  #: seconds between expiry/idle checks
+    reply_rate: float = 200.0  #: FORBIDDEN/ERROR/NG replies per second at most (9.3.7)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_data_port <= self.max_data_port <= 0xFFFF:
+            raise ConfigError(
+                f"MinUdpDataPort/MaxUdpDataPort: bad range "
+                f"{self.min_data_port}-{self.max_data_port}"
+            )
+        if len(self.group_key_prefix) > KEY_LENGTH:
+            raise ConfigError("GroupKeyPrefix: longer than 16 characters")
+        if self.max_idle_time <= 0 or self.registrant_timeout <= 0:
+            raise ConfigError("MaxIdleTime / registrant timeout must be positive")
+
+    @classmethod
+    def from_file(cls, path: str | Path, **overrides: object) -> RelayConfig:
+        """Read an original config file; ``overrides`` (command line) win over it."""
+        values = parse_config_text(Path(path).read_text(encoding="latin-1"), str(path))
+        return replace(cls(), **{**values, **overrides})
+
+    def with_allow_file(self, resolve: Callable[[str], str] = socket.gethostbyname) -> RelayConfig:
+        """Load ``hosts_allow_file``; an unreadable file means no access control (5.10)."""
+        if not self.hosts_allow_file:
+            return self
+        try:
+            text = Path(self.hosts_allow_file).read_text(encoding="latin-1")
+        except OSError:
+            return replace(self, allow=None)
+        return replace(self, allow=AllowList.parse(text, resolve))
+
+
+_KEYS: dict[str, tuple[str, Callable[[str], object]]] = {
+    "minudpdataport": ("min_data_port", int),
+    "maxudpdataport": ("max_data_port", int),
+    "maxidletime": ("max_idle_time", float),
+    "groupkeyprefix": ("group_key_prefix", lambda v: v.encode("latin-1")),
+    "hosts_allow_file": ("hosts_allow_file", str),
+    "temp_file_dir": ("temp_file_dir", str),
+}
+
+
+def parse_config_text(text: str, where: str = "config") -> dict[str, object]:
+    """``Key value`` lines -> RelayConfig field values; unknown keys are ignored."""
+    values: dict[str, object] = {}
+    for lineno, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split(None, 1)
+        spec = _KEYS.get(parts[0].lower())
+        if spec is None:
+            continue
+        name, convert = spec
+        if len(parts) < 2:
+            raise ConfigError(f"{where}:{lineno}: {parts[0]} has no value")
+        try:
+            values[name] = convert(parts[1].strip())
+        except ValueError as exc:
+            raise ConfigError(f"{where}:{lineno}: {parts[0]}: {exc}") from exc
+    return values
+
+
+# --------------------------------------------------------------------------------------
+# Allow list
+# --------------------------------------------------------------------------------------
+
+
+def _is_numeric(text: str) -> bool:
+    return all(c.isdigit() or c == "." for c in text)
+
+
+def _octets(text: str, what: str) -> tuple[int, int]:
+    """(value, number of octets given) of a possibly truncated dotted quad."""
+    parts = [p for p in text.strip(".").split(".") if p != ""] if text.strip(".") else []
+    if not 1 <= len(parts) <= 4 or any(not p.isdigit() or int(p) > 255 for p in parts):
+        raise ConfigError(f"allow list: bad {what} {text!r}")
+    value = 0
+    for i in range(4):
+        value = (value << 8) | (int(parts[i]) if i < len(parts) else 0)
+    return value, len(parts)
+
+
+def _prefix_mask(bits: int) -> int:
+    return (_FULL_MASK << (32 - bits)) & _FULL_MASK if bits else 0
+
+
+@dataclass(frozen=True)
+class AllowEntry:
+    network: int  #: host-order IPv4
+    mask: int  #: host-order mask (dotted masks are applied bit for bit)
+
+    def matches(self, address: int) -> bool:
+        return (address & self.mask) == (self.network & self.mask)
+
+
+def parse_allow_entry(
+    text: str, resolve: Callable[[str], str] = socket.gethostbyname
+) -> AllowEntry:
+    """One allow-list line (already stripped) -> network and mask."""
+    address, _, mask_text = text.partition("/")
+    address = address.strip()
+    mask_text = mask_text.strip()
+    if _is_numeric(address):
+        network, given = _octets(address, "address")
+        default_mask = _prefix_mask(8 * given)
+    else:
+        try:
+            network, _ = _octets(resolve(address), "resolved address")
+        except OSError as exc:
+            raise ConfigError(f"allow list: cannot resolve {address!r}: {exc}") from exc
+        default_mask = _FULL_MASK
+    if not mask_text:
+        mask = default_mask
+    elif "." in mask_text:
+        mask, _ = _octets(mask_text, "mask")
+    elif mask_text.isdigit() and int(mask_text) <= 32:
+        mask = _prefix_mask(int(mask_text))
+    else:
+        raise ConfigError(f"allow list: bad mask {mask_text!r}")
+    return AllowEntry(network & mask, mask)
+
+
+@dataclass(frozen=True)
+class AllowList:
+    """The hosts allow list; ``allows`` takes a dotted quad or a host-order integer."""
+
+    entries: tuple[AllowEntry, ...] = field(default_factory=tuple)
+
+    @classmethod
+    def parse(cls, text: str, resolve: Callable[[str], str] = socket.gethostbyname) -> AllowList:
+        return cls(tuple(parse_allow_entry(line, resolve) for line in _allow_lines(text)))
+
+    def allows(self, address: str | int) -> bool:
+        value = address if isinstance(address, int) else ip_to_int(address)
+        return any(e.matches(value) for e in self.entries)
+
+
+def _allow_lines(text: str) -> Iterable[str]:
+    for raw in text.splitlines():
+        line = raw.strip(" \t\r\n")
+        if line and not line.startswith("#"):
+            yield line
+
+
+def ip_to_int(address: str) -> int:
+    """Dotted quad -> host-order integer."""
+    return int.from_bytes(socket.inet_aton(address), "big")

@@ -1,0 +1,561 @@
+"""Sans-I/O core of the animation relay: groups, registrants, throttles, expiry.
+
+Facts: ``RINIONS_SPEC.md`` 5.5 and 5.7; none of the bugs of 9.3. Nothing here touches a
+socket or a clock: datagrams come in with the sender's address and a ``now`` (seconds,
+monotonic), and every send goes through a :class:`Transport` the I/O layer provides, so
+the whole protocol is tested without the network.
+
+Hot path (TRANSFER): one key compare, one dict lookup, one numpy scalar store, then one
+``Transport.fanout`` call with a prebuilt destination table (vectorised per-receiver
+throttle only when some receiver asked for a lower rate).
+"""
+
+from __future__ import annotations
+
+import base64
+import logging
+import random
+import secrets
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from rinions import protocol
+from rinions.formats import (
+    HDR_OFF_KEY,
+    HDR_OFF_PORT,
+    HDR_OFF_TSZ,
+    HDR_OFF_UUID,
+    HEADER_SIZE,
+    KEY_LENGTH,
+    UUID_LENGTH,
+    Command,
+    Reply,
+)
+from rinions.relay_config import RelayConfig
+
+log = logging.getLogger("rinions.relay")
+
+_KEY_END = HDR_OFF_KEY + KEY_LENGTH
+_UUID_END = HDR_OFF_UUID + UUID_LENGTH
+_PORT_HI, _PORT_LO = HDR_OFF_PORT, HDR_OFF_PORT + 1
+_TSZ_HI, _TSZ_LO = HDR_OFF_TSZ, HDR_OFF_TSZ + 1
+_TRANSFER = int(Command.TRANSFER)
+_TRANSFER_LOG = int(Command.TRANSFER_LOG)
+_LOG_FAMILY = frozenset({int(Command.LOG), int(Command.LOG_START), int(Command.LOG_STOP)})
+
+#: Drop reasons the relay counts (plus every ``protocol.REASONS`` name).
+DROP_REASONS: tuple[str, ...] = (
+    "runt",
+    "bad_key",
+    "not_registered",
+    "uuid_mismatch",
+    "bad_tsz",
+    "unknown_command",
+    "no_data_log",
+    "forbidden",
+    "bad_prefix",
+    "not_login",
+    "no_free_port",
+    "group_full",
+    "oversize",
+    "send_failed",
+    "internal_error",
+)
+
+
+class Transport(Protocol):
+    """What the I/O layer provides for one data port."""
+
+    def fanout(self, data: bytes | memoryview, dests: Destinations, idx: np.ndarray | None) -> int:
+        """Send ``data`` to every destination (``idx`` None) or to ``dests[idx]``;
+        returns the number of datagrams sent."""
+
+    def sendto(self, data: bytes, ip: int, port: int) -> None:
+        """Send one datagram (replies, server DELETE)."""
+
+    def close(self) -> None: ...
+
+
+class DataLogSink(Protocol):
+    def handle(self, group: bytes, data: bytes, ip: str) -> None: ...
+
+
+def int_to_ip(ip: int) -> str:
+    return socket.inet_ntoa(ip.to_bytes(4, "big"))
+
+
+@dataclass
+class Stats:
+    """Relay counters; ``snapshot()`` for printing."""
+
+    datagrams_in: int = 0
+    bytes_in: int = 0
+    datagrams_out: int = 0
+    bytes_out: int = 0
+    logins: int = 0
+    groups_opened: int = 0
+    groups_closed: int = 0
+    registrations: int = 0
+    expired: int = 0
+    replies_suppressed: int = 0
+    drops: Counter = field(default_factory=Counter)
+
+    def add(self, other: Stats) -> None:
+        """Accumulate ``other`` into these counters (a closed group's totals)."""
+        for name in (
+            "datagrams_in", "bytes_in", "datagrams_out", "bytes_out", "logins",
+            "groups_opened", "groups_closed", "registrations", "expired", "replies_suppressed",
+        ):  # fmt: skip
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        self.drops.update(dict(other.drops))  # one C-level copy: safe against a writer thread
+
+    def snapshot(self, groups: int = 0, registrants: int = 0) -> dict[str, object]:
+        return {
+            "datagrams_in": self.datagrams_in,
+            "bytes_in": self.bytes_in,
+            "datagrams_out": self.datagrams_out,
+            "bytes_out": self.bytes_out,
+            "logins": self.logins,
+            "groups": groups,
+            "groups_opened": self.groups_opened,
+            "groups_closed": self.groups_closed,
+            "registrants": registrants,
+            "registrations": self.registrations,
+            "expired": self.expired,
+            "replies_suppressed": self.replies_suppressed,
+            "drops": dict(self.drops),
+            "dropped": sum(self.drops.values()),
+        }
+
+
+class DropLog:
+    """Counts drops and logs them rate-limited: the first of each reason, then a summary
+    at most every ``interval`` seconds (garbage floods never flood the log)."""
+
+    def __init__(self, stats: Stats, interval: float = 10.0) -> None:
+        self._stats = stats
+        self._interval = interval
+        self._next = 0.0
+        self._since: Counter = Counter()
+
+    def __call__(self, reason: str, ip: int = 0) -> None:
+        self._stats.drops[reason] += 1
+        self._since[reason] += 1
+        now = time.monotonic()
+        if now >= self._next:
+            summary = ", ".join(f"{k}={v}" for k, v in self._since.items())
+            log.warning("dropped datagrams (last from %s): %s", int_to_ip(ip), summary)
+            self._since.clear()
+            self._next = now + self._interval
+
+
+class Destinations:
+    """The fan-out table of a group: parallel arrays the C fast path reads directly."""
+
+    def __init__(self) -> None:
+        self.ip_be = np.zeros(0, np.uint32)  #: network-order IPv4 (as the C sockaddr wants)
+        self.port_be = np.zeros(0, np.uint16)  #: network-order ports
+        self.addresses: list[tuple[str, int]] = []  #: for the pure-Python path
+        self.count = 0
+        self.native: object = None  #: the I/O layer's cached view of the arrays
+
+    def rebuild(self, members: list[Registrant]) -> None:
+        ips = np.array([m.ip for m in members], np.uint32)
+        ports = np.array([m.nat_port for m in members], np.uint16)
+        self.ip_be = ips.byteswap() if np.little_endian else ips
+        self.port_be = ports.byteswap() if np.little_endian else ports
+        self.addresses = [(m.ip_text, m.nat_port) for m in members]
+        self.count = len(members)
+        self.native = None
+
+
+@dataclass(eq=False)
+class Registrant:
+    ip: int  #: host-order IPv4 of the REGIST source
+    nat_port: int  #: source port of the REGIST: where data go, and the header port later
+    uuid_field: bytes  #: the 36 uuid bytes as registered
+    ip_text: str
+    index: int = 0
+
+    @property
+    def uuid(self) -> bytes:
+        nul = self.uuid_field.find(b"\0")
+        return self.uuid_field if nul < 0 else self.uuid_field[:nul]
+
+
+class Group:
+    """One relay group: a data port, a relay key and its registrants."""
+
+    def __init__(
+        self,
+        name: bytes,
+        key: bytes,
+        port: int,
+        transport: Transport,
+        config: RelayConfig,
+        now: float,
+        datalog: DataLogSink | None = None,
+    ) -> None:
+        self.name = name
+        self.key = key
+        self.port = port
+        self.transport = transport
+        self.config = config
+        self.stats = Stats()  #: this group's counters (one writer: the group's I/O)
+        self.drop = DropLog(self.stats)
+        self.datalog = datalog
+        self.created = now
+        self.last_activity = now
+        self.members: list[Registrant] = []
+        self.by_ident: dict[tuple[int, int], Registrant] = {}
+        self.by_uuid: dict[bytes, Registrant] = {}
+        self.last_seen = np.zeros(0)
+        self.period = np.zeros(0)  #: seconds between forwards per receiver (0 = all)
+        self.due = np.zeros(0)  #: next time a forward to the receiver is allowed
+        self.throttled = False
+        self.dests = Destinations()
+        #: held while handling datagrams and during housekeeping: the I/O layer may run
+        #: each group's datagrams on its own thread
+        self.lock = threading.Lock()
+
+    # -- datagrams ---------------------------------------------------------------------
+
+    def handle(self, data: bytes | memoryview, ip: int, sport: int, now: float) -> None:
+        """One datagram from (``ip``, ``sport``) arrived at the data port."""
+        stats = self.stats
+        stats.datagrams_in += 1
+        n = len(data)
+        stats.bytes_in += n
+        if n < HEADER_SIZE:
+            return self.drop("runt", ip)
+        if data[HDR_OFF_KEY:_KEY_END] != self.key:
+            return self.drop("bad_key", ip)
+        command = data[0]
+        if command in (_TRANSFER, _TRANSFER_LOG):
+            member = self._sender(data, ip)
+            if member is None:
+                return None
+            self.last_seen[member.index] = now
+            self.last_activity = now
+            if command == _TRANSFER_LOG:
+                tsz = (data[_TSZ_HI] << 8) | data[_TSZ_LO]
+                if not HEADER_SIZE <= tsz <= n:
+                    return self.drop("bad_tsz", ip)
+                if self.datalog is not None:
+                    self._to_datalog(data, member)
+                data = data[:tsz]
+            return self._forward(data, now)
+        if command == Command.ALIVE:
+            return self._alive(data, ip, now)
+        if command == Command.REGIST:
+            return self._regist(data, ip, sport, now)
+        if command == Command.DELETE:
+            member = self._sender(data, ip)
+            if member is not None:
+                self.last_activity = now
+                self._count_out(self.transport.fanout(data, self.dests, None), len(data))
+            return None
+        if command == Command.LOGOUT:
+            member = self._sender(data, ip)
+            if member is not None:
+                self.last_activity = now
+                self._remove(member, "logout")
+            return None
+        if command in _LOG_FAMILY:
+            if self.datalog is None:
+                return self.drop("no_data_log", ip)
+            member = self._sender(data, ip)
+            if member is not None:
+                self._to_datalog(data, member)
+            return None
+        return self.drop("unknown_command", ip)
+
+    def _sender(self, data: bytes | memoryview, ip: int) -> Registrant | None:
+        """The registrant (source IP, header port) whose UUID matches, else drop."""
+        member = self.by_ident.get((ip, (data[_PORT_HI] << 8) | data[_PORT_LO]))
+        if member is None:
+            self.drop("not_registered", ip)
+            return None
+        uuid = data[HDR_OFF_UUID:_UUID_END]
+        if uuid != member.uuid_field and _uuid_key(uuid) != _uuid_key(member.uuid_field):
+            self.drop("uuid_mismatch", ip)
+            return None
+        return member
+
+    def _count_out(self, sent: int, size: int) -> None:
+        self.stats.datagrams_out += sent
+        self.stats.bytes_out += sent * size
+
+    def _forward(self, data: bytes | memoryview, now: float) -> None:
+        if not self.throttled:
+            sent = self.transport.fanout(data, self.dests, None)
+        else:
+            due = self.due
+            idx = np.flatnonzero(due <= now)
+            if not len(idx):
+                return
+            due[idx] = np.maximum(due[idx] + self.period[idx], now)
+            sent = self.transport.fanout(data, self.dests, idx)
+        self._count_out(sent, len(data))
+
+    def _alive(self, data: bytes | memoryview, ip: int, now: float) -> None:
+        member = self._sender(data, ip)
+        if member is None:
+            return
+        self.last_seen[member.index] = now
+        self.last_activity = now
+        fps = data[_TSZ_HI] | (data[_TSZ_LO] << 8)  # host (little-endian) order, 5.2
+        if fps:
+            self.period[member.index] = (1000 // fps) / 1000.0
+            self.throttled = bool(np.any(self.period > 0))
+
+    def _regist(self, data: bytes | memoryview, ip: int, sport: int, now: float) -> None:
+        allow = self.config.allow
+        if allow is not None and not allow.allows(ip):
+            # silently, as the original; later packets need a registrant, so checking the
+            # allow list here covers every data-port command
+            return self.drop("forbidden", ip)
+        self.last_activity = now
+        uuid_field = bytes(data[HDR_OFF_UUID:_UUID_END])
+        existing = self.by_uuid.get(_uuid_key(uuid_field))
+        same_sender = self.by_ident.get((ip, sport))
+        if same_sender is not None:
+            code = Reply.REGIST_ALRDY  # a repeated REGIST from the same socket
+        elif existing is not None:
+            code = Reply.REGIST_DUPLI
+        elif len(self.members) >= self.config.max_registrants:
+            self.drop("group_full", ip)
+            code = Reply.NG
+        else:
+            member = Registrant(ip, sport, uuid_field, int_to_ip(ip))
+            self._add(member, now)
+            code = Reply.OK
+            self.stats.registrations += 1
+            log.info(
+                "regist group=%s uuid=%s from=%s:%d members=%d",
+                _text(self.name), _text(member.uuid), member.ip_text, sport, len(self.members),
+            )  # fmt: skip
+        out = protocol.patch_reply(data, code, port=sport)
+        self.transport.sendto(out, ip, sport)
+        self._count_out(1, len(out))
+
+    def _to_datalog(self, data: bytes | memoryview, member: Registrant) -> None:
+        assert self.datalog is not None
+        self.datalog.handle(self.name, bytes(data), member.ip_text)
+
+    # -- membership --------------------------------------------------------------------
+
+    def _add(self, member: Registrant, now: float) -> None:
+        member.index = len(self.members)
+        self.members.append(member)
+        self.by_ident[(member.ip, member.nat_port)] = member
+        self.by_uuid[_uuid_key(member.uuid_field)] = member
+        self.last_seen = np.append(self.last_seen, now)
+        self.period = np.append(self.period, 0.0)
+        self.due = np.append(self.due, now)
+        self.dests.rebuild(self.members)
+
+    def _remove(self, member: Registrant, why: str) -> None:
+        keep = np.array([m is not member for m in self.members], bool)
+        self.members = [m for m in self.members if m is not member]
+        for i, m in enumerate(self.members):
+            m.index = i
+        self.by_ident.pop((member.ip, member.nat_port), None)
+        self.by_uuid.pop(_uuid_key(member.uuid_field), None)
+        self.last_seen = self.last_seen[keep]
+        self.period = self.period[keep]
+        self.due = self.due[keep]
+        self.throttled = bool(np.any(self.period > 0))
+        self.dests.rebuild(self.members)
+        log.info(
+            "%s group=%s uuid=%s from=%s:%d members=%d",
+            why, _text(self.name), _text(member.uuid), member.ip_text, member.nat_port,
+            len(self.members),
+        )  # fmt: skip
+
+    def expire(self, now: float) -> int:
+        """Remove registrants silent for ``registrant_timeout``; each is announced to the
+        group (itself included) with a server DELETE, as the original does."""
+        stale = np.flatnonzero(self.last_seen < now - self.config.registrant_timeout)
+        for member in [self.members[i] for i in stale]:
+            announce = protocol.server_delete(self.key, member.uuid)
+            self._count_out(self.transport.fanout(announce, self.dests, None), len(announce))
+            self._remove(member, "expired")
+            self.stats.expired += 1
+        return len(stale)
+
+    def idle(self, now: float) -> bool:
+        """Empty and without a handled command for ``max_idle_time``: close it."""
+        return not self.members and now - self.last_activity > self.config.max_idle_time
+
+
+def _uuid_key(field: bytes | memoryview) -> bytes:
+    """A UUID field compared as the original does: up to the NUL, case-insensitive."""
+    raw = bytes(field)
+    nul = raw.find(b"\0")
+    return (raw if nul < 0 else raw[:nul]).lower()
+
+
+def _text(raw: bytes) -> str:
+    """Network bytes for a log line: printable ASCII only (no control characters)."""
+    return "".join(chr(b) if 32 <= b < 127 else "?" for b in raw)
+
+
+def new_relay_key() -> str:
+    """16 random characters from ``secrets``, in the original's alphabet (base64 with
+    ``/`` -> ``x`` and ``+`` -> ``X``)."""
+    raw = base64.b64encode(secrets.token_bytes(KEY_LENGTH * 3 // 4)).decode("ascii")
+    return raw.replace("/", "x").replace("+", "X")
+
+
+class TokenBucket:
+    """Bounds error replies to spoofable sources (reflection, 9.3.7)."""
+
+    def __init__(self, rate: float, burst: float | None = None) -> None:
+        self.rate = rate
+        self.burst = burst if burst is not None else max(rate, 1.0)
+        self.tokens = self.burst
+        self.stamp = 0.0
+
+    def take(self, now: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now - self.stamp) * self.rate)
+        self.stamp = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+#: Opens a data port for a new group: the I/O layer binds it and returns its Transport,
+#: or None when the port is taken.
+PortOpener = Callable[[int], "Transport | None"]
+
+
+class RelayCore:
+    """The login side and the registry of groups."""
+
+    def __init__(
+        self,
+        config: RelayConfig,
+        open_port: PortOpener,
+        *,
+        datalog: DataLogSink | None = None,
+        rng: random.Random | None = None,
+    ) -> None:
+        self.config = config
+        self.open_port = open_port
+        self.datalog = datalog
+        self.stats = Stats()
+        self.drop = DropLog(self.stats)
+        self.groups: dict[bytes, Group] = {}
+        self.by_port: dict[int, Group] = {}
+        self._rng = rng or random.Random()
+        self._replies = TokenBucket(config.reply_rate)
+
+    def login(self, data: bytes | memoryview, ip: int, now: float) -> bytes | None:
+        """One datagram at the login port; returns the reply to send back, if any."""
+        stats = self.stats
+        stats.datagrams_in += 1
+        stats.bytes_in += len(data)
+        if len(data) < HEADER_SIZE:
+            self.drop("runt", ip)
+            return None
+        allow = self.config.allow
+        if allow is not None and not allow.allows(ip):
+            self.drop("forbidden", ip)
+            return self._refuse(data, Reply.FORBIDDEN, now)
+        name_field = bytes(data[HDR_OFF_KEY:_KEY_END])
+        if not name_field.startswith(self.config.group_key_prefix):
+            self.drop("bad_prefix", ip)
+            return self._refuse(data, Reply.FORBIDDEN, now)
+        if data[0] != Command.LOGIN:
+            self.drop("not_login", ip)
+            return self._refuse(data, Reply.ERROR, now)
+        nul = name_field.find(b"\0")
+        name = name_field if nul < 0 else name_field[:nul]
+        group = self.groups.get(name) or self._open_group(name, ip, now)
+        if group is None:
+            self.drop("no_free_port", ip)
+            return self._refuse(data, Reply.NG, now)
+        stats.logins += 1
+        log.info("login group=%s from=%s port=%d", _text(name), int_to_ip(ip), group.port)
+        return self._count(protocol.patch_reply(data, Reply.OK, key=group.key, port=group.port))
+
+    def _count(self, out: bytes) -> bytes:
+        self.stats.datagrams_out += 1
+        self.stats.bytes_out += len(out)
+        return out
+
+    def _refuse(self, data: bytes | memoryview, code: int, now: float) -> bytes | None:
+        if not self._replies.take(now):
+            self.stats.replies_suppressed += 1
+            return None
+        return self._count(protocol.patch_reply(data, code))
+
+    def _open_group(self, name: bytes, ip: int, now: float) -> Group | None:
+        low, high = self.config.min_data_port, self.config.max_data_port
+        span = high - low + 1
+        start = self._rng.randrange(span)
+        for step in range(span):
+            port = low + (start + step) % span
+            if port in self.by_port:
+                continue
+            transport = self.open_port(port)
+            if transport is None:
+                continue
+            key = new_relay_key().encode("ascii")
+            group = Group(name, key, port, transport, self.config, now, self.datalog)
+            self.groups[name] = group
+            self.by_port[port] = group
+            self.stats.groups_opened += 1
+            log.info("group open name=%s port=%d", _text(name), port)
+            return group
+        return None
+
+    def housekeeping(self, now: float) -> None:
+        """Expire silent registrants and close idle groups (call about once a second)."""
+        for group in list(self.groups.values()):
+            with group.lock:
+                group.expire(now)
+                idle = group.idle(now)
+            if idle:
+                self.close_group(group, "idle")
+
+    def close_group(self, group: Group, why: str = "closed") -> None:
+        self.groups.pop(group.name, None)
+        self.by_port.pop(group.port, None)
+        group.transport.close()
+        self.stats.add(group.stats)
+        self.stats.groups_closed += 1
+        log.info("group %s name=%s port=%d", why, _text(group.name), group.port)
+
+    def close(self) -> None:
+        for group in list(self.groups.values()):
+            self.close_group(group, "shutdown")
+
+    def snapshot(self) -> dict[str, object]:
+        total = Stats()
+        total.add(self.stats)
+        for group in list(self.groups.values()):
+            total.add(group.stats)
+        members = sum(len(g.members) for g in list(self.groups.values()))
+        return total.snapshot(len(self.groups), members)
+
+
+__all__ = [
+    "DROP_REASONS",
+    "Destinations",
+    "Group",
+    "RelayCore",
+    "Registrant",
+    "Stats",
+    "Transport",
+    "new_relay_key",
+]

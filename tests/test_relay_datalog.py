@@ -1,0 +1,103 @@
+"""The relay's data log (-ld): JText blocks per user, names that cannot escape the dir."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from rinions import protocol as p
+from rinions.datalog import DataLog, safe_component
+from rinions.formats import Command, Flag
+from rinions.frame import PoseFrame
+
+KEY = b"K" * 16
+UUID = b"u" * 36
+
+
+def log_start(name: bytes) -> bytes:
+    head = p.encode_header(p.Header(Command.LOG_START, key=KEY, uuid=UUID, num=1))
+    return head + struct.pack("<HH16s", Flag.NAME, 20, name)
+
+
+def log_stop(name: bytes) -> bytes:
+    return bytes([Command.LOG_STOP]) + log_start(name)[1:]
+
+
+def log_frame(name: bytes, laptime: int) -> bytes:
+    f = PoseFrame()
+    f.flags[[0, 4]] = Flag.ROTATION
+    f.flags[0] |= Flag.POSITION
+    f.positions[0] = (0.5, -0.25, 1.0)
+    f.rotations[4] = (0.0, 0.0, 0.70710677, 0.70710677)
+    log = p.LogRecords(name, laptime, np.array([4]), np.array([np.pi / 2]))
+    return p.encode_transfer(KEY, UUID, 1, 2, f, command=Command.TRANSFER_LOG, log=log)
+
+
+@pytest.mark.parametrize(
+    ("raw", "safe"),
+    [(b"../../etc", "_.._etc"), (b"..", "_"), (b"a/b\\c", "a_b_c"), (b"\x00\xff", "__"),
+     (b".hidden", "hidden"), (b"NSL_TEST", "NSL_TEST")],
+)  # fmt: skip
+def test_safe_component(raw, safe):
+    assert safe_component(raw) == safe
+
+
+def test_log_session_writes_jtext_block(tmp_path):
+    dl = DataLog(tmp_path)
+    dl.handle(b"../NSL", log_start(b"../../bob"), "10.0.0.1")
+    dl.handle(b"../NSL", log_frame(b"../../bob", 1500), "10.0.0.1")
+    dl.handle(b"../NSL", log_frame(b"../../bob", 1533), "10.0.0.2")  # another user key
+    dl.handle(b"../NSL", log_stop(b"../../bob"), "10.0.0.1")
+    files = list(tmp_path.rglob("*.txt"))
+    assert len(files) == 1
+    path = files[0]
+    assert path.parent == tmp_path / "_NSL" / "_.._bob"
+    lines = path.read_text().splitlines()
+    assert lines[0] == "NI_JOINTS_TEXT_FILE" and lines[1] == "../../bob, 10.0.0.1"
+    assert lines[2] == "1500"
+    pelvis = lines[3].split()
+    assert pelvis[0] == "PELVIS" and lines[3].startswith(" ")
+    assert [float(v) for v in pelvis[1:]] == [0.5, -0.25, 1.0, 0, 0, 0, 1, 0]
+    head = lines[4].split()
+    assert head[0] == "HEAD" and float(head[7]) == pytest.approx(0.70710677)
+    assert float(head[8]) == pytest.approx(90.0)
+    assert len(lines) == 5 and not dl.files
+
+
+def test_broken_datagrams_counted_not_fatal(tmp_path):
+    dl = DataLog(tmp_path)
+    zero_len = log_start(b"bob")[:64] + struct.pack("<HH16s", Flag.NAME, 0, b"bob")
+    dl.handle(b"G", zero_len, "10.0.0.1")  # the original looped forever on this
+    dl.handle(b"G", b"\x12" * 10, "10.0.0.1")
+    assert dl.errors == 2 and not list(tmp_path.rglob("*"))
+
+
+def test_relay_writes_data_log_for_registrants(tmp_path):
+    from test_relay import Client, make_config
+
+    from rinions.relay import RelayThread
+
+    relay = RelayThread(config=make_config(datalog_dir=str(tmp_path))).start()
+    try:
+        c = Client(relay, UUID)
+        c.login()
+        c.regist()
+
+        def mine(data: bytes) -> bytes:  # our key, uuid and NAT port in the header
+            h = p.decode_header(data)
+            head = p.Header(h.command, 0, h.msec, c.key, UUID, c.port, h.num, h.tsz)
+            return p.encode_header(head) + data[64:]
+
+        c.send(mine(log_start(b"alice")))
+        frame = mine(log_frame(b"alice", 42))
+        c.send(frame)
+        assert c.recv() == frame[: p.decode_header(frame).tsz]  # forwarded cut to tsz
+        c.send(mine(log_stop(b"alice")))
+        c.recv_all(0.2)
+    finally:
+        relay.stop()
+    (path,) = tmp_path.rglob("*.txt")
+    assert path.parent == tmp_path / "NSL_TEST" / "alice"
+    assert path.read_text().splitlines()[1:3] == ["alice, 127.0.0.1", "42"]
