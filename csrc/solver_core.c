@@ -1,0 +1,563 @@
+/* Motion-solver kernels: see solver_core.h. Mirrors rinions/solver.py step by step. */
+#include "solver_core.h"
+
+#include <math.h>
+#include <string.h>
+
+#define EPS 1e-8
+#define NJ RN_SOLVER_JOINTS
+#define IDENTITY_ROW NJ
+#define PI 3.14159265358979323846
+
+enum { K_NONE = 0, K_LATERAL = 1, K_HINGE = 2, K_HINGE_CHILD = 3 };
+
+static const double Q_IDENTITY[4] = {0.0, 0.0, 0.0, 1.0};
+
+static double dot3(const double *a, const double *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+
+static void cross3(const double *a, const double *b, double *out) {
+    double x = a[1] * b[2] - a[2] * b[1];
+    double y = a[2] * b[0] - a[0] * b[2];
+    double z = a[0] * b[1] - a[1] * b[0];
+    out[0] = x; out[1] = y; out[2] = z;
+}
+
+static void unit3(const double *v, double *out) {
+    double n = sqrt(dot3(v, v));
+    if (n < EPS) n = EPS;
+    out[0] = v[0] / n; out[1] = v[1] / n; out[2] = v[2] / n;
+}
+
+static void qset(double *q, const double *src) { memcpy(q, src, 4 * sizeof(double)); }
+
+static void qmul(const double *a, const double *b, double *out) {
+    double x = a[3] * b[0] + a[0] * b[3] + a[1] * b[2] - a[2] * b[1];
+    double y = a[3] * b[1] - a[0] * b[2] + a[1] * b[3] + a[2] * b[0];
+    double z = a[3] * b[2] + a[0] * b[1] - a[1] * b[0] + a[2] * b[3];
+    double w = a[3] * b[3] - a[0] * b[0] - a[1] * b[1] - a[2] * b[2];
+    out[0] = x; out[1] = y; out[2] = z; out[3] = w;
+}
+
+static void qconj(const double *q, double *out) {
+    out[0] = -q[0]; out[1] = -q[1]; out[2] = -q[2]; out[3] = q[3];
+}
+
+static void qrotate(const double *q, const double *v, double *out) {
+    double t[3], u2[3];
+    cross3(q, v, t);
+    t[0] *= 2.0; t[1] *= 2.0; t[2] *= 2.0;
+    cross3(q, t, u2);
+    out[0] = v[0] + q[3] * t[0] + u2[0];
+    out[1] = v[1] + q[3] * t[1] + u2[1];
+    out[2] = v[2] + q[3] * t[2] + u2[2];
+}
+
+static void qnormalize(const double *q, double *out) {
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    if (n > EPS) {
+        out[0] = q[0] / n; out[1] = q[1] / n; out[2] = q[2] / n; out[3] = q[3] / n;
+    } else {
+        qset(out, Q_IDENTITY);
+    }
+}
+
+static void axis_angle(const double *axis, double angle, double *out) {
+    double n = sqrt(dot3(axis, axis));
+    if (n <= EPS) { qset(out, Q_IDENTITY); return; }
+    double s = sin(0.5 * angle) / n;
+    out[0] = axis[0] * s; out[1] = axis[1] * s; out[2] = axis[2] * s; out[3] = cos(0.5 * angle);
+}
+
+static void perpendicular(const double *v, double *out) {
+    int pick = 0;
+    double best = fabs(v[0]);
+    for (int i = 1; i < 3; i++) if (fabs(v[i]) < best) { best = fabs(v[i]); pick = i; }
+    double basis[3] = {0.0, 0.0, 0.0};
+    basis[pick] = 1.0;
+    cross3(v, basis, out);
+    double n = sqrt(dot3(out, out));
+    if (n < EPS) n = EPS;
+    out[0] /= n; out[1] /= n; out[2] /= n;
+}
+
+static void two_vectors(const double *a, const double *b, double *out) {
+    double na = sqrt(dot3(a, a)), nb = sqrt(dot3(b, b));
+    if (na <= EPS || nb <= EPS) { qset(out, Q_IDENTITY); return; }
+    double au[3] = {a[0] / na, a[1] / na, a[2] / na};
+    double bu[3] = {b[0] / nb, b[1] / nb, b[2] / nb};
+    double w = 1.0 + dot3(au, bu);
+    double q[4];
+    if (w <= 1e-10) {
+        perpendicular(au, q);
+        q[3] = 0.0;
+    } else {
+        cross3(au, bu, q);
+        q[3] = w;
+    }
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    if (n < EPS) n = EPS;
+    out[0] = q[0] / n; out[1] = q[1] / n; out[2] = q[2] / n; out[3] = q[3] / n;
+}
+
+/* Columns e1 (along p), e2 (towards s), e3 = e1 x e2; m[r*3 + c]. */
+static void frame_from_vectors(const double *p, const double *s, double *m) {
+    double e1[3], e2[3], e3[3], t[3];
+    unit3(p, e1);
+    double k = dot3(s, e1);
+    t[0] = s[0] - k * e1[0]; t[1] = s[1] - k * e1[1]; t[2] = s[2] - k * e1[2];
+    double ns = sqrt(dot3(t, t));
+    if (ns > EPS) { e2[0] = t[0] / ns; e2[1] = t[1] / ns; e2[2] = t[2] / ns; }
+    else perpendicular(e1, e2);
+    cross3(e1, e2, e3);
+    for (int r = 0; r < 3; r++) { m[r * 3 + 0] = e1[r]; m[r * 3 + 1] = e2[r]; m[r * 3 + 2] = e3[r]; }
+}
+
+static void from_matrix(const double *m, double *out) {
+    double m00 = m[0], m11 = m[4], m22 = m[8], tr = m00 + m11 + m22;
+    double c[4][4] = {
+        {1 + m00 - m11 - m22, m[1] + m[3], m[2] + m[6], m[7] - m[5]},
+        {m[1] + m[3], 1 - m00 + m11 - m22, m[5] + m[7], m[2] - m[6]},
+        {m[2] + m[6], m[5] + m[7], 1 - m00 - m11 + m22, m[3] - m[1]},
+        {m[7] - m[5], m[2] - m[6], m[3] - m[1], 1 + tr},
+    };
+    double piv[4] = {m00, m11, m22, tr};
+    int best = 0;
+    for (int i = 1; i < 4; i++) if (piv[i] > piv[best]) best = i;
+    qnormalize(c[best], out);
+    if (out[3] < 0) { out[0] = -out[0]; out[1] = -out[1]; out[2] = -out[2]; out[3] = -out[3]; }
+}
+
+static void to_matrix(const double *q, double *m) {
+    double x = q[0], y = q[1], z = q[2], w = q[3];
+    m[0] = 1 - 2 * (y * y + z * z); m[1] = 2 * (x * y - w * z); m[2] = 2 * (x * z + w * y);
+    m[3] = 2 * (x * y + w * z); m[4] = 1 - 2 * (x * x + z * z); m[5] = 2 * (y * z - w * x);
+    m[6] = 2 * (x * z - w * y); m[7] = 2 * (y * z + w * x); m[8] = 1 - 2 * (x * x + y * y);
+}
+
+static double wrap(double a) {
+    double m = fmod(PI - a, 2.0 * PI);
+    if (m < 0) m += 2.0 * PI;
+    return PI - m;
+}
+
+static double clampd(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+static double smoothstep(double x, double lo, double hi) {
+    double s = clampd((x - lo) / (hi - lo), 0.0, 1.0);
+    return s * s * (3.0 - 2.0 * s);
+}
+
+/* Rest frame (u, R_h(theta) v) matching the measured bend; returns theta. */
+static double hinge_rest_frame(const double *rest_aim, const double *hinge_v, const double *h,
+                               const double *d1, const double *d2, double *frame) {
+    double u[3], v[3], hxv[3], a1[3], a2[3], q[4], bent[3];
+    unit3(rest_aim, u);
+    unit3(hinge_v, v);
+    double hu = dot3(u, h), hv = dot3(v, h);
+    cross3(h, v, hxv);
+    double a = dot3(u, v) - hu * hv, b = dot3(u, hxv), c = hu * hv;
+    unit3(d1, a1);
+    unit3(d2, a2);
+    double k = dot3(a1, a2);
+    double r = hypot(a, b);
+    if (r < EPS) r = EPS;
+    double theta = atan2(b, a) + acos(clampd((k - c) / r, -1.0, 1.0));
+    theta = clampd(wrap(theta), 0.0, PI);
+    axis_angle(h, theta, q);
+    qrotate(q, v, bent);
+    frame_from_vectors(u, bent, frame);
+    return theta;
+}
+
+static void matmul_bt(const double *a, const double *b, double *out) { /* a @ b.T */
+    for (int r = 0; r < 3; r++)
+        for (int c = 0; c < 3; c++)
+            out[r * 3 + c] = a[r * 3] * b[c * 3] + a[r * 3 + 1] * b[c * 3 + 1] + a[r * 3 + 2] * b[c * 3 + 2];
+}
+
+static void pelvis_point(const double *p, const double *w0, const double *mid_rest, double *out) {
+    double off[3];
+    qrotate(w0, mid_rest, off);
+    for (int i = 0; i < 3; i++) out[i] = 0.5 * (p[20 * 3 + i] + p[25 * 3 + i]) - off[i];
+}
+
+int rn_solve_poses(int frames, const double *positions, const uint8_t *valid,
+                   const double *orientations, const uint8_t *orientation_ok,
+                   int n_rows, const int32_t *rows, const double *row_data,
+                   int n_ends, const int32_t *ends,
+                   int n_virtual, const int32_t *virtual_pairs, const double *virtual_offsets,
+                   int n_all, const int32_t *all_pairs,
+                   const int32_t *config, const double *mid_rest,
+                   double *rotations, uint8_t *ok_out, double *pelvis) {
+    const int hip_up = config[0], upper = config[1], pelvis_measured = config[2];
+    for (int f = 0; f < frames; f++) {
+        double p[NJ * 3];
+        uint8_t v[NJ];
+        double world[(NJ + 1) * 4];
+        uint8_t ok[NJ + 1];
+        double theta_of[NJ + 1], bend_weight[NJ + 1];
+        const double *orient = orientations ? orientations + (size_t)f * NJ * 4 : NULL;
+        const uint8_t *orient_ok = orientation_ok ? orientation_ok + (size_t)f * NJ : NULL;
+        memcpy(p, positions + (size_t)f * NJ * 3, sizeof p);
+        memcpy(v, valid + (size_t)f * NJ, sizeof v);
+        for (int j = 0; j <= NJ; j++) {
+            qset(world + j * 4, Q_IDENTITY);
+            ok[j] = 0;
+            theta_of[j] = 0.0;
+            bend_weight[j] = 0.0;
+        }
+        ok[IDENTITY_ROW] = 1;
+        int completed = 0;
+        for (int r = 0; r < n_rows; r++) {
+            const int32_t *ri = rows + r * RN_SOLVER_ROW_INTS;
+            const double *rd = row_data + r * RN_SOLVER_ROW_DOUBLES;
+            int j = ri[0], anc = ri[1], origin = ri[2], aim = ri[3], kind = ri[4];
+            int sa = ri[5], sb = ri[6], level = ri[7];
+            const double share = rd[0], *rest_aim = rd + 1, *rest_frame = rd + 4;
+            const double *hinge_v = rd + 13, *hinge_h = rd + 16;
+            if (level >= 1 && !completed) {
+                completed = 1;
+                if (n_virtual > 0) {
+                    if (!upper && hip_up != 0) {
+                        pelvis_point(p, world, mid_rest, p);
+                        v[0] = ok[0];
+                    }
+                    for (int k = 0; k < n_virtual; k++) {
+                        int vj = virtual_pairs[2 * k], va = virtual_pairs[2 * k + 1];
+                        double off[3];
+                        qrotate(world + va * 4, virtual_offsets + 3 * k, off);
+                        for (int i = 0; i < 3; i++) p[vj * 3 + i] = p[va * 3 + i] + off[i];
+                        v[vj] = v[va] && ok[va];
+                    }
+                }
+            }
+            const double *parent = world + anc * 4;
+            double d[3], sec[3], carried[3], sw[4], swing[4], measured[4];
+            for (int i = 0; i < 3; i++) {
+                d[i] = p[aim * 3 + i] - p[origin * 3 + i];
+                sec[i] = p[sb * 3 + i] - p[sa * 3 + i];
+            }
+            qrotate(parent, rest_aim, carried);
+            two_vectors(carried, d, sw);
+            qmul(sw, parent, swing);
+            double weight = 0.0, frame_rest[9], theta = 0.0;
+            memcpy(frame_rest, rest_frame, sizeof frame_rest);
+            if (kind == K_LATERAL) {
+                double ud[3], us[3], cr[3];
+                unit3(d, ud);
+                unit3(sec, us);
+                cross3(ud, us, cr);
+                weight = smoothstep(sqrt(dot3(cr, cr)), 0.1, 0.3) * share;
+            } else if (kind == K_HINGE) {
+                double ud[3], us[3];
+                theta = hinge_rest_frame(rest_aim, hinge_v, hinge_h, d, sec, frame_rest);
+                unit3(d, ud);
+                unit3(sec, us);
+                double bend = acos(clampd(dot3(ud, us), -1.0, 1.0));
+                weight = smoothstep(bend, 5.0 * PI / 180.0, 12.0 * PI / 180.0);
+            }
+            if (!(v[sa] && v[sb])) weight = 0.0;
+            if (kind == K_LATERAL || kind == K_HINGE) {
+                double fm[9], rot[9];
+                frame_from_vectors(d, sec, fm);
+                matmul_bt(fm, frame_rest, rot);
+                from_matrix(rot, measured);
+            } else {
+                qset(measured, swing);
+            }
+            if (kind == K_HINGE) {
+                theta_of[j] = theta;
+                bend_weight[j] = weight;
+            } else if (kind == K_HINGE_CHILD) {
+                double hq[4];
+                axis_angle(hinge_h, theta_of[anc], hq);
+                qmul(parent, hq, measured);
+                weight = bend_weight[anc];
+            }
+            if (orient && orient_ok[j]) {
+                qset(measured, orient + j * 4);
+                weight = 1.0;
+            }
+            double q[4];
+            if (weight != 0.0) {
+                double axis[3], cs[4], delta[4], tq[4];
+                unit3(rest_aim, axis);
+                qconj(swing, cs);
+                qmul(cs, measured, delta);
+                double twist = 2.0 * atan2(dot3(delta, axis), delta[3]);
+                axis_angle(axis, wrap(twist) * weight, tq);
+                qmul(swing, tq, q);
+            } else {
+                qset(q, swing);
+            }
+            int good = v[origin] && v[aim] && ok[anc];
+            qset(world + j * 4, good ? q : parent);
+            ok[j] = (uint8_t)good;
+        }
+        for (int e = 0; e < n_ends; e++) {
+            int j = ends[2 * e], anc = ends[2 * e + 1];
+            int good = v[j] && ok[anc];
+            const double *q = world + anc * 4;
+            if (orient) {
+                good = good && orient_ok[j];
+                if (good) q = orient + j * 4;
+            }
+            qset(world + j * 4, q);
+            ok[j] = (uint8_t)good;
+        }
+        double *out = rotations + (size_t)f * NJ * 4;
+        for (int j = 0; j < NJ; j++) qset(out + j * 4, Q_IDENTITY);
+        for (int a = 0; a < n_all; a++) {
+            int j = all_pairs[2 * a], anc = all_pairs[2 * a + 1];
+            double c[4];
+            qconj(world + anc * 4, c);
+            qmul(c, world + j * 4, out + j * 4);
+        }
+        double *pel = pelvis + (size_t)f * 3;
+        const double *raw = positions + (size_t)f * NJ * 3;
+        if (upper) {
+            double heading[4] = {0.0, 0.0, world[2], world[3]}, hn[4], c[4], hips[4];
+            qnormalize(heading, hn);
+            qconj(world, c);
+            qmul(c, hn, hips);
+            qset(out + config[3] * 4, hips);
+            qset(out + config[4] * 4, hips);
+            pel[0] = pel[1] = pel[2] = 0.0;
+        } else if (pelvis_measured && valid[(size_t)f * NJ]) {
+            pel[0] = raw[0]; pel[1] = raw[1]; pel[2] = raw[2];
+        } else {
+            pelvis_point(raw, world, mid_rest, pel);
+        }
+        memcpy(ok_out + (size_t)f * NJ, ok, NJ);
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------------ limits */
+
+static void euler_pair(const double *q, const int32_t *order, double *first, double *second) {
+    double qn[4], m[9];
+    qnormalize(q, qn);
+    to_matrix(qn, m);
+    int i = order[0], j = order[1], k = order[2];
+    double e = ((j - i + 3) % 3 == 1) ? 1.0 : -1.0;
+    double sin_b = clampd(-e * m[k * 3 + i], -1.0, 1.0);
+    double b = asin(sin_b);
+    double cos_b = sqrt(fmax(1.0 - sin_b * sin_b, 0.0));
+    int lock = cos_b < 1e-7;
+    double a = lock ? 0.0 : atan2(e * m[k * 3 + j], m[k * 3 + k]);
+    double c = lock ? atan2(-e * m[i * 3 + j], m[j * 3 + j]) : atan2(e * m[j * 3 + i], m[i * 3 + i]);
+    first[0] = a; first[1] = b; first[2] = c;
+    if (lock) { second[0] = a; second[1] = b; second[2] = c; }
+    else { second[0] = wrap(a + PI); second[1] = wrap(PI - b); second[2] = wrap(c + PI); }
+}
+
+static void from_euler(const double *angles, const int32_t *order, double *out) {
+    double acc[4] = {0.0, 0.0, 0.0, 1.0};
+    for (int n = 0; n < 3; n++) {
+        double part[4] = {0.0, 0.0, 0.0, cos(0.5 * angles[n])}, t[4];
+        part[order[n]] = sin(0.5 * angles[n]);
+        qmul(part, acc, t); /* extrinsic: later axes apply after earlier ones */
+        qset(acc, t);
+    }
+    qset(out, acc);
+}
+
+static double angle_between(const double *a, const double *b) {
+    double c[4], d[4];
+    qconj(a, c);
+    qmul(b, c, d);
+    return 2.0 * atan2(sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), fabs(d[3]));
+}
+
+void rn_limit_rotations(int frames, double *rotations,
+                        const uint8_t *enabled, const int32_t *orders,
+                        const double *low, const double *high, double keep_tol) {
+    for (int f = 0; f < frames; f++) {
+        for (int j = 0; j < NJ; j++) {
+            if (!enabled[j]) continue;
+            const int32_t *order = orders + 3 * j;
+            double *q = rotations + ((size_t)f * NJ + j) * 4;
+            double e1[3], e2[3], c1[3], c2[3];
+            euler_pair(q, order, e1, e2);
+            int keep1 = 1, keep2 = 1;
+            for (int n = 0; n < 3; n++) {
+                double lo = low[3 * j + order[n]], hi = high[3 * j + order[n]];
+                c1[n] = clampd(e1[n], lo, hi);
+                c2[n] = clampd(e2[n], lo, hi);
+                if (fabs(c1[n] - e1[n]) > keep_tol) keep1 = 0;
+                if (fabs(c2[n] - e2[n]) > keep_tol) keep2 = 0;
+            }
+            if (keep1 || keep2) continue;
+            double q1[4], q2[4];
+            from_euler(c1, order, q1);
+            from_euler(c2, order, q2);
+            double *best = angle_between(q2, q) < angle_between(q1, q) ? q2 : q1;
+            double s = best[0] * q[0] + best[1] * q[1] + best[2] * q[2] + best[3] * q[3];
+            double sign = s < 0 ? -1.0 : 1.0;
+            for (int n = 0; n < 4; n++) q[n] = sign * best[n];
+        }
+    }
+}
+
+/* ------------------------------------------------------------------------ One Euro */
+
+static double euro_alpha(double cutoff, double dt) {
+    double tau = 1.0 / (2.0 * PI * cutoff);
+    return 1.0 / (1.0 + tau / dt);
+}
+
+void rn_one_euro(int frames, double *positions, const uint8_t *valid, const double *times,
+                 double *x, double *t, double *ring, double *ring_t, int32_t *head,
+                 int window, double min_cutoff, double beta, double deadband) {
+    for (int f = 0; f < frames; f++) {
+        double now = times[f];
+        double *pos = positions + (size_t)f * NJ * 3;
+        const uint8_t *ok = valid + (size_t)f * NJ;
+        int h = (head[0] + window - 1) % window;
+        head[0] = h;
+        for (int j = 0; j < NJ; j++) {
+            double *p = pos + j * 3, *xj = x + j * 3;
+            double dt = now - t[j]; /* NaN when never seen */
+            int running = ok[j] && dt > 0, same = ok[j] && dt == 0;
+            if (!ok[j]) { /* lost: restart the speed estimate, nothing to filter */
+                for (int k = 0; k < window; k++) ring_t[k * NJ + j] = NAN;
+                for (int i = 0; i < 3; i++) ring[(h * NJ + j) * 3 + i] = p[i];
+                t[j] = NAN;
+                continue;
+            }
+            for (int i = 0; i < 3; i++) ring[(h * NJ + j) * 3 + i] = p[i];
+            ring_t[h * NJ + j] = (ok[j] && !same) ? now : NAN;
+            /* least-squares slope over the samples held */
+            int n = 0;
+            double tm = 0.0, xm[3] = {0.0, 0.0, 0.0};
+            for (int k = 0; k < window; k++) {
+                double tk = ring_t[k * NJ + j];
+                if (isnan(tk)) continue;
+                n++;
+                tm += tk;
+                for (int i = 0; i < 3; i++) xm[i] += ring[(k * NJ + j) * 3 + i];
+            }
+            double speed = 0.0;
+            if (n >= 2) {
+                tm /= n;
+                for (int i = 0; i < 3; i++) xm[i] /= n;
+                double cov[3] = {0.0, 0.0, 0.0}, var = 0.0;
+                for (int k = 0; k < window; k++) {
+                    double tk = ring_t[k * NJ + j];
+                    if (isnan(tk)) continue;
+                    double d = tk - tm;
+                    var += d * d;
+                    for (int i = 0; i < 3; i++) cov[i] += d * (ring[(k * NJ + j) * 3 + i] - xm[i]);
+                }
+                if (!(var > 0)) var = 1.0;
+                speed = sqrt(cov[0] * cov[0] + cov[1] * cov[1] + cov[2] * cov[2]) / var;
+            }
+            if (same)
+                for (int i = 0; i < 3; i++) p[i] = xj[i];
+            if (running) {
+                double s = speed - deadband;
+                double a = euro_alpha(min_cutoff + beta * (s > 0 ? s : 0.0), dt);
+                for (int i = 0; i < 3; i++) p[i] = xj[i] + a * (p[i] - xj[i]);
+            }
+            if (ok[j]) {
+                for (int i = 0; i < 3; i++) xj[i] = p[i];
+                t[j] = now;
+            } else {
+                t[j] = NAN;
+            }
+        }
+    }
+}
+
+/* ------------------------------------------------------------------------ frame I/O */
+
+int rn_frame_input(const double *sdk, const double *confidence, const double *to_sl,
+                   int n_fed, const int32_t *src, const int32_t *dst, const uint8_t *measured,
+                   double threshold, double now, double hold_time,
+                   double *held, double *held_time, double *positions, uint8_t *valid) {
+    uint8_t seen[NJ];
+    memset(seen, 0, sizeof seen);
+    for (int k = 0; k < n_fed; k++) {
+        const double *p = sdk + 3 * src[k];
+        double *out = positions + 3 * dst[k];
+        for (int c = 0; c < 3; c++)
+            out[c] = p[0] * to_sl[0 * 3 + c] + p[1] * to_sl[1 * 3 + c] + p[2] * to_sl[2 * 3 + c];
+        int finite = isfinite(out[0]) && isfinite(out[1]) && isfinite(out[2]);
+        seen[dst[k]] = finite && (confidence == NULL || confidence[src[k]] >= threshold);
+    }
+    int all_seen = 1;
+    for (int j = 0; j < NJ; j++) {
+        double *p = positions + 3 * j;
+        int fresh = seen[j] && measured[j];
+        if (measured[j] && !fresh) all_seen = 0;
+        if (fresh) {
+            memcpy(held + 3 * j, p, 3 * sizeof(double));
+            held_time[j] = now;
+            valid[j] = 1;
+        } else if (now - held_time[j] <= hold_time) {
+            memcpy(p, held + 3 * j, 3 * sizeof(double));
+            valid[j] = 1;
+        } else {
+            p[0] = p[1] = p[2] = 0.0;
+            valid[j] = 0;
+        }
+    }
+    return all_seen;
+}
+
+void rn_hold_rotations(double *rotations, const uint8_t *ok, double now, double hold_time,
+                       double *held, double *held_time) {
+    for (int j = 0; j < NJ; j++) {
+        double *q = rotations + 4 * j;
+        if (ok[j]) {
+            qset(held + 4 * j, q);
+            held_time[j] = now;
+        } else if (now - held_time[j] <= hold_time) {
+            qset(q, held + 4 * j);
+        }
+    }
+}
+
+int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const int32_t *a,
+                  const int32_t *b, const double *lo, const double *hi, const uint8_t *below,
+                  double *lengths) {
+    uint8_t drop[NJ];
+    int bad = 0;
+    memset(drop, 0, sizeof drop);
+    for (int k = 0; k < n_bones; k++) {
+        lengths[k] = -1.0;
+        if (!(valid[a[k]] && valid[b[k]])) continue;
+        double d[3];
+        for (int i = 0; i < 3; i++) d[i] = positions[3 * b[k] + i] - positions[3 * a[k] + i];
+        double len = sqrt(dot3(d, d));
+        lengths[k] = len;
+        if (len < lo[k] || len > hi[k]) {
+            bad++;
+            for (int j = 0; j < NJ; j++) drop[j] |= below[k * NJ + j];
+        }
+    }
+    if (bad)
+        for (int j = 0; j < NJ; j++) if (drop[j]) valid[j] = 0;
+    return bad;
+}
+
+void rn_frames_input(int frames, int n_sdk, const double *sdk, const double *confidence,
+                     const double *to_sl, int n_fed, const int32_t *src, const int32_t *dst,
+                     const uint8_t *measured, double threshold, const double *times,
+                     double hold_time, double *held, double *held_time, double *positions,
+                     uint8_t *valid) {
+    for (int f = 0; f < frames; f++)
+        rn_frame_input(sdk + (size_t)f * n_sdk * 3,
+                       confidence ? confidence + (size_t)f * n_sdk : NULL, to_sl, n_fed, src,
+                       dst, measured, threshold, times[f], hold_time, held, held_time,
+                       positions + (size_t)f * NJ * 3, valid + (size_t)f * NJ);
+}
+
+void rn_frames_hold_rotations(int frames, double *rotations, const uint8_t *ok,
+                              const double *times, double hold_time, double *held,
+                              double *held_time) {
+    for (int f = 0; f < frames; f++)
+        rn_hold_rotations(rotations + (size_t)f * NJ * 4, ok + (size_t)f * NJ, times[f],
+                          hold_time, held, held_time);
+}

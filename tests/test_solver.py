@@ -1,0 +1,273 @@
+"""The solver: per-frame behaviour (origin, confidence, hold, flags, profiles, modes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rinions import motions, quat
+from rinions.errors import ConfigError
+from rinions.formats import JOINT, Flag
+from rinions.frame import PoseFrame, SensorFrame
+from rinions.jointsets import get_joint_set
+from rinions.limits import DEFAULT_LIMITS
+from rinions.skeleton import forward_kinematics
+from rinions.solver import Solver
+
+NITE = get_joint_set("nite2")
+
+
+def _sensor_frames(kind: str, seconds: float = 2.0, joint_set=NITE, mirror=True, fps=30.0):
+    t = np.arange(0.0, seconds, 1 / fps)
+    local, root = motions.procedural_motion(kind, t)
+    pos, world = forward_kinematics(local, root)
+    sdk = joint_set.from_sl(pos, mirror)
+    return t, local, root, pos, world, sdk
+
+
+def _frame(t: float, positions: np.ndarray, confidence=None, **kw) -> SensorFrame:
+    conf = np.ones(len(positions)) if confidence is None else confidence
+    return SensorFrame(timestamp=t, joint_set="nite2", positions=positions, confidence=conf, **kw)
+
+
+def test_solve_writes_into_out_and_sets_flags() -> None:
+    t, local, root, pos, _, sdk = _sensor_frames("waving", 0.2)
+    solver = Solver("nite2", filters=())
+    out = PoseFrame()
+    result = solver.solve(_frame(0.0, sdk[0]), out)
+    assert result is out
+    assert out.flags[JOINT["mPelvis"]] == Flag.TRACKING | Flag.ROTATION | Flag.POSITION
+    for name in ("mTorso", "mNeck", "mShoulderLeft", "mElbowRight", "mHipLeft", "mKneeRight"):
+        assert out.flags[JOINT[name]] == Flag.TRACKING | Flag.ROTATION
+    assert out.flags[JOINT["mChest"]] == 0 and out.flags[JOINT["L_Hand"]] == 0
+    assert out.tracking and out.valid[JOINT["mElbowLeft"]]
+    np.testing.assert_allclose(np.linalg.norm(out.rotations, axis=-1), 1.0)
+
+
+def test_solve_matches_truth_and_solve_batch() -> None:
+    t, local, root, pos, _, sdk = _sensor_frames("walking", 1.0)
+    solver = Solver("nite2", filters=())
+    batch_rot, batch_root, batch_flags = solver.solve_batch(sdk)
+    out = PoseFrame()
+    for i in range(len(t)):
+        solver.solve(_frame(t[i], sdk[i]), out)
+        np.testing.assert_allclose(out.rotations, batch_rot[i], atol=1e-12)
+        np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], batch_root[i], atol=1e-12)
+        np.testing.assert_array_equal(out.flags, batch_flags[i])
+    solved, _ = forward_kinematics(batch_rot, root)
+    bones = motions.compared_bones(NITE.measured_mask())
+    assert motions.direction_errors(pos, solved, bones).max() < 0.1  # limits: near-straight knees
+
+
+def test_origin_is_the_pelvis_at_first_detection() -> None:
+    t, local, root, pos, _, sdk = _sensor_frames("walking", 1.0)
+    solver = Solver("nite2", filters=())
+    out = PoseFrame()
+    solver.solve(_frame(0.0, sdk[0]), out)
+    np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], 0.0, atol=1e-12)
+    solver.solve(_frame(t[15], sdk[15]), out)
+    np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], root[15] - root[0], atol=1e-9)
+    np.testing.assert_allclose(out.positions[JOINT["Avatar"]], root[15], atol=1e-9)
+    solver.reset()
+    solver.solve(_frame(t[15], sdk[15]), out)
+    np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], 0.0, atol=1e-12)
+
+
+def test_low_confidence_joint_is_held_then_expires() -> None:
+    t, local, root, pos, _, sdk = _sensor_frames("waving", 2.0)
+    hand = NITE.index("RIGHT_HAND")  # feeds mWristLeft in mirror mode
+    solver = Solver("nite2", filters=(), limits=False, hold_time=0.5)
+    reference = Solver("nite2", filters=(), limits=False)
+    out, expected = PoseFrame(), PoseFrame()
+    solver.solve(_frame(0.0, sdk[0]), out)
+    conf = np.ones(15)
+    conf[hand] = 0.3  # below the 0.7 threshold
+    solver.solve(_frame(0.3, sdk[9], conf), out)
+    # The hand position is held from t=0, the elbow aims at it.
+    held_input = sdk[9].copy()
+    held_input[hand] = sdk[0][hand]
+    reference.solve(_frame(0.3, held_input), expected)
+    np.testing.assert_allclose(out.rotations, expected.rotations, atol=1e-12)
+    # Past the hold time the hand is lost, the elbow rotation is held a while, then expires.
+    solver.solve(_frame(0.6, sdk[18], conf), out)
+    assert not solver.fresh[JOINT["mElbowLeft"]]
+    np.testing.assert_allclose(
+        out.rotations[JOINT["mElbowLeft"]], expected.rotations[JOINT["mElbowLeft"]], atol=1e-12
+    )
+    solver.solve(_frame(1.0, sdk[30], conf), out)
+    np.testing.assert_allclose(out.rotations[JOINT["mElbowLeft"]], [0, 0, 0, 1], atol=1e-12)
+    solver.solve(_frame(1.1, sdk[33]), out)
+    assert solver.fresh[JOINT["mElbowLeft"]]
+    assert quat.angle(out.rotations[JOINT["mElbowLeft"]]) > np.radians(30)
+
+
+def test_pelvis_rotation_follows_the_hips_when_turning() -> None:
+    t, local, root, pos, world, sdk = _sensor_frames("turning", 8.0, fps=2.0)
+    rot, _, _ = Solver("nite2", filters=()).solve_batch(sdk, fps=2.0)
+    err = quat.angle_between(rot[:, JOINT["mPelvis"]], local[:, JOINT["mPelvis"]])
+    assert np.degrees(err).max() < 1e-6
+
+
+def test_mirror_off_and_on_are_reflections() -> None:
+    t, local, root, pos, _, sdk_on = _sensor_frames("waving", 0.1)
+    mirrored_user = NITE.from_sl(pos, mirror=True)
+    on = Solver("nite2", filters=(), mirror=True).solve_batch(mirrored_user)[0]
+    off = Solver("nite2", filters=(), mirror=False).solve_batch(mirrored_user)[0]
+    p_on, _ = forward_kinematics(on, root)
+    p_off, _ = forward_kinematics(off, root)
+    # The same sensor data drive the left hand with mirror on and the right one with it off.
+    assert p_on[0, JOINT["mWristLeft"], 2] > 1.8
+    assert p_off[0, JOINT["mWristRight"], 2] > 1.8 and p_off[0, JOINT["mWristLeft"], 2] < 1.3
+
+
+def test_upper_body_profile_keeps_legs_still_and_root_at_zero() -> None:
+    t, local, root, pos, _, sdk = _sensor_frames("crouching", 2.0)
+    solver = Solver("nite2", filters=())
+    out = PoseFrame()
+    for i in (0, 30):
+        solver.solve(_frame(t[i], sdk[i], upper_body=True), out)
+        assert np.all(out.flags[out.valid] & Flag.PROFILE_UPPER)
+        np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], 0.0)
+        solved, _ = forward_kinematics(out.rotations[None], root[:1])
+        thigh = solved[0, JOINT["mKneeLeft"]] - solved[0, JOINT["mHipLeft"]]
+        assert thigh[2] / np.linalg.norm(thigh) < -0.99  # legs hang straight down
+        np.testing.assert_allclose(out.rotations[JOINT["mKneeLeft"]], [0, 0, 0, 1])
+
+
+def test_root_mode_reproduces_the_original_and_its_error() -> None:
+    """Spec 9.2.3: arm forward + forearm up comes out as forearm forward in the viewer."""
+    local = quat.identity(34)
+    local[JOINT["mShoulderLeft"]] = quat.from_axis_angle([0, 0, 1], -np.pi / 2)
+    local[JOINT["mElbowLeft"]] = quat.from_axis_angle([1, 0, 0], np.pi / 2)
+    pos, _ = forward_kinematics(local[None])
+    sdk = NITE.from_sl(pos, True)
+    parent = Solver("nite2", filters=(), limits=False).solve_batch(sdk)[0]
+    root = Solver("nite2", filters=(), limits=False, frame="root").solve_batch(sdk)[0]
+    for rot, expect_up in ((parent, True), (root, False)):
+        p, _ = forward_kinematics(rot)
+        forearm = p[0, JOINT["mWristLeft"]] - p[0, JOINT["mElbowLeft"]]
+        forearm /= np.linalg.norm(forearm)
+        assert (forearm[2] > 0.99) == expect_up
+        if not expect_up:
+            assert forearm[0] > 0.99
+    # The root form is ~Qp·S·Qp with S the world swing from the upper arm to the forearm.
+    swing = quat.from_two_vectors(
+        pos[0, JOINT["mElbowLeft"]] - pos[0, JOINT["mShoulderLeft"]],
+        pos[0, JOINT["mWristLeft"]] - pos[0, JOINT["mElbowLeft"]],
+    )
+    assert quat.angle_between(root[0, JOINT["mElbowLeft"]], swing) < 1e-9
+
+
+def test_twist_from_sdk_orientations() -> None:
+    rng = np.random.default_rng(7)
+    joints = ("mTorso", "mNeck", "mHead", "mShoulderLeft", "mShoulderRight", "mElbowLeft",
+              "mElbowRight", "mHipLeft", "mHipRight", "mKneeLeft", "mKneeRight")  # fmt: skip
+    local, root = motions.random_poses(50, rng, joints=joints)
+    pos, world = forward_kinematics(local, root)
+    sdk = NITE.from_sl(pos, True)
+    orient = NITE.orientations_from_sl(world, True)
+    solver = Solver("nite2", filters=(), limits=False)
+    without = solver.solve_batch(sdk)[0]
+    with_orient = solver.solve_batch(sdk, orientations=orient,
+                                     orientation_confidence=np.ones((50, 15)))[0]  # fmt: skip
+    head = JOINT["mHead"]
+    assert np.degrees(quat.angle_between(with_orient[:, head], local[:, head])).max() < 1e-6
+    assert np.degrees(quat.angle_between(without[:, head], local[:, head])).max() > 5
+    solved = [j for j in map(JOINT.get, joints)]
+    err = np.degrees(quat.angle_between(with_orient[:, solved], local[:, solved]))
+    assert err.max() < 1e-5  # the full local rotations, twist included
+    # Low orientation confidence: ignored.
+    low = solver.solve_batch(sdk, orientations=orient, orientation_confidence=np.zeros((50, 15)))
+    np.testing.assert_allclose(low[0], without, atol=1e-12)
+
+
+def test_pose_pass_through_applies_limits() -> None:
+    pose = PoseFrame()
+    pose.rotations[JOINT["mKneeLeft"]] = quat.from_axis_angle([1, 0, 0], 1.0)
+    pose.flags[JOINT["mKneeLeft"]] = int(Flag.ROTATION)
+    out = Solver("nite2", filters=()).solve(SensorFrame(0.0, "bvh", pose=pose))
+    assert DEFAULT_LIMITS.contains(out.rotations).all()
+    assert out.flags[JOINT["mKneeLeft"]] == Flag.ROTATION
+
+
+def test_not_tracking_clears_output_and_bad_options_raise() -> None:
+    out = Solver("nite2").solve(SensorFrame(0.0, "nite2", positions=None, tracking=False))
+    assert not out.valid.any() and not out.tracking
+    with pytest.raises(ConfigError):
+        Solver("nite2", frame="world")
+    with pytest.raises(ConfigError):
+        Solver("nosuchset")
+
+
+@pytest.mark.parametrize("name", ["kinect_v1", "kinect_v2", "openni1", "generic"])
+def test_other_joint_sets_solve_and_flag(name: str) -> None:
+    js = get_joint_set(name)
+    t, local, root, pos, _, sdk = _sensor_frames("walking", 0.5, joint_set=js)
+    rot, root_out, flags = Solver(js, filters=()).solve_batch(sdk)
+    assert rot.shape == (len(t), 34, 4) and root_out.shape == (len(t), 3)
+    np.testing.assert_allclose(root_out[0], 0.0, atol=1e-12)
+    assert np.all(flags[:, JOINT["mPelvis"]] & Flag.POSITION)
+    solved, _ = forward_kinematics(rot, root)
+    bones = motions.compared_bones(js.measured_mask())
+    assert motions.direction_errors(pos, solved, bones).mean() < 0.5
+
+
+def _kernel_built() -> bool:
+    from rinions.solver import _native_kernel
+
+    return _native_kernel() is not None
+
+
+@pytest.mark.skipif(not _kernel_built(), reason="C core built without the solver kernel")
+@pytest.mark.parametrize("name", ["nite2", "openni1", "kinect_v1", "kinect_v2", "generic"])
+@pytest.mark.parametrize("upper", [False, True])
+def test_c_kernel_matches_the_numpy_reference(name: str, upper: bool) -> None:
+    js = get_joint_set(name)
+    rng = np.random.default_rng(21)
+    local, root = motions.random_poses(60, rng)
+    pos, world = forward_kinematics(local, root)
+    sdk = js.from_sl(pos, True) + rng.normal(0, 0.01 / js.scale, (60, len(js), 3))
+    conf = rng.uniform(0.4, 1.0, (60, len(js)))  # some joints drop below the threshold
+    kw = {}
+    if js.orientations:
+        kw = dict(orientations=js.orientations_from_sl(world, True), orientation_confidence=conf)
+    # Limits off: their kernels are compared in test_limits (a limit clamp at the +-180
+    # degree wrap can pick either equally near candidate on 1e-15 differences).
+    results = [
+        Solver(js, engine=engine, limits=False).solve_batch(sdk, conf, upper_body=upper, **kw)
+        for engine in ("numpy", "c")
+    ]
+    for a, b in zip(*results):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    # The per-frame path (kept C pointers) agrees with the batch path too.
+    solver = Solver(js, engine="c")
+    out = PoseFrame()
+    for i in range(0, 60, 7):
+        solver.solve(SensorFrame(i / 30, name, positions=sdk[i], confidence=conf[i],
+                                 upper_body=upper), out)  # fmt: skip
+    assert np.all(np.isfinite(out.rotations))
+
+
+def test_engine_option_is_checked() -> None:
+    with pytest.raises(ConfigError):
+        Solver("nite2", engine="gpu")
+
+
+def test_dropouts_and_nans_agree_between_frame_and_batch_paths() -> None:
+    t, local, root, pos, _, sdk = _sensor_frames("walking", 2.0)
+    rng = np.random.default_rng(3)
+    conf = np.where(rng.uniform(size=(len(t), 15)) < 0.1, 0.0, 1.0)
+    conf[20:40, NITE.index("LEFT_HIP")] = 0.0  # hips lost longer than the hold time
+    sdk = sdk.copy()
+    sdk[5, NITE.index("HEAD")] = np.nan
+    conf[5, NITE.index("HEAD")] = 1.0  # a NaN position counts as not seen
+    batch_rot, batch_root, _ = Solver("nite2").solve_batch(sdk, conf)
+    solver, out = Solver("nite2"), PoseFrame()
+    for i in range(len(t)):
+        solver.solve(_frame(t[i], sdk[i], conf[i]), out)
+        assert np.all(np.isfinite(out.rotations)) and np.all(np.isfinite(out.positions))
+        np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], batch_root[i], atol=1e-9)
+        np.testing.assert_allclose(out.rotations, batch_rot[i], atol=1e-9)
+    lost = batch_root[36:40]  # the hip is held 0.5 s (15 frames), then the body stays put
+    np.testing.assert_allclose(lost, np.broadcast_to(batch_root[35], lost.shape))
+    assert np.ptp(batch_root[21:35], axis=0).max() > 1e-3  # while held, the body still moves
