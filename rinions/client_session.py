@@ -1,0 +1,178 @@
+"""Joining a relay group: LOGIN then REGIST on the client's own socket (spec 5.6).
+
+Both requests go out from the receive socket, bound to the client port, so the NAT mapping
+they create is the one relayed data come back to. Each request is retransmitted a few
+times within ``reply_timeout`` (the original sends once); every refusal becomes a
+:class:`~rinions.errors.RelayRefused` whose message says what to do, and silence a
+:class:`~rinions.errors.RelayUnreachable`.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+from rinions import protocol
+from rinions.errors import ProtocolError, RelayRefused, RelayUnreachable
+from rinions.formats import HEADER_SIZE, KEY_LENGTH, Command, Reply
+
+log = logging.getLogger(__name__)
+
+#: Sends of each request within one reply timeout (the first plus retransmissions).
+SENDS_PER_REQUEST = 3
+_RECV_BYTES = 2048
+_CANCEL_CHECK = 0.1  #: s between looks at the cancel event while waiting for a reply
+
+Address = tuple[str, int]
+
+
+@dataclass(frozen=True)
+class Session:
+    """What a successful join leaves: where data go and how to sign them."""
+
+    login_addr: Address
+    data_addr: Address  #: the group's relay process (LOGIN reply port)
+    key: bytes  #: 16-character relay key
+    nat_port: int  #: our port as the relay sees it (REGIST reply)
+    joined_at: float  #: monotonic time of the REGIST answer
+
+
+def resolve(host: str, port: int) -> Address:
+    """IPv4 address of the relay (the protocol is IPv4 only, spec 5.1)."""
+    try:
+        info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise RelayUnreachable(f"cannot resolve relay host {host!r}: {exc}") from exc
+    return info[0][4][0], port
+
+
+def refusal_message(code: int, *, stage: str, group: str, uuid: str, where: str) -> str:
+    """A sentence for a reply code that says what went wrong and what to check."""
+    if code == Reply.FORBIDDEN:
+        return (
+            f"relay {where} refused group {group!r} (FORBIDDEN): this address is not in its "
+            "allow list, or the group name lacks the prefix the relay requires"
+        )
+    if code == Reply.NG:
+        return f"relay {where} has no free data port for a new group (NG); try again later"
+    if code == Reply.REGIST_DUPLI:
+        return (
+            f"animation UUID {uuid} is already registered in group {group!r} (REGIST_DUPLI): "
+            "another client uses it; choose another UUID"
+        )
+    if code == Reply.ERROR:
+        return f"relay {where} answered {stage} with ERROR: is this its login port?"
+    return f"relay {where} refused {stage} with reply code {code:#04x}"
+
+
+def join(
+    sock: socket.socket,
+    host: str,
+    port: int,
+    group: str,
+    uuid: str,
+    *,
+    reply_timeout: float,
+    regist_wait: float,
+    previous: Session | None = None,
+    cancel: threading.Event | None = None,
+) -> Session:
+    """LOGIN to ``host:port`` for ``group``, then REGIST ``uuid``; returns the session.
+
+    ``previous`` is the session being resumed: if the relay still knows us (same key and
+    data port), its REGIST_DUPLI answer means "still registered" rather than a clash.
+    Raises RelayRefused or RelayUnreachable; setting ``cancel`` ends the wait early
+    (RelayUnreachable).
+    """
+    cancel = cancel or threading.Event()
+    login_addr = resolve(host, port)
+    where = f"{host}:{port}"
+    answer = _request(
+        sock, protocol.login(group), login_addr, Command.LOGIN, None, reply_timeout, cancel
+    )
+    if answer is None:
+        raise RelayUnreachable(
+            f"relay {where} did not answer LOGIN within {reply_timeout:g} s "
+            "(server down, wrong host or port, or UDP blocked)"
+        )
+    header, _ = answer
+    if header.reply != Reply.OK:
+        message = refusal_message(header.reply, stage="LOGIN", group=group, uuid=uuid, where=where)
+        raise RelayRefused(message, header.reply)
+    key = header.key[:KEY_LENGTH]
+    data_addr = (login_addr[0], header.port)
+    if regist_wait > 0:
+        cancel.wait(regist_wait)  # the original relay forks the group's process meanwhile
+    answer = _request(
+        sock, protocol.regist(key, uuid), data_addr, Command.REGIST, key, reply_timeout, cancel
+    )
+    if answer is None:
+        raise RelayUnreachable(
+            f"relay {where} gave data port {header.port} but did not answer REGIST "
+            f"within {reply_timeout:g} s"
+        )
+    reg, resent = answer
+    resumed = previous is not None and previous.key == key and previous.data_addr == data_addr
+    ok = reg.reply in (Reply.OK, Reply.REGIST_ALRDY)
+    if reg.reply == Reply.REGIST_DUPLI and (resumed or resent):
+        # our own earlier REGIST got through (its answer was lost) or we never left
+        log.info("relay %s still has %s registered; continuing", where, uuid)
+        ok = True
+    if not ok:
+        message = refusal_message(reg.reply, stage="REGIST", group=group, uuid=uuid, where=where)
+        raise RelayRefused(message, reg.reply)
+    nat_port = reg.port or (previous.nat_port if resumed and previous else sock.getsockname()[1])
+    return Session(login_addr, data_addr, key, nat_port, time.monotonic())
+
+
+def _request(
+    sock: socket.socket,
+    datagram: bytes,
+    to: Address,
+    command: int,
+    key: bytes | None,
+    timeout: float,
+    cancel: threading.Event,
+) -> tuple[protocol.Header, bool] | None:
+    """Send ``datagram`` to ``to`` until a ``command`` reply comes from there.
+
+    Returns (reply header, whether the request had been retransmitted) or None on
+    timeout or cancel. Other datagrams (old relayed data, strangers) are ignored.
+    """
+    deadline = time.monotonic() + timeout
+    interval = timeout / SENDS_PER_REQUEST
+    sends = 0
+    next_send = time.monotonic()
+    buf = bytearray(_RECV_BYTES)
+    while True:
+        now = time.monotonic()
+        if now >= deadline or cancel.is_set():
+            return None
+        if now >= next_send:
+            try:
+                sock.sendto(datagram, to)
+            except OSError as exc:  # e.g. no route; keep trying until the deadline
+                log.debug("sending to %s failed: %s", to, exc)
+            sends += 1
+            next_send = now + interval
+        sock.settimeout(max(0.001, min(next_send, deadline, now + _CANCEL_CHECK) - now))
+        try:
+            n, source = sock.recvfrom_into(buf)
+        except (socket.timeout, BlockingIOError, InterruptedError):
+            continue
+        except ConnectionRefusedError:  # ICMP port unreachable from an earlier send
+            continue
+        if source != to or n < HEADER_SIZE:
+            continue
+        try:
+            header = protocol.decode_header(memoryview(buf)[:n])
+        except ProtocolError:
+            continue
+        if header.command != command:
+            continue
+        if key is not None and header.key[:KEY_LENGTH].lower() != key.lower():
+            continue
+        return header, sends > 1

@@ -1,0 +1,296 @@
+"""Sans-I/O parts of the network client: clock, pacing, stats, options, channel writer."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+from client_support import make_uuid, pose, transfer
+from conftest import unique_prefix
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rinions import protocol
+from rinions.client_channels import RemoteChannels
+from rinions.client_config import ClientConfig
+from rinions.client_layout import LayoutMemo, update_from_decoded
+from rinions.client_pacing import Backoff, FrameRateCap
+from rinions.client_stats import ClientStats, RateMeter, rate_request
+from rinions.errors import ConfigError, ProtocolError
+from rinions.formats import MINUTE_CLOCK_MODULO
+from rinions.minute_clock import minute_clock, minute_delta, minute_elapsed
+from rinions.shm import SegmentSet
+
+# -- minute clock -------------------------------------------------------------------------
+
+
+@given(st.integers(0, MINUTE_CLOCK_MODULO - 1), st.integers(-30000, 29999))
+def test_minute_delta_recovers_signed_steps_across_the_wrap(start, step):
+    later = (start + step) % MINUTE_CLOCK_MODULO
+    assert minute_delta(later, start) == step
+
+
+def test_minute_clock_is_milliseconds_within_the_minute():
+    assert minute_clock(60.0 * 12345 + 7.25) == 7250
+    assert 0 <= minute_clock() < MINUTE_CLOCK_MODULO
+    assert minute_elapsed(59990, now=20) == 30  # the original's delay, wrapped
+
+
+# -- pacing -------------------------------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0.0, 0.2), min_size=1, max_size=300), st.floats(5.0, 120.0))
+def test_rate_cap_never_exceeds_fps_over_any_window(gaps, fps):
+    cap = FrameRateCap(fps)
+    times = np.cumsum(gaps)
+    sent = np.array([t for t in times if cap.allow(float(t))])
+    window = 1.0
+    for t0 in sent:
+        inside = np.count_nonzero((sent >= t0) & (sent < t0 + window))
+        assert inside <= window * fps + 2.5
+
+
+def test_rate_cap_keeps_every_frame_of_a_jittery_source_at_the_cap():
+    rng = np.random.default_rng(1)
+    cap = FrameRateCap(30)
+    times = np.arange(300) / 30 + rng.uniform(-0.01, 0.01, 300)
+    assert all(cap.allow(float(t)) for t in times)
+
+
+def test_rate_cap_drops_the_excess_of_a_fast_source():
+    cap = FrameRateCap(30)
+    sent = sum(cap.allow(i / 100) for i in range(1000))  # 10 s at 100 fps
+    assert 290 <= sent <= 310
+
+
+def test_backoff_doubles_up_to_the_maximum_and_resets():
+    backoff = Backoff(0.5, 4.0, jitter=0.0)
+    assert [backoff.next_delay() for _ in range(5)] == [0.5, 1.0, 2.0, 4.0, 4.0]
+    backoff.reset()
+    assert backoff.next_delay() == 0.5
+
+
+# -- statistics ---------------------------------------------------------------------------
+
+
+def test_rate_request_follows_the_original_formula():
+    assert rate_request(300, None) == 100  # default kbpf 3
+    assert rate_request(300, 0) == 100  # fallback
+    assert rate_request(300, 4) == 75
+    assert rate_request(2000, 3) == 666
+    assert rate_request(65535, 1) == 65535
+
+
+def test_rate_meter_measures_rates_and_whole_kbit_packet_size():
+    meter = RateMeter()
+    for i in range(31):
+        meter.add(504, i / 30)  # 504 bytes = 4.032 kbit
+    assert meter.kbpf == 4
+    assert meter.packets_per_s == pytest.approx(31, rel=0.05)
+    pps, kbps = meter.rates(1.0)
+    assert kbps == pytest.approx(31 * 4.032, rel=0.05)
+    assert meter.rates(5.0)[0] < 1.0  # falls away when packets stop
+
+
+def test_status_line_names_rates_rtt_and_drops():
+    stats = ClientStats("joined", "G", 30.0, 100.0, 60.0, 200.0, 3, 2, 1, 75, 10, 20, 1,
+                        drops={"fps_cap": 4})  # fmt: skip
+    line = stats.status_line()
+    assert "30.0 fps" in line and "rtt 3 ms" in line and "drops 4" in line
+
+
+# -- options ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "changes, word",
+    [
+        ({"group": "G" * 17}, "group"),
+        ({"group": ""}, "group"),
+        ({"uuid": "x" * 35}, "uuid"),
+        ({"uuid": "é" * 36}, "uuid"),
+        ({"port": 0}, "port"),
+        ({"client_port": 70000}, "client_port"),
+        ({"fps": 0}, "fps"),
+        ({"send_positions": "some"}, "send_positions"),
+        ({"output": "shm"}, "output"),
+        ({"max_kbps": 0}, "max_kbps"),
+    ],
+)
+def test_bad_options_are_refused_by_name(changes, word):
+    with pytest.raises(ConfigError, match=word):
+        ClientConfig(**changes)
+
+
+def test_default_options_match_the_issue():
+    cfg = ClientConfig()
+    assert (cfg.port, cfg.client_port, cfg.fps, cfg.keepalive, cfg.max_kbps) == (
+        8200, 8100, 30.0, 20.0, 300)  # fmt: skip
+    assert cfg.effective_silence_timeout == 60.0
+    assert ClientConfig(group="G" * 16).group == "G" * 16
+
+
+# -- remote channel writer (real shared memory) -------------------------------------------
+
+
+@pytest.fixture
+def shm(shm_prefix):
+    segments = SegmentSet(shm_prefix)
+    try:
+        yield segments
+    finally:
+        segments.close()
+
+
+def _decoded(uuid: str, msec: int, seed: float):
+    data = transfer(uuid, msec, seed)
+    header = protocol.decode_header(data)
+    return header, update_from_decoded(protocol.decode_joints(data, header.num))
+
+
+def test_channels_write_present_records_and_keep_the_rest(shm):
+    drops = Counter()
+    channels = RemoteChannels(shm, drops)
+    uuid = make_uuid()
+    h, joints = _decoded(uuid, 100, 0.25)
+    assert channels.write(h.uuid, h.msec, joints, now=0.0) == 1
+    got = shm.read_channel(1)
+    want = pose(0.25)
+    assert np.array_equal(got.flags, want.flags)
+    np.testing.assert_allclose(got.rotations[want.valid], want.rotations[want.valid], atol=1e-7)
+    np.testing.assert_allclose(got.positions[0], want.positions[0], atol=1e-7)
+    assert shm.index_uuids()[1] == uuid
+    # a record with only joint 4 leaves the other joints as they were
+    only_head = pose(0.5, joints=(4,))
+    only_head.flags[0] = 0
+    data = protocol.encode_transfer(b"k" * 16, uuid, 1, 200, only_head)
+    channels.write(uuid.encode(), 200, update_from_decoded(protocol.decode_joints(data, 1)), 0.01)
+    after = shm.read_channel(1)
+    np.testing.assert_allclose(after.rotations[4], only_head.rotations[4], atol=1e-7)
+    np.testing.assert_allclose(after.rotations[1], want.rotations[1], atol=1e-7)
+
+
+def test_channels_drop_duplicates_and_reordered_but_resync_after_a_clock_jump(shm):
+    drops = Counter()
+    channels = RemoteChannels(shm, drops, resync_ms=5000, resync_after=1.0)
+    uuid = make_uuid()
+    for msec, seed, now in [(59990, 0.1, 0.0), (20, 0.2, 0.03), (59995, 0.3, 0.04),
+                            (20, 0.4, 0.05)]:  # fmt: skip
+        h, joints = _decoded(uuid, msec, seed)
+        channels.write(h.uuid, h.msec, joints, now)
+    assert drops["stale"] == 2
+    assert shm.read_channel(1).positions[0, 0] == pytest.approx(0.2)  # newest, past the wrap
+    h, joints = _decoded(uuid, 40000, 0.7)  # 20 s "back": the sender's clock was reset
+    assert channels.write(h.uuid, h.msec, joints, 0.06) == 1
+    assert shm.read_channel(1).positions[0, 0] == pytest.approx(0.7)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.integers(-300, 300), min_size=2, max_size=40))
+def test_channels_never_move_backwards_in_time(offsets):
+    published: list[int] = []
+    with SegmentSet(unique_prefix("tch")) as segments:
+        def observe(uuid, channel, msec, frame):
+            published.append(msec)
+
+        channels = RemoteChannels(segments, Counter(), on_frame=observe)
+        uuid = make_uuid()
+        for i, offset in enumerate(offsets):  # jittered arrival order around a steady clock
+            msec = (59000 + 33 * i + offset) % MINUTE_CLOCK_MODULO
+            h, joints = _decoded(uuid, msec, 0.1)
+            channels.write(h.uuid, msec, joints, now=i * 0.001)
+    steps = [minute_delta(b, a) for a, b in zip(published, published[1:])]
+    assert all(step > 0 for step in steps)
+
+
+def test_channels_fill_1_to_21_then_count_the_refused(shm):
+    drops = Counter()
+    channels = RemoteChannels(shm, drops, retry_full_after=1.0)
+    uuids = [make_uuid() for _ in range(22)]
+    for i, uuid in enumerate(uuids):
+        h, joints = _decoded(uuid, 10, i / 100)
+        channels.write(h.uuid, h.msec, joints, now=0.0)
+    assert shm.index_uuids()[1:] == uuids[:21]
+    assert channels.channel_of(uuids[20]) == 21
+    assert drops["channels_full"] == 1
+    h, joints = _decoded(uuids[21], 20, 0.5)
+    assert channels.write(h.uuid, h.msec, joints, now=0.5) is None  # not retried yet
+    assert channels.delete(uuids[3].upper().encode()) == 4
+    assert channels.write(h.uuid, h.msec, joints, now=1.5) == 4  # retried after the pause
+    assert drops["channels_full"] == 2
+
+
+def test_delete_clears_the_slot_and_the_channel(shm):
+    channels = RemoteChannels(shm, Counter())
+    uuid = make_uuid()
+    h, joints = _decoded(uuid, 10, 0.3)
+    channels.write(h.uuid, h.msec, joints, now=0.0)
+    assert channels.delete(uuid.encode()) == 1
+    assert shm.index_uuids()[1] is None
+    assert not shm.read_channel(1).flags.any()
+    assert channels.channels_in_use == 0
+
+
+def test_bad_uuid_bytes_are_counted_not_written(shm):
+    drops = Counter()
+    channels = RemoteChannels(shm, drops)
+    h, joints = _decoded(make_uuid(), 10, 0.3)
+    assert channels.write(b"\xff" * 36, 10, joints, now=0.0) is None
+    assert channels.write(b"short", 10, joints, now=0.0) is None
+    assert drops["bad_uuid"] == 2
+    assert shm.index_uuids()[1] is None
+
+
+# -- layout memo --------------------------------------------------------------------------
+
+
+def _reference(data: bytes):
+    header = protocol.decode_header(data)
+    return update_from_decoded(protocol.decode_joints(data, header.num)), header.num
+
+
+def _same(a, b) -> bool:
+    return all(
+        np.array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)))
+        for name in ("numbers", "flags", "targets", "values")
+    )
+
+
+def test_layout_memo_matches_the_codec_on_hits_and_misses():
+    memo = LayoutMemo()
+    uuid = make_uuid()
+    for seed in (0.1, 0.2, 0.3):
+        data = transfer(uuid, 10, seed)
+        want, num = _reference(data)
+        assert _same(memo.decode(b"s", memoryview(data), num), want)
+    assert (memo.misses, memo.hits) == (1, 2)
+    other = pose(0.4, joints=(0, 3, 5))  # a new layout from the same sender
+    data = protocol.encode_transfer(b"k" * 16, uuid, 1, 10, other)
+    want, num = _reference(data)
+    assert _same(memo.decode(b"s", memoryview(data), num), want)
+    assert memo.misses == 2
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the codec, on NaN
+@settings(max_examples=200, deadline=None)
+@given(st.integers(64, 250), st.integers(0, 255), st.integers(0, 3))
+def test_layout_memo_rejects_whatever_the_codec_rejects(position, value, num_change):
+    """Mutate a datagram after its layout is memorised: same verdict and values as the codec."""
+    memo = LayoutMemo()
+    good = transfer(make_uuid(1), 10, 0.2)
+    header = protocol.decode_header(good)
+    memo.decode(b"s", memoryview(good), header.num)
+    mutated = bytearray(good)
+    if position < len(mutated):
+        mutated[position] = value
+    num = max(0, header.num - num_change)
+    try:
+        want = update_from_decoded(protocol.decode_joints(bytes(mutated), num))
+    except ProtocolError as exc:
+        with pytest.raises(ProtocolError) as info:
+            memo.decode(b"s", memoryview(bytes(mutated)), num)
+        assert info.value.reason == exc.reason
+    else:
+        assert _same(memo.decode(b"s", memoryview(bytes(mutated)), num), want)
