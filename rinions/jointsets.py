@@ -262,11 +262,9 @@ def _openni1_rows() -> list[tuple[str, object]]:
     return rows
 
 
-def _kinect_v1_rows() -> list[tuple[str, object]]:
-    rows: list[tuple[str, object]] = [
-        ("HIP_CENTER", "mPelvis"), ("SPINE", "mTorso"),
-        ("SHOULDER_CENTER", "mNeck"), ("HEAD", "mHead"),
-    ]  # fmt: skip
+def _kinect_limb_rows() -> list[tuple[str, object]]:
+    """Arms then legs, left before right: the same 16 joints in Kinect v1 and v2 order."""
+    rows: list[tuple[str, object]] = []
     for side in ("LEFT", "RIGHT"):
         s = "Left" if side == "LEFT" else "Right"
         rows += [
@@ -282,23 +280,21 @@ def _kinect_v1_rows() -> list[tuple[str, object]]:
     return rows
 
 
+def _kinect_v1_rows() -> list[tuple[str, object]]:
+    rows: list[tuple[str, object]] = [
+        ("HIP_CENTER", "mPelvis"), ("SPINE", "mTorso"),
+        ("SHOULDER_CENTER", "mNeck"), ("HEAD", "mHead"),
+    ]  # fmt: skip
+    rows += _kinect_limb_rows()
+    return rows
+
+
 def _kinect_v2_rows() -> list[tuple[str, object]]:
     rows: list[tuple[str, object]] = [
         ("SPINE_BASE", "mPelvis"), ("SPINE_MID", "mChest"),
         ("NECK", ("mNeck", "mHead", 0.5)), ("HEAD", "mHead"),
     ]  # fmt: skip
-    for side in ("LEFT", "RIGHT"):
-        s = "Left" if side == "LEFT" else "Right"
-        rows += [
-            (f"SHOULDER_{side}", f"mShoulder{s}"), (f"ELBOW_{side}", f"mElbow{s}"),
-            (f"WRIST_{side}", f"mWrist{s}"), (f"HAND_{side}", f"mFingertip{s}"),
-        ]  # fmt: skip
-    for side in ("LEFT", "RIGHT"):
-        s = "Left" if side == "LEFT" else "Right"
-        rows += [
-            (f"HIP_{side}", f"mHip{s}"), (f"KNEE_{side}", f"mKnee{s}"),
-            (f"ANKLE_{side}", f"mAnkle{s}"), (f"FOOT_{side}", f"mFoot{s}"),
-        ]  # fmt: skip
+    rows += _kinect_limb_rows()
     rows.append(("SPINE_SHOULDER", "mNeck"))
     for side in ("LEFT", "RIGHT"):
         s = "Left" if side == "LEFT" else "Right"
