@@ -32,7 +32,6 @@ import numpy as np
 from rinions import protocol
 from rinions.client_channels import ChannelStore, FrameObserver, RemoteChannels
 from rinions.client_config import ClientConfig
-from rinions.client_layout import LayoutMemo, update_from_decoded
 from rinions.client_pacing import Backoff, FrameRateCap
 from rinions.client_session import Session, join
 from rinions.client_stats import ClientStats, RateMeter, rate_request
@@ -112,7 +111,6 @@ class NetworkClient:
         self._cap = FrameRateCap(config.fps)
         self._backoff = Backoff(config.backoff_initial, config.backoff_max)
         self._encoder = protocol.TransferEncoder()
-        self._layouts = LayoutMemo()
         self._out = RateMeter()
         self._in = RateMeter()
         self._session: Session | None = None
@@ -328,13 +326,12 @@ class NetworkClient:
                 uuid = bytes(data[HDR_OFF_UUID:_UUID_END]).split(b"\0", 1)[0]
                 msec = HEADER_HEAD_STRUCT.unpack_from(data)[2]
                 num = HEADER_TAIL_STRUCT.unpack_from(data, HDR_OFF_PORT)[1]
-                joints = self._layouts.decode(uuid.lower(), data, num)
+                joints = protocol.decode_joints(data, num)
             else:
                 header = protocol.decode_header(data)
                 uuid, msec = header.uuid, header.msec
                 if command in _JOINT_DATA:
-                    _, decoded, _ = protocol.decode_packet(data)
-                    joints = None if decoded is None else update_from_decoded(decoded)
+                    _, joints, _ = protocol.decode_packet(data)
                 elif command == _DELETE:
                     self._on_delete(uuid, now)
                     return
@@ -346,7 +343,7 @@ class NetworkClient:
         except ProtocolError as exc:
             self._count_malformed(exc.reason)
             return
-        if joints is None or len(joints.numbers) == 0:
+        if joints is None or len(joints) == 0:
             self._drops["empty"] += 1
             return
         if uuid.lower() == self._own_key:
@@ -359,7 +356,6 @@ class NetworkClient:
 
     def _on_delete(self, uuid: bytes, now: float) -> None:
         channel = self._channels.delete(uuid)
-        self._layouts.forget(uuid.lower())
         if uuid.lower() != self._own_key:
             log.debug("DELETE for %r cleared channel %s", uuid, channel)
             return

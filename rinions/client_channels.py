@@ -23,11 +23,11 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from rinions.client_layout import FLAT_SIZE, ROTATION_BASE, JointUpdate
 from rinions.errors import ShmArgumentError, ShmChannelsFull
-from rinions.formats import JOINT_COUNT, UUID_LENGTH
+from rinions.formats import UUID_LENGTH
 from rinions.frame import PoseFrame
 from rinions.minute_clock import minute_delta
+from rinions.protocol import DecodedJoints
 
 #: Called after a remote frame was published: (uuid, channel, msec, frame). ``frame`` is a
 #: scratch buffer holding only this datagram's joints (flags 0 elsewhere); copy to keep.
@@ -77,13 +77,7 @@ class RemoteChannels:
         self._retry_full_after = retry_full_after
         self._remotes: dict[bytes, _Remote] = {}
         self._refused: dict[bytes, float] = {}  # uuid -> when the full table refused it
-        # positions and rotations are views of one flat buffer: one scatter per datagram
-        self._flat = np.zeros(FLAT_SIZE)
-        self._scratch = PoseFrame(
-            rotations=self._flat[ROTATION_BASE:].reshape(JOINT_COUNT, 4),
-            positions=self._flat[:ROTATION_BASE].reshape(JOINT_COUNT, 3),
-        )
-        self._flag_bytes = memoryview(self._scratch.flags).cast("B")
+        self._scratch = PoseFrame()
 
     @property
     def channels_in_use(self) -> int:
@@ -94,8 +88,13 @@ class RemoteChannels:
         remote = self._remotes.get(_key(uuid))
         return None if remote is None else remote.channel
 
-    def write(self, uuid: bytes, msec: int, joints: JointUpdate, now: float) -> int | None:
-        """Publish one decoded datagram; returns its channel, or None when it was dropped."""
+    def write(self, uuid: bytes, msec: int, joints: DecodedJoints, now: float) -> int | None:
+        """Publish one decoded datagram; returns its channel, or None when it was dropped.
+
+        The scratch frame gets the records' mode words on their joints (0 elsewhere) and
+        their positions and rotations; ``publish`` writes only the slots the final mode word
+        of each joint calls for, so a repeated joint ends up as its last record says.
+        """
         key = _key(uuid)
         remote = self._remotes.get(key)
         if remote is None:
@@ -108,8 +107,11 @@ class RemoteChannels:
         remote.last_msec = msec
         remote.last_accepted = now
         scratch = self._scratch
-        self._flag_bytes[:] = joints.flag_bytes  # a plain memcpy: no numpy dispatch
-        self._flat[joints.targets] = joints.values
+        numbers = joints.numbers.astype(np.intp)  # once, not per fancy assignment
+        scratch.flags.fill(0)
+        scratch.flags[numbers] = joints.modes
+        scratch.positions[numbers] = joints.positions
+        scratch.rotations[numbers] = joints.rotations
         self._store.publish(remote.channel, scratch)
         if self._on_frame is not None:
             self._on_frame(remote.uuid, remote.channel, msec, scratch)

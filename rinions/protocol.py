@@ -5,7 +5,11 @@ Facts: ``RINIONS_SPEC.md`` section 5 and Appendix A; every number comes from
 ``tsz``, which the original writes in host (little-endian) order. Payload records are
 little-endian and are never touched by the relay.
 
-Decoding is strict and vectorised: every way a datagram can be wrong raises
+Joint records go through the small C codec ``csrc/wire_codec.c`` when the extension is
+built (:func:`engine`, :func:`set_engine`), else through the vectorised numpy code here;
+both accept and reject exactly the same datagrams, with the same reasons.
+
+Decoding is strict: every way a datagram can be wrong raises
 :class:`~rinions.errors.ProtocolError` with a short, countable ``reason`` (see
 :data:`REASONS`), never another exception and never an out-of-range write.
 """
@@ -19,6 +23,8 @@ from typing import Union
 
 import numpy as np
 
+from rinions._native import ffi as _ffi
+from rinions._native import lib as _wire_lib
 from rinions.errors import ProtocolError
 from rinions.formats import (
     ALIVE_TSZ_STRUCT,
@@ -59,6 +65,7 @@ __all__ = [
     "REASONS",
     "RESERVED_JOINTS",
     "DecodedJoints",
+    "ENGINES",
     "Header",
     "LogRecords",
     "TransferEncoder",
@@ -72,12 +79,14 @@ __all__ = [
     "encode_header",
     "encode_log_records",
     "encode_transfer",
+    "engine",
     "login",
     "logout",
     "patch_reply",
     "regist",
     "reply",
     "server_delete",
+    "set_engine",
 ]
 
 #: Every ``ProtocolError.reason`` the codec raises.
@@ -117,6 +126,80 @@ _ANGLE_DTYPE = np.dtype([("mode", "<u2"), ("number", "<u2"), ("angle", "<f4")])
 assert _ANGLE_DTYPE.itemsize == ANGLE_RECORD_SIZE
 _IPADDR_HEAD = JOINT_HEAD_STRUCT  # <HH: mode, length
 
+# Plain ints for the hot paths: an enum attribute lookup costs more than the work it guards.
+_POSITION = int(Flag.POSITION)
+_ROTATION = int(Flag.ROTATION)
+_NAME = int(Flag.NAME)
+_LAPTIME = int(Flag.LAPTIME)
+_ANGLE = int(Flag.ANGLE)
+_IPADDR = int(Flag.IPADDR)
+_ALIVE = int(Command.ALIVE)
+_TRANSFER = int(Command.TRANSFER)
+_JOINT_PART_COMMANDS = (int(Command.TRANSFER_LOG), int(Command.LOG))
+_LOG_ONLY_COMMANDS = (int(Command.LOG_START), int(Command.LOG_STOP))
+_MODE_KEEP = STATE_MASK | PRESENCE_MASK  #: mode bits of a frame's flags that go on the wire
+_RESERVED_FIRST = RESERVED_JOINTS[0]
+_U16 = np.dtype(np.uint16)
+_F64 = np.dtype(np.float64)
+_BYTES_C = "unsigned char[]"
+_IMMUTABLE = (bytes, str)
+
+
+# --------------------------------------------------------------------------------------
+# Engines: the C codec (csrc/wire_codec.c) when the extension has it, else numpy/struct
+# --------------------------------------------------------------------------------------
+
+ENGINES: tuple[str, ...] = ("c", "python")
+
+_wire = _wire_lib if hasattr(_wire_lib, "rn_wire_decode_joints") else None  # None: not built
+#: The codec in use; :func:`set_engine` switches it (tests, benchmarks).
+_c_lib = _wire
+#: C error codes (wire_codec.h) -> ProtocolError reasons; the others are caller faults.
+_C_REASONS: dict[int, tuple[str, str]] = {}
+if _wire is not None:
+    _C_REASONS = {
+        _wire.RN_WIRE_E_NUM_TOO_LARGE: ("num_too_large", "the records cannot fit in the datagram"),
+        _wire.RN_WIRE_E_RECORD_PAST_END: ("record_past_end", "a joint record runs past the end"),
+        _wire.RN_WIRE_E_BAD_MODE: ("bad_mode", "a joint record's mode word is not a joint mode"),
+        _wire.RN_WIRE_E_BAD_JOINT: ("bad_joint", "a joint number is outside 0..33"),
+        _wire.RN_WIRE_E_NON_FINITE: ("non_finite", "a position or rotation is NaN or infinite"),
+        _wire.RN_WIRE_E_RUNT: ("runt", "datagram shorter than the header"),
+    }
+
+
+def engine() -> str:
+    """The joint-record codec in use: ``"c"`` or ``"python"``."""
+    return "python" if _c_lib is None else "c"
+
+
+def set_engine(name: str) -> str:
+    """Use the C codec (``"c"``, needs the built extension) or the numpy/struct fallback
+    (``"python"``) from now on, in every thread; returns the previous engine's name."""
+    global _c_lib
+    previous = engine()
+    if name == "c":
+        if _wire is None:
+            raise RuntimeError("the C codec is not built (python csrc/build_ffi.py)")
+        _c_lib = _wire
+    elif name == "python":
+        _c_lib = None
+    else:
+        raise ValueError(f"engine must be one of {ENGINES}, not {name!r}")
+    return previous
+
+
+def _c_array(arr: object, dtype: np.dtype, shape: tuple[int, ...], ctype: str) -> object:
+    """cffi pointer to ``arr`` when it is a C-contiguous ndarray of exactly dtype/shape,
+    else None (the caller then takes the numpy path, which broadcasts/casts as before)."""
+    if (
+        type(arr) is not np.ndarray
+        or arr.dtype != dtype
+        or arr.shape != shape
+        or not arr.flags.c_contiguous
+    ):
+        return None
+    return _ffi.from_buffer(ctype, arr)
+
 
 # --------------------------------------------------------------------------------------
 # Header (spec 5.2)
@@ -155,7 +238,7 @@ def decode_header(data: BytesLike) -> Header:
     if len(data) < HEADER_SIZE:
         raise ProtocolError("runt", f"{len(data)}-byte datagram is shorter than the header")
     com, rep, msec, key, uuid, port, num, tsz = _HEADER.unpack_from(data)
-    if com == Command.ALIVE:
+    if com == _ALIVE:
         (tsz,) = ALIVE_TSZ_STRUCT.unpack_from(data, HDR_OFF_TSZ)
     return Header(
         com, rep, msec, _cstring(key, KEY_LENGTH), _cstring(uuid, UUID_LENGTH), port, num, tsz
@@ -184,8 +267,8 @@ def _pack_header(
     uuid_b = _as_bytes(uuid, UUID_LENGTH, "uuid")
     try:
         _HEADER.pack_into(buf, 0, command, reply_code, msec, key_b, uuid_b, port, num,
-                          0 if command == Command.ALIVE else tsz)  # fmt: skip
-        if command == Command.ALIVE:
+                          0 if command == _ALIVE else tsz)  # fmt: skip
+        if command == _ALIVE:
             ALIVE_TSZ_STRUCT.pack_into(buf, HDR_OFF_TSZ, tsz)
     except struct.error as exc:
         raise ProtocolError("bad_field", f"header field out of range: {exc}") from exc
@@ -279,16 +362,16 @@ class DecodedJoints:
     @property
     def byte_size(self) -> int:
         """Bytes these records occupy on the wire."""
-        has_pos = (self.modes & Flag.POSITION) != 0
-        has_rot = (self.modes & Flag.ROTATION) != 0
+        has_pos = (self.modes & _POSITION) != 0
+        has_rot = (self.modes & _ROTATION) != 0
         size = len(self.modes) * _SLOT + has_pos.sum() * _POS_BYTES + has_rot.sum() * _ROT_BYTES
         return int(size)
 
     def apply_to(self, frame: PoseFrame) -> PoseFrame:
         """Write these records into ``frame`` rows (flags = mode words), vectorised."""
         frame.flags[self.numbers] = self.modes
-        has_pos = (self.modes & Flag.POSITION) != 0
-        has_rot = (self.modes & Flag.ROTATION) != 0
+        has_pos = (self.modes & _POSITION) != 0
+        has_rot = (self.modes & _ROTATION) != 0
         frame.positions[self.numbers[has_pos]] = self.positions[has_pos]
         frame.rotations[self.numbers[has_rot]] = self.rotations[has_rot]
         return frame
@@ -315,7 +398,7 @@ def _slot_links(data: BytesLike, start: int, length: int) -> tuple[np.ndarray, i
     """
     m = length // _SLOT
     modes = np.frombuffer(data, "<u2", count=2 * m, offset=start)[::2]
-    size = 1 + 3 * (modes & Flag.POSITION) + 4 * ((modes >> 1) & 1)
+    size = 1 + 3 * (modes & _POSITION) + 4 * ((modes >> 1) & 1)
     nxt = np.empty(m + 2, np.intp)
     nxt[:m] = np.arange(m) + size
     nxt[:m][nxt[:m] > m] = m + 1
@@ -333,8 +416,8 @@ def _gather(data: BytesLike, offsets: np.ndarray) -> DecodedJoints:
     if np.any(numbers >= JOINT_COUNT):
         raise ProtocolError("bad_joint", f"joint number {int(numbers.max())} outside 0..33")
     n = len(offsets)
-    has_pos = (modes & Flag.POSITION) != 0
-    has_rot = (modes & Flag.ROTATION) != 0
+    has_pos = (modes & _POSITION) != 0
+    has_rot = (modes & _ROTATION) != 0
     positions = np.zeros((n, 3))
     rotations = np.zeros((n, 4))
     pos_off = offsets[has_pos] + _SLOT
@@ -346,6 +429,32 @@ def _gather(data: BytesLike, offsets: np.ndarray) -> DecodedJoints:
     return DecodedJoints(numbers, modes.astype(np.uint16), positions, rotations)
 
 
+def _decode_c(lib: object, data: BytesLike, num: int, cap: int) -> DecodedJoints:
+    """The C decoder (``num`` < 0: records fill ``data[64:]`` exactly, at most ``cap``)."""
+    ints = np.empty(2 * cap, _U16)
+    floats = np.empty(7 * cap)
+    pi = _ffi.from_buffer("uint16_t[]", ints)
+    pf = _ffi.from_buffer("double[]", floats)
+    n = lib.rn_wire_decode_joints(  # type: ignore[attr-defined]
+        _ffi.from_buffer(_BYTES_C, data), len(data), num, cap, pi, pi + cap, pf, pf + 3 * cap
+    )
+    if n < 0:
+        fault = _C_REASONS.get(n)
+        if fault is None:
+            raise RuntimeError(f"rn_wire_decode_joints failed with code {n}")
+        raise ProtocolError(*fault)
+    if n == cap:  # TRANSFER: always all of them
+        return DecodedJoints(
+            ints[:n], ints[n:], floats[: 3 * n].reshape(n, 3), floats[3 * n :].reshape(n, 4)
+        )
+    return DecodedJoints(
+        ints[:n],
+        ints[cap : cap + n],
+        floats[: 3 * cap].reshape(cap, 3)[:n],
+        floats[3 * cap :].reshape(cap, 4)[:n],
+    )
+
+
 def decode_joints(data: BytesLike, num: int) -> DecodedJoints:
     """Decode ``num`` joint records following the 64-byte header of datagram ``data``.
 
@@ -354,8 +463,13 @@ def decode_joints(data: BytesLike, num: int) -> DecodedJoints:
     length = len(data) - HEADER_SIZE
     if length < 0:
         raise ProtocolError("runt")
+    if num < 0:
+        raise ValueError(f"num must not be negative, not {num}")
     if num * _MIN_JOINT_RECORD > length:
         raise ProtocolError("num_too_large", f"{num} records cannot fit in {length} bytes")
+    lib = _c_lib
+    if lib is not None:
+        return _decode_c(lib, data, num, num)
     nxt, m = _slot_links(data, HEADER_SIZE, length)
     nodes = _chain(nxt, num)
     if nodes[-1] > m:
@@ -369,6 +483,10 @@ def _decode_joint_part(data: BytesLike, end: int) -> DecodedJoints:
     length = end - HEADER_SIZE
     if length % _SLOT:
         raise ProtocolError("record_past_end", "joint part is not a whole number of records")
+    lib = _c_lib
+    if lib is not None:
+        part = data if end == len(data) else memoryview(data)[:end]
+        return _decode_c(lib, part, -1, length // _MIN_JOINT_RECORD)
     nxt, m = _slot_links(data, HEADER_SIZE, length)
     nodes = _chain(nxt, m)
     hit = np.flatnonzero(nodes == m)
@@ -408,15 +526,15 @@ def encode_log_records(log: LogRecords) -> bytes:
     parts: list[bytes] = []
     if log.name is not None:
         name = _as_bytes(log.name, MAX_USER_NAME, "user name")
-        parts.append(NAME_RECORD_STRUCT.pack(Flag.NAME, NAME_RECORD_SIZE, name))
+        parts.append(NAME_RECORD_STRUCT.pack(_NAME, NAME_RECORD_SIZE, name))
     if log.laptime is not None:
         try:
-            parts.append(LAPTIME_RECORD_STRUCT.pack(Flag.LAPTIME, LAPTIME_RECORD_SIZE, log.laptime))
+            parts.append(LAPTIME_RECORD_STRUCT.pack(_LAPTIME, LAPTIME_RECORD_SIZE, log.laptime))
         except struct.error as exc:
             raise ProtocolError("bad_field", f"laptime out of range: {exc}") from exc
     if len(log.angle_joints):
         rec = np.empty(len(log.angle_joints), _ANGLE_DTYPE)
-        rec["mode"] = Flag.ANGLE
+        rec["mode"] = _ANGLE
         rec["number"] = log.angle_joints
         rec["angle"] = log.angles
         parts.append(rec.tobytes())
@@ -427,7 +545,7 @@ def encode_log_records(log: LogRecords) -> bytes:
 
 def _ipaddr_record(ip: bytes | str) -> bytes:
     raw = _b(ip) + b"\0"
-    return _IPADDR_HEAD.pack(Flag.IPADDR, _IPADDR_HEAD.size + len(raw)) + raw
+    return _IPADDR_HEAD.pack(_IPADDR, _IPADDR_HEAD.size + len(raw)) + raw
 
 
 def decode_log_records(data: BytesLike, offset: int, count: int) -> LogRecords:
@@ -448,17 +566,17 @@ def decode_log_records(data: BytesLike, offset: int, count: int) -> LogRecords:
             raise ProtocolError("record_past_end", "a log record runs past the end")
         mode, second = JOINT_HEAD_STRUCT.unpack_from(view, offset)
         kind = mode & 0xFF
-        if kind == Flag.NAME and second == NAME_RECORD_SIZE:
+        if kind == _NAME and second == NAME_RECORD_SIZE:
             if offset + NAME_RECORD_SIZE > end:
                 raise ProtocolError("record_past_end", "NAME record runs past the end")
             log.name = _cstring(NAME_RECORD_STRUCT.unpack_from(view, offset)[2], MAX_USER_NAME)
             offset += NAME_RECORD_SIZE
-        elif kind == Flag.LAPTIME and second == LAPTIME_RECORD_SIZE:
+        elif kind == _LAPTIME and second == LAPTIME_RECORD_SIZE:
             if offset + LAPTIME_RECORD_SIZE > end:
                 raise ProtocolError("record_past_end", "LAPTIME record runs past the end")
             log.laptime = LAPTIME_RECORD_STRUCT.unpack_from(view, offset)[2]
             offset += LAPTIME_RECORD_SIZE
-        elif kind == Flag.ANGLE:
+        elif kind == _ANGLE:
             if offset + ANGLE_RECORD_SIZE > end:
                 raise ProtocolError("record_past_end", "ANGLE record runs past the end")
             if second >= JOINT_COUNT:
@@ -469,7 +587,7 @@ def decode_log_records(data: BytesLike, offset: int, count: int) -> LogRecords:
             joints.append(second)
             angles.append(angle)
             offset += ANGLE_RECORD_SIZE
-        elif kind == Flag.IPADDR and second > _SLOT:
+        elif kind == _IPADDR and second > _SLOT:
             if offset + second > end:
                 raise ProtocolError("record_past_end", "IPADDR record runs past the end")
             log.ipaddr = _cstring(bytes(view[offset + _SLOT : offset + second]), second)
@@ -502,9 +620,9 @@ def decode_packet(data: BytesLike) -> tuple[Header, DecodedJoints | None, LogRec
     LOG_START / LOG_STOP: ``num`` log records. Other commands: header only.
     """
     h = decode_header(data)
-    if h.command == Command.TRANSFER:
+    if h.command == _TRANSFER:
         return h, decode_joints(data, h.num), None
-    if h.command in (Command.TRANSFER_LOG, Command.LOG):
+    if h.command in _JOINT_PART_COMMANDS:
         if not HEADER_SIZE <= h.tsz <= len(data):
             raise ProtocolError("bad_tsz", f"tsz {h.tsz} outside 64..{len(data)}")
         joints = _decode_joint_part(data, h.tsz)
@@ -514,7 +632,7 @@ def decode_packet(data: BytesLike) -> tuple[Header, DecodedJoints | None, LogRec
         if h.tsz == len(data):
             return h, joints, None
         return h, joints, decode_log_records(data, h.tsz, rest)
-    if h.command in (Command.LOG_START, Command.LOG_STOP):
+    if h.command in _LOG_ONLY_COMMANDS:
         return h, None, decode_log_records(data, HEADER_SIZE, h.num)
     return h, None, None
 
@@ -527,9 +645,10 @@ def decode_packet(data: BytesLike) -> tuple[Header, DecodedJoints | None, LogRec
 class TransferEncoder:
     """Builds TRANSFER / TRANSFER_LOG / LOG datagrams into one reusable buffer.
 
-    Every joint is laid out as a full 32-byte record in a preallocated structured array;
-    a byte mask then keeps the head, position and rotation bytes that the mode calls for
-    and ``np.compress`` packs them straight into the output buffer.
+    The C encoder (csrc/wire_codec.c) writes the records straight into the buffer; the
+    numpy fallback lays every joint out as a full 32-byte record in a preallocated
+    structured array, and a byte mask keeps the head, position and rotation bytes that
+    the mode calls for (``np.compress`` packs them into the output buffer).
     """
 
     def __init__(self) -> None:
@@ -540,6 +659,14 @@ class TransferEncoder:
         self._modes = np.zeros(JOINT_COUNT, np.uint16)
         self._buffer = bytearray(HEADER_SIZE + JOINT_COUNT * RESERVED_RECORD_SIZE)
         self._out = np.frombuffer(self._buffer, np.uint8)
+        self._joint_space = len(self._buffer) - HEADER_SIZE
+        self._c_out = (
+            None if _ffi is None else _ffi.from_buffer(_BYTES_C, self._buffer) + HEADER_SIZE
+        )
+        self._c_count = None if _ffi is None else _ffi.new("int *")
+        self._names: tuple[object, object, bytes, bytes] | None = None
+        self._arrays: list[object] = [None, None, None]  #: last frame arrays seen by C
+        self._pointers: list[object] = [None, None, None]  #: and their cffi pointers
 
     def encode_into(
         self,
@@ -554,12 +681,73 @@ class TransferEncoder:
         log: LogRecords | None = None,
     ) -> memoryview:
         """Encode into the internal buffer; the view is valid until the next call."""
+        lib = _c_lib
+        joints = None
+        if lib is not None:
+            joints = self._joints_c(lib, frame, reserved)
+        if joints is None:
+            joints = self._joints_numpy(frame, reserved)
+        joint_bytes, num = joints
+        end = HEADER_SIZE + joint_bytes
+        if log is not None:
+            num += log.count
+        names = self._names
+        if names is None or names[0] is not key or names[1] is not uuid:
+            names = (
+                key, uuid, _as_bytes(key, KEY_LENGTH, "key"), _as_bytes(uuid, UUID_LENGTH, "uuid")
+            )  # fmt: skip
+            if type(key) in _IMMUTABLE and type(uuid) in _IMMUTABLE:  # a bytearray may change
+                self._names = names
+        if command == _ALIVE:  # not a joint datagram, but encode it as before
+            _pack_header(self._buffer, command, 0, msec, names[2], names[3], nat_port, num, end)
+        else:
+            try:
+                _HEADER.pack_into(
+                    self._buffer, 0, command, 0, msec, names[2], names[3], nat_port, num, end
+                )
+            except struct.error as exc:
+                raise ProtocolError("bad_field", f"header field out of range: {exc}") from exc
+        view = memoryview(self._buffer)[:end]
+        if log is None:
+            return view
+        return memoryview(view.tobytes() + encode_log_records(log))
+
+    def _joints_c(self, lib: object, frame: PoseFrame, reserved: bool) -> tuple[int, int] | None:
+        """Joint records by the C encoder; None when the frame's arrays are not exactly
+        (34,) uint16 / (34, 3) and (34, 4) float64, C-contiguous (numpy path then)."""
+        arrays, pointers = self._arrays, self._pointers
+        flags, positions, rotations = frame.flags, frame.positions, frame.rotations
+        # The pointers of the arrays seen last are kept: callers reuse their frame buffers.
+        # (A pointer keeps its array alive and unresizable, so it never dangles.)
+        if flags is not arrays[0]:
+            pointers[0] = _c_array(flags, _U16, (JOINT_COUNT,), "uint16_t[]")
+            arrays[0] = flags
+        if positions is not arrays[1]:
+            pointers[1] = _c_array(positions, _F64, (JOINT_COUNT, 3), "double[]")
+            arrays[1] = positions
+        if rotations is not arrays[2]:
+            pointers[2] = _c_array(rotations, _F64, (JOINT_COUNT, 4), "double[]")
+            arrays[2] = rotations
+        p_flags, p_positions, p_rotations = pointers
+        if p_flags is None or p_positions is None or p_rotations is None:
+            return None
+        count = self._c_count
+        size = lib.rn_wire_encode_joints(  # type: ignore[attr-defined]
+            p_flags, p_positions, p_rotations, JOINT_COUNT, _MODE_KEEP,
+            _RESERVED_FIRST if reserved else JOINT_COUNT, self._c_out, self._joint_space, count,
+        )  # fmt: skip
+        if size < 0:
+            raise RuntimeError(f"rn_wire_encode_joints failed with code {size}")
+        return size, count[0]
+
+    def _joints_numpy(self, frame: PoseFrame, reserved: bool) -> tuple[int, int]:
+        """Joint records by numpy: every joint as a full 32-byte record, then a byte mask."""
         modes = self._modes
-        np.bitwise_and(frame.flags, STATE_MASK | PRESENCE_MASK, out=modes, casting="unsafe")
+        np.bitwise_and(frame.flags, _MODE_KEEP, out=modes, casting="unsafe")
         if reserved:
-            modes[list(RESERVED_JOINTS)] |= PRESENCE_MASK
-        has_pos = (modes & Flag.POSITION) != 0
-        has_rot = (modes & Flag.ROTATION) != 0
+            modes[_RESERVED_FIRST:] |= PRESENCE_MASK
+        has_pos = (modes & _POSITION) != 0
+        has_rot = (modes & _ROTATION) != 0
         rec = self._records
         rec["mode"] = modes
         rec["position"] = frame.positions
@@ -571,14 +759,7 @@ class TransferEncoder:
         joint_bytes = int(np.count_nonzero(keep))
         end = HEADER_SIZE + joint_bytes
         np.compress(keep.reshape(-1), self._record_bytes, out=self._out[HEADER_SIZE:end])
-        num = int(np.count_nonzero(has_pos | has_rot))
-        if log is not None:
-            num += log.count
-        _pack_header(self._buffer, command, 0, msec, key, uuid, nat_port, num, end)
-        view = memoryview(self._buffer)[:end]
-        if log is None:
-            return view
-        return memoryview(view.tobytes() + encode_log_records(log))
+        return joint_bytes, int(np.count_nonzero(has_pos | has_rot))
 
     def encode(self, *args: object, **kwargs: object) -> bytes:
         """Like :meth:`encode_into` but returns an independent ``bytes``."""

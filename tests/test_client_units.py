@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from rinions import protocol
 from rinions.client_channels import RemoteChannels
 from rinions.client_config import ClientConfig
-from rinions.client_layout import LayoutMemo, update_from_decoded
 from rinions.client_pacing import Backoff, FrameRateCap
 from rinions.client_stats import ClientStats, RateMeter, rate_request
 from rinions.errors import ConfigError, ProtocolError
@@ -147,7 +146,7 @@ def shm(shm_prefix):
 def _decoded(uuid: str, msec: int, seed: float):
     data = transfer(uuid, msec, seed)
     header = protocol.decode_header(data)
-    return header, update_from_decoded(protocol.decode_joints(data, header.num))
+    return header, protocol.decode_joints(data, header.num)
 
 
 def test_channels_write_present_records_and_keep_the_rest(shm):
@@ -166,7 +165,7 @@ def test_channels_write_present_records_and_keep_the_rest(shm):
     only_head = pose(0.5, joints=(4,))
     only_head.flags[0] = 0
     data = protocol.encode_transfer(b"k" * 16, uuid, 1, 200, only_head)
-    channels.write(uuid.encode(), 200, update_from_decoded(protocol.decode_joints(data, 1)), 0.01)
+    channels.write(uuid.encode(), 200, protocol.decode_joints(data, 1), 0.01)
     after = shm.read_channel(1)
     np.testing.assert_allclose(after.rotations[4], only_head.rotations[4], atol=1e-7)
     np.testing.assert_allclose(after.rotations[1], want.rotations[1], atol=1e-7)
@@ -243,54 +242,75 @@ def test_bad_uuid_bytes_are_counted_not_written(shm):
     assert shm.index_uuids()[1] is None
 
 
-# -- layout memo --------------------------------------------------------------------------
+# -- the one codec: C engine and fallback agree on what the client receives ---------------
+
+ENGINES = [
+    pytest.param(name, marks=pytest.mark.skipif(
+        name == "c" and protocol._wire is None, reason="C codec not built"))
+    for name in protocol.ENGINES
+]  # fmt: skip
 
 
-def _reference(data: bytes):
-    header = protocol.decode_header(data)
-    return update_from_decoded(protocol.decode_joints(data, header.num)), header.num
+def _decode_with(engine: str, data: bytes, num: int):
+    previous = protocol.set_engine(engine)
+    try:
+        return protocol.decode_joints(data, num)
+    except ProtocolError as exc:
+        return exc.reason
+    finally:
+        protocol.set_engine(previous)
 
 
 def _same(a, b) -> bool:
+    if isinstance(a, str) or isinstance(b, str):
+        return a == b
     return all(
-        np.array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)))
-        for name in ("numbers", "flags", "targets", "values")
+        np.array_equal(getattr(a, name), getattr(b, name))
+        for name in ("numbers", "modes", "positions", "rotations")
     )
 
 
-def test_layout_memo_matches_the_codec_on_hits_and_misses():
-    memo = LayoutMemo()
+@pytest.mark.skipif(protocol._wire is None, reason="C codec not built")
+def test_client_datagrams_decode_the_same_with_both_engines():
     uuid = make_uuid()
     for seed in (0.1, 0.2, 0.3):
         data = transfer(uuid, 10, seed)
-        want, num = _reference(data)
-        assert _same(memo.decode(b"s", memoryview(data), num), want)
-    assert (memo.misses, memo.hits) == (1, 2)
-    other = pose(0.4, joints=(0, 3, 5))  # a new layout from the same sender
+        num = protocol.decode_header(data).num
+        got = _decode_with("c", data, num)
+        assert not isinstance(got, str) and _same(got, _decode_with("python", data, num))
+    other = pose(0.4, joints=(0, 3, 5))  # another layout from the same sender
     data = protocol.encode_transfer(b"k" * 16, uuid, 1, 10, other)
-    want, num = _reference(data)
-    assert _same(memo.decode(b"s", memoryview(data), num), want)
-    assert memo.misses == 2
+    assert _same(_decode_with("c", data, 3), _decode_with("python", data, 3))
 
 
-@pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the codec, on NaN
+@pytest.mark.skipif(protocol._wire is None, reason="C codec not built")
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the fallback, on NaN
 @settings(max_examples=200, deadline=None)
 @given(st.integers(64, 250), st.integers(0, 255), st.integers(0, 3))
-def test_layout_memo_rejects_whatever_the_codec_rejects(position, value, num_change):
-    """Mutate a datagram after its layout is memorised: same verdict and values as the codec."""
-    memo = LayoutMemo()
+def test_mutated_client_datagrams_get_the_same_verdict_from_both_engines(
+    position, value, num_change
+):
+    """Mutate a client datagram: same values or the same ProtocolError reason."""
     good = transfer(make_uuid(1), 10, 0.2)
     header = protocol.decode_header(good)
-    memo.decode(b"s", memoryview(good), header.num)
     mutated = bytearray(good)
     if position < len(mutated):
         mutated[position] = value
     num = max(0, header.num - num_change)
+    assert _same(_decode_with("c", bytes(mutated), num),
+                 _decode_with("python", bytes(mutated), num))  # fmt: skip
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_channels_write_the_same_with_either_engine(shm, engine):
+    previous = protocol.set_engine(engine)
     try:
-        want = update_from_decoded(protocol.decode_joints(bytes(mutated), num))
-    except ProtocolError as exc:
-        with pytest.raises(ProtocolError) as info:
-            memo.decode(b"s", memoryview(bytes(mutated)), num)
-        assert info.value.reason == exc.reason
-    else:
-        assert _same(memo.decode(b"s", memoryview(bytes(mutated)), num), want)
+        channels = RemoteChannels(shm, Counter())
+        uuid = make_uuid()
+        h, joints = _decoded(uuid, 100, 0.25)
+        assert channels.write(h.uuid, h.msec, joints, now=0.0) == 1
+    finally:
+        protocol.set_engine(previous)
+    got, want = shm.read_channel(1), pose(0.25)
+    assert np.array_equal(got.flags, want.flags)
+    np.testing.assert_allclose(got.rotations[want.valid], want.rotations[want.valid], atol=1e-7)

@@ -71,3 +71,10 @@ def test_every_header_define_is_declared_for_cffi() -> None:
     assert defined == declared
     for fn in re.findall(r"^\w[\w *]*?\b(rj_\w+)\(", header, re.M):
         assert fn + "(" in cdef, fn
+
+
+def test_other_c_cores_use_the_same_numbers() -> None:
+    assert lib.RN_SOLVER_JOINTS == formats.JOINT_COUNT
+    assert lib.RN_WIRE_JOINT_COUNT == formats.JOINT_COUNT
+    assert lib.RN_WIRE_HEADER_SIZE == formats.HEADER_SIZE
+    assert lib.RN_WIRE_MAX_RECORD == formats.RESERVED_RECORD_SIZE

@@ -17,6 +17,16 @@ KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"
 
 
+@pytest.fixture(autouse=True, scope="module", params=p.ENGINES)
+def engine(request):
+    """Every test here runs with the C codec and with the numpy fallback."""
+    if request.param == "c" and p._wire is None:
+        pytest.skip("C codec not built (python csrc/build_ffi.py)")
+    previous = p.set_engine(request.param)
+    yield request.param
+    p.set_engine(previous)
+
+
 def reason(data, fn=p.decode_packet) -> str:
     with pytest.raises(ProtocolError) as info:
         fn(data)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import struct
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -17,6 +18,16 @@ from rinions.frame import PoseFrame
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"
+
+
+@pytest.fixture(autouse=True, scope="module", params=p.ENGINES)
+def engine(request):
+    """Every test here runs with the C codec and with the numpy fallback."""
+    if request.param == "c" and p._wire is None:
+        pytest.skip("C codec not built (python csrc/build_ffi.py)")
+    previous = p.set_engine(request.param)
+    yield request.param
+    p.set_engine(previous)
 
 names = st.binary(max_size=16).map(lambda b: b.replace(b"\0", b"a"))
 u16 = st.integers(0, 0xFFFF)
