@@ -8,6 +8,7 @@ TOML key and a ``RINIONS_*`` variable, and ``rinions config show`` prints the me
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -309,3 +310,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # output piped into `head` and friends: not an error
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - swallow the final flush
+        return 0

@@ -140,3 +140,14 @@ def test_auto_falls_back_to_demo_with_notice():
     assert result.returncode == 0, result.stderr
     notices = [line for line in result.stderr.splitlines() if "demo" in line]
     assert len(notices) == 1 and "no depth sensor" in notices[0]
+
+
+def test_output_into_a_closed_pipe_is_not_an_error() -> None:
+    import subprocess
+    import sys
+
+    # `true` exits at once, so the listing is written into a pipe nobody reads
+    cmd = f"'{sys.executable}' -m rinions drivers | true"
+    result = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=60)
+    assert "Traceback" not in result.stderr
+    assert "BrokenPipeError" not in result.stderr
