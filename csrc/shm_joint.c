@@ -703,6 +703,11 @@ int rj_find_channel(const rj_set *set, const char *uuid, int first, int last) {
 }
 
 int rj_allocate_channel(rj_set *set, const char *uuid) {
+    return rj_allocate_channel_with(set, uuid, NULL, NULL, NULL);
+}
+
+int rj_allocate_channel_with(rj_set *set, const char *uuid, const uint16_t *flags,
+                             const double *positions, const double *rotations) {
     int ch, found;
     if (set == NULL) return RJ_EINVAL;
     if (!(set->flags & RJ_OPEN_WRITE)) return RJ_EREADONLY;
@@ -714,6 +719,8 @@ int rj_allocate_channel(rj_set *set, const char *uuid) {
         if (slot == NULL || seq_at(set, ch) == NULL) break;
         if (slot[0] == 0) {
             rj_clear_channel(set, ch); /* no stale data from an earlier user */
+            if (flags != NULL && positions != NULL && rotations != NULL)
+                rj_publish(set, ch, flags, positions, rotations); /* data before the name */
             write_slot(slot, uuid);
             return ch;
         }

@@ -145,6 +145,10 @@ int rj_get_uuid(const rj_set *set, int channel, char *out);
 int rj_find_channel(const rj_set *set, const char *uuid, int first, int last);
 /* The uuid's network channel: existing, else the first free of 1..20, else 21. RJ_EFULL. */
 int rj_allocate_channel(rj_set *set, const char *uuid);
+/* The same; a NEW channel first receives this frame (as rj_publish; NULL arrays: none) and
+ * only then its index slot names the uuid, so no reader sees the name with an empty channel. */
+int rj_allocate_channel_with(rj_set *set, const char *uuid, const uint16_t *flags,
+                             const double *positions, const double *rotations);
 /* Clear the uuid's network slot and that same channel's records; returns the channel. */
 int rj_release_uuid(rj_set *set, const char *uuid);
 /* Clear index slots 1..21 and channels 1..21 of every joint segment. */

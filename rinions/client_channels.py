@@ -42,7 +42,7 @@ class ChannelStore(Protocol):
     """The part of :class:`rinions.shm.SegmentSet` the client uses."""
 
     def publish(self, channel: int, frame: PoseFrame) -> int: ...
-    def allocate_channel(self, uuid: str) -> int: ...
+    def allocate_channel(self, uuid: str, first_frame: PoseFrame | None = None) -> int: ...
     def release_uuid(self, uuid: str) -> int | None: ...
     def clear_network(self) -> None: ...
     def set_local_uuid(self, uuid: str | None) -> None: ...
@@ -97,21 +97,22 @@ class RemoteChannels:
         """
         key = _key(uuid)
         remote = self._remotes.get(key)
-        if remote is None:
-            remote = self._allocate(key, uuid, msec, now)
-            if remote is None:
-                return None
-        elif not self._is_newer(remote, msec, now):
+        if remote is not None and not self._is_newer(remote, msec, now):
             self._drops["stale"] += 1
             return None
-        remote.last_msec = msec
-        remote.last_accepted = now
         scratch = self._scratch
         numbers = joints.numbers.astype(np.intp)  # once, not per fancy assignment
         scratch.flags.fill(0)
         scratch.flags[numbers] = joints.modes
         scratch.positions[numbers] = joints.positions
         scratch.rotations[numbers] = joints.rotations
+        if remote is None:
+            # a new channel gets this frame before its index slot names the UUID
+            remote = self._allocate(key, uuid, msec, now, scratch)
+            if remote is None:
+                return None
+        remote.last_msec = msec
+        remote.last_accepted = now
         self._store.publish(remote.channel, scratch)
         if self._on_frame is not None:
             self._on_frame(remote.uuid, remote.channel, msec, scratch)
@@ -142,7 +143,9 @@ class RemoteChannels:
             return True
         return step < -self._resync_ms or now - remote.last_accepted > self._resync_after
 
-    def _allocate(self, key: bytes, uuid: bytes, msec: int, now: float) -> _Remote | None:
+    def _allocate(
+        self, key: bytes, uuid: bytes, msec: int, now: float, first_frame: PoseFrame
+    ) -> _Remote | None:
         refused_at = self._refused.get(key)
         if refused_at is not None and now - refused_at < self._retry_full_after:
             self._drops["channels_full"] += 1
@@ -152,7 +155,7 @@ class RemoteChannels:
             self._drops["bad_uuid"] += 1
             return None
         try:
-            channel = self._store.allocate_channel(text)
+            channel = self._store.allocate_channel(text, first_frame)
         except ShmChannelsFull:
             self._refused[key] = now
             self._drops["channels_full"] += 1

@@ -167,34 +167,29 @@ class SegmentSet:
         Joints whose flags carry POSITION/ROTATION are written (flags, joint number and the
         present slots); other records keep their values. Returns records written.
         """
-        ffi = self._ffi
+        rc = self._lib.rj_publish(self._handle, channel, *self._frame_pointers(frame))
+        return self._check(rc, f"publish to channel {channel}")
+
+    def _frame_pointers(self, frame: PoseFrame) -> tuple[Any, Any, Any]:
+        """C pointers to the frame's arrays, cached while the caller reuses its buffers."""
         cache = self._publish_cache
         flags, positions, rotations = frame.flags, frame.positions, frame.rotations
-        if (
-            cache is not None
-            and cache[0] is flags
-            and cache[1] is positions
-            and cache[2] is rotations
-        ):
-            pointers = cache[3]
-        else:
-            flags = _checked_array(flags, np.uint16, (JOINT_COUNT,), "flags")
-            positions = _checked_array(positions, np.float64, (JOINT_COUNT, 3), "positions")
-            rotations = _checked_array(rotations, np.float64, (JOINT_COUNT, 4), "rotations")
-            pointers = (
-                ffi.from_buffer("uint16_t[]", flags),
-                ffi.from_buffer("double[]", positions),
-                ffi.from_buffer("double[]", rotations),
-            )
-            if (
-                flags is frame.flags
-                and positions is frame.positions
-                and rotations is frame.rotations
-            ):
-                # the caller reuses its PoseFrame buffers (the pipeline does): keep the pointers
-                self._publish_cache = (flags, positions, rotations, pointers)
-        rc = self._lib.rj_publish(self._handle, channel, *pointers)
-        return self._check(rc, f"publish to channel {channel}")
+        hit = cache is not None and cache[0] is flags and cache[1] is positions
+        if hit and cache[2] is rotations:
+            return cache[3]
+        ffi = self._ffi
+        flags = _checked_array(flags, np.uint16, (JOINT_COUNT,), "flags")
+        positions = _checked_array(positions, np.float64, (JOINT_COUNT, 3), "positions")
+        rotations = _checked_array(rotations, np.float64, (JOINT_COUNT, 4), "rotations")
+        pointers = (
+            ffi.from_buffer("uint16_t[]", flags),
+            ffi.from_buffer("double[]", positions),
+            ffi.from_buffer("double[]", rotations),
+        )
+        if flags is frame.flags and positions is frame.positions and rotations is frame.rotations:
+            # the caller reuses its PoseFrame buffers (the pipeline does): keep the pointers
+            self._publish_cache = (flags, positions, rotations, pointers)
+        return pointers
 
     def write_record(
         self,
@@ -285,12 +280,19 @@ class SegmentSet:
             return None
         return self._check(rc, "find channel")
 
-    def allocate_channel(self, uuid: str) -> int:
-        """The UUID's network channel: existing, else the first free of 1..20, else 21."""
-        return self._check(
-            self._lib.rj_allocate_channel(self._handle, _uuid_bytes(uuid)),
-            f"allocate a channel for {uuid}",
-        )
+    def allocate_channel(self, uuid: str, first_frame: PoseFrame | None = None) -> int:
+        """The UUID's network channel: existing, else the first free of 1..20, else 21.
+
+        With ``first_frame`` a new channel holds that frame before its index slot names
+        the UUID, so the viewer never finds the UUID with an empty (all-zero) channel.
+        """
+        if first_frame is None:
+            rc = self._lib.rj_allocate_channel(self._handle, _uuid_bytes(uuid))
+        else:
+            rc = self._lib.rj_allocate_channel_with(
+                self._handle, _uuid_bytes(uuid), *self._frame_pointers(first_frame)
+            )
+        return self._check(rc, f"allocate a channel for {uuid}")
 
     def release_uuid(self, uuid: str) -> int | None:
         """Clear the UUID's network slot and that channel's records; the channel or None."""

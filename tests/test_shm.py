@@ -290,3 +290,42 @@ def test_read_only_mapping_cannot_be_written(shm_prefix: str) -> None:
                 view = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
                 assert len(view) == 1408
                 view.close()
+
+
+def test_a_new_channel_holds_its_first_frame_before_the_index_names_it(shm_prefix: str) -> None:
+    """A reader that finds the UUID must never see its channel empty (no all-zero pose)."""
+    import threading
+
+    uuid = uuid_n(7)
+    frame = sample_frame(6.0)
+    stop = threading.Event()
+    releases = [0]  # bumped before every release: an empty read during one does not count
+    empty_hits: list[int] = []
+    found_hits: list[int] = []
+    with SegmentSet(shm_prefix) as shm, SegmentSet(shm_prefix, writable=False) as reader:
+
+        def watch() -> None:
+            while not stop.is_set():
+                before = releases[0]
+                channel = reader.find_channel(uuid)
+                if channel is not None:
+                    found_hits.append(channel)
+                    empty = not reader.read_channel(channel).flags.any()
+                    if empty and releases[0] == before:
+                        empty_hits.append(channel)
+
+        thread = threading.Thread(target=watch)
+        thread.start()
+        try:
+            for _ in range(3000):
+                channel = shm.allocate_channel(uuid, frame)
+                assert shm.allocate_channel(uuid, frame) == channel  # existing: same channel
+                releases[0] += 1
+                shm.release_uuid(uuid)
+        finally:
+            stop.set()
+            thread.join()
+        channel = shm.allocate_channel(uuid, frame)
+        np.testing.assert_array_equal(shm.read_channel(channel).flags, frame.flags)
+    assert found_hits, "the watcher must have seen the UUID"
+    assert empty_hits == []
