@@ -85,8 +85,16 @@ def fine_timer_slack() -> None:
         pass
 
 
+#: Placement on the 2-core machine: the feeder and the timed receiver stay on core 1 and
+#: sleep between datagrams; each forwarder (relay or C) may run on both cores, so that the
+#: relay's helper sender thread is not starved. The C ceiling is single-threaded and uses
+#: one core either way; both are placed the same way.
+FEEDER_CPUS = {1}
+FORWARDER_CPUS = {0, 1}
+
+
 def pin(pid: int, cpus: set[int]) -> None:
-    """Forwarder on one core, feeder and timed receiver on the other (2-core machine)."""
+    """Restrict ``pid`` to ``cpus`` (only on machines with 2 or more cores)."""
     if hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >= 2:
         os.sched_setaffinity(pid, cpus)
 
@@ -95,8 +103,8 @@ def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: fl
          count: int, stamps: np.ndarray | None = None) -> float:  # fmt: skip
     """Send ``count`` datagrams paced at ``rate``/s; returns the achieved rate.
 
-    Timed runs (``stamps``) sleep between datagrams so that the feeder leaves the CPU to
-    the timed receiver; throughput runs spin for exact pacing."""
+    The feeder sleeps between datagrams (sending every datagram that is due on waking),
+    so that it leaves its core to the forwarder's threads and the timed receiver."""
     interval = 1.0 / rate
     clock = time.perf_counter
     send = sock.sendto
@@ -106,8 +114,7 @@ def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: fl
         now = clock()
         due = t0 + i * interval
         if now < due:
-            if stamps is not None or due - now > 0.0015:
-                time.sleep(max(due - now - (0.00002 if stamps is not None else 0.001), 0))
+            time.sleep(max(due - now - (0.00002 if stamps is not None else 0.0), 0))
             continue
         while i < count and t0 + i * interval <= now:
             if stamps is not None:
@@ -158,7 +165,7 @@ class Relay:
         args += ["--spin-us", str(spin_us)]
         self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)  # fmt: skip
-        pin(self.proc.pid, {0})
+        pin(self.proc.pid, FORWARDER_CPUS)
 
     def stats(self) -> dict:
         self.proc.send_signal(signal.SIGUSR1)
@@ -190,7 +197,7 @@ def join_group(relay: Relay, receivers: list[socket.socket]) -> tuple[bytes, int
 
 
 def start_c_forwarder(dests: list[tuple[str, int]], count: int) -> tuple[subprocess.Popen, int]:
-    """The C ceiling forwarder in a child process on core 0, for ``count`` datagrams."""
+    """The C ceiling forwarder in a child process (placed as the relay), for ``count``."""
     port = free_port()
     code = (
         "import socket,sys;from rinions._native import ffi,lib;import numpy as np\n"
@@ -206,7 +213,7 @@ def start_c_forwarder(dests: list[tuple[str, int]], count: int) -> tuple[subproc
     )
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
                             text=True)  # fmt: skip
-    pin(proc.pid, {0})
+    pin(proc.pid, FORWARDER_CPUS)
     proc.stdout.readline()
     return proc, port
 
@@ -271,7 +278,7 @@ def main() -> int:
     rates = [1000.0 * k for k in range(2, 80)]
 
     fine_timer_slack()
-    pin(0, {1})
+    pin(0, FEEDER_CPUS)
     receivers = make_receivers()
     dests = [r.getsockname() for r in receivers]
     print(f"{RECEIVERS} receivers, 504-byte TRANSFERs, {seconds} s per rate step")

@@ -35,7 +35,8 @@ typedef socklen_t rn_socklen;
 #define RN_WOULD_BLOCK(e) ((e) == EAGAIN || (e) == EWOULDBLOCK)
 #endif
 
-#define RN_SEND_CHUNK 64 /* messages per sendmmsg call */
+#define RN_SEND_CHUNK 64   /* messages per sendmmsg call */
+#define RN_BATCH_CHUNK 256 /* messages per sendmmsg call of rn_fanout_batch */
 
 static void rn_fill_addr(struct sockaddr_in *sa, uint32_t ip_be, uint16_t port_be)
 {
@@ -86,6 +87,68 @@ int rn_fanout_send(intptr_t fd, const unsigned char *data, size_t len,
         done += chunk;
     }
     return done;
+}
+
+static long rn_batch_flush(intptr_t fd, struct mmsghdr *msgs, const int *owner, int n,
+                           int32_t *failed)
+{
+    long sent = 0;
+    int at = 0;
+
+    while (at < n) {
+        int r = sendmmsg((int)fd, msgs + at, (unsigned int)(n - at), MSG_DONTWAIT);
+        if (r < 0 && errno == EINTR)
+            continue;
+        if (r <= 0) { /* this message failed: skip it, keep the others */
+            if (failed)
+                failed[owner[at]]++;
+            at++;
+            continue;
+        }
+        sent += r;
+        at += r;
+    }
+    return sent;
+}
+
+long rn_fanout_batch(intptr_t fd, void **data, const size_t *len, int32_t **idx,
+                     const int32_t *count, int items, const uint32_t *ip_be,
+                     const uint16_t *port_be, int lo, int hi, int32_t *failed)
+{
+    struct sockaddr_in addrs[RN_BATCH_CHUNK];
+    struct mmsghdr msgs[RN_BATCH_CHUNK];
+    struct iovec iovs[RN_BATCH_CHUNK];
+    int owner[RN_BATCH_CHUNK];
+    long sent = 0;
+    int j, m = 0;
+
+    for (j = 0; j < items; j++) {
+        int i;
+        if (failed)
+            failed[j] = 0;
+        for (i = 0; i < count[j]; i++) {
+            int k = idx[j] ? idx[j][i] : i;
+            if (k < lo || k >= hi)
+                continue;
+            if (m == RN_BATCH_CHUNK) {
+                sent += rn_batch_flush(fd, msgs, owner, m, failed);
+                m = 0;
+            }
+            rn_fill_addr(&addrs[m], ip_be[k], port_be[k]);
+            iovs[m].iov_base = data[j];
+            iovs[m].iov_len = len[j];
+            memset(&msgs[m], 0, sizeof msgs[m]);
+            msgs[m].msg_hdr.msg_name = &addrs[m];
+            msgs[m].msg_hdr.msg_namelen = sizeof addrs[m];
+            msgs[m].msg_hdr.msg_iov = &iovs[m];
+            msgs[m].msg_hdr.msg_iovlen = 1;
+            owner[m] = j;
+            m++;
+        }
+    }
+    if (m > 0)
+        sent += rn_batch_flush(fd, msgs, owner, m, failed);
+    return sent;
 }
 
 int rn_recv_batch(intptr_t fd, unsigned char *buf, size_t slot, int max,
@@ -144,6 +207,34 @@ int rn_fanout_send(intptr_t fd, const unsigned char *data, size_t len,
         done++;
     }
     return done;
+}
+
+long rn_fanout_batch(intptr_t fd, void **data, const size_t *len, int32_t **idx,
+                     const int32_t *count, int items, const uint32_t *ip_be,
+                     const uint16_t *port_be, int lo, int hi, int32_t *failed)
+{
+    struct sockaddr_in sa;
+    long sent = 0;
+    int i, j;
+
+    for (j = 0; j < items; j++) {
+        if (failed)
+            failed[j] = 0;
+        for (i = 0; i < count[j]; i++) {
+            int k = idx[j] ? idx[j][i] : i;
+            if (k < lo || k >= hi)
+                continue;
+            rn_fill_addr(&sa, ip_be[k], port_be[k]);
+            if (sendto((rn_socket)fd, (const char *)data[j], (int)len[j], 0,
+                       (struct sockaddr *)&sa, (rn_socklen)sizeof sa) < 0) {
+                if (failed)
+                    failed[j]++;
+                continue;
+            }
+            sent++;
+        }
+    }
+    return sent;
 }
 
 int rn_recv_batch(intptr_t fd, unsigned char *buf, size_t slot, int max,

@@ -20,6 +20,17 @@ int rn_fanout_send(intptr_t fd, const unsigned char *data, size_t len,
                    const uint32_t *ip_be, const uint16_t *port_be,
                    const int32_t *idx, int n);
 
+/* Send a batch of datagrams, each to those of its destinations whose index k lies in
+ * [lo, hi): item j is data[j] (len[j] bytes) to the destinations 0..count[j]-1 (idx[j]
+ * NULL) or to the count[j] destinations idx[j][0..count[j]-1]. Messages of several items
+ * share one sendmmsg call and leave in item order, so every receiver gets the items in
+ * order; two threads may send disjoint ranges of the same batch concurrently. failed[j]
+ * (when not NULL) gets the number of item j's sends in the range that failed. Returns the
+ * number of datagrams sent. */
+long rn_fanout_batch(intptr_t fd, void **data, const size_t *len, int32_t **idx,
+                     const int32_t *count, int items, const uint32_t *ip_be,
+                     const uint16_t *port_be, int lo, int hi, int32_t *failed);
+
 /* Receive up to max datagrams without blocking into buf (max slots of `slot` bytes).
  * lens[i] is the datagram size, or -1 when it was larger than a slot (truncated).
  * Returns the number received (0 when none is waiting) or a negative errno. */
