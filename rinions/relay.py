@@ -6,7 +6,12 @@ when installed). With the C core built, each group's data port gets its own thre
 waits in ``rn_recv_wait`` (``recvmmsg`` batches) and forwards each datagram to the whole
 group with one ``rn_fanout_send`` (``sendmmsg``); both calls run without the GIL, so the
 kernel work of several groups' fan-outs uses both cores while only ~3 us of Python per
-datagram is serialised. Without the C core every port is a plain asyncio endpoint.
+datagram is serialised. When one receive batch of a big group has enough sends
+(``SPLIT_MIN_SENDS``), the relay logic first decides every datagram's destinations, then
+the sends of the whole batch are split by receiver between the group thread and a helper
+sender thread (``rn_fanout_batch``, both halves without the GIL): one group's fan-out then
+uses both cores, and each receiver still gets its datagrams in order from one thread.
+Without the C core every port is a plain asyncio endpoint.
 
 In-process use (tests, the client's tests)::
 
@@ -49,6 +54,14 @@ DEFAULT_DATALOG_DIR = "/var/anm_server/datalog/"
 SOCKET_BUFFER = 4 * 1024 * 1024  #: receive/send buffer asked for on data ports
 WAIT_MS = 50  #: a data-port thread checks for shutdown this often
 DEFAULT_SPIN_US = 0  #: busy-poll window after traffic (lower latency for CPU), --spin-us
+#: A receive batch whose fan-out has at least this many sends is split by receiver between
+#: the group thread and its helper sender thread. Measured on 2 cores: the handoff breaks
+#: even at about 20 sends (one datagram to 20 receivers); benchmarks/bench_relay.py
+#: forwarded more with 20 than with 48 (which splits only batches of 3+ datagrams), but
+#: splitting single datagrams doubles the delay at moderate load (p50 ~75 -> ~200 us, p99
+#: past 1 ms). 42 splits only batches of 2+ datagrams of a 21-member group, i.e. when a
+#: queue builds: p99 stayed under 1 ms at half rate and throughput reached the C ceiling.
+SPLIT_MIN_SENDS = 42
 
 __all__ = ["RelayServer", "RelayThread", "add_arguments", "main", "run", "serve"]
 
@@ -117,6 +130,23 @@ class NativeDataPort:
         self._ports = ffi.new("uint16_t[]", self._batch)
         self._stop = False
         self._thread = threading.Thread(target=self._serve, name=f"relay-{port}", daemon=True)
+        # split fan-out: sends of one receive batch collected, then sent by two threads
+        self.split_min = SPLIT_MIN_SENDS if os.cpu_count() and os.cpu_count() > 1 else 0
+        self._collect = False
+        self._pending: list[tuple[Any, int, Any, int]] = []
+        self._pending_tables: Any = None
+        self._pending_dests = 0
+        cap = self._batch
+        self._b_data = ffi.new("void *[]", cap)
+        self._b_len = ffi.new("size_t[]", cap)
+        self._b_idx = ffi.new("int32_t *[]", cap)
+        self._b_count = ffi.new("int32_t[]", cap)
+        self._b_failed = (ffi.new("int32_t[]", cap), ffi.new("int32_t[]", cap))
+        self._helper: threading.Thread | None = None
+        self._go = threading.Lock()  # released to hand the helper a job
+        self._done = threading.Lock()  # released by the helper when the job is sent
+        self._job: tuple[Any, ...] | None = None
+        self._job_sent = 0
 
     def attach(self, group: Group) -> None:
         self.group = group
@@ -140,6 +170,9 @@ class NativeDataPort:
                     continue
                 now = monotonic()
                 with lock:
+                    # a big batch: collect its sends, then split them by receiver
+                    collect = self.split_min > 0 and n * group.dests.count >= self.split_min
+                    self._collect = collect
                     try:
                         for i in range(n):
                             size = lens[i]
@@ -151,8 +184,97 @@ class NativeDataPort:
                             group.handle(view[at : at + size], ntohl(ips[i]), ntohs(ports[i]), now)
                     except Exception:  # never let one datagram stop the relay
                         _count_internal_error(group.stats)
+                    finally:
+                        if collect:
+                            self._collect = False
+                            self._flush_guarded(group)
         finally:
+            self._stop_helper()
             self.sock.close()
+
+    # -- split fan-out -----------------------------------------------------------------
+
+    def _flush_guarded(self, group: Group) -> None:
+        try:
+            self._flush()
+        except Exception:
+            _count_internal_error(group.stats)
+
+    def _flush(self) -> None:
+        """Send the collected datagrams of this batch: split by receiver between this
+        thread and the helper when there are enough sends, else in one call."""
+        items = self._pending
+        if not items:
+            return
+        self._pending = []
+        ffi, lib = self._ffi, self._lib
+        b_data, b_len, b_idx, b_count = self._b_data, self._b_len, self._b_idx, self._b_count
+        total = 0
+        for j, (cdata, size, picks, count) in enumerate(items):
+            b_data[j] = cdata
+            b_len[j] = size
+            b_idx[j] = ffi.NULL if picks is None else picks
+            b_count[j] = count
+            total += count
+        k = len(items)
+        ip_c, port_c = self._pending_tables
+        nd = self._pending_dests
+        fa, fb = self._b_failed
+        if total >= self.split_min and nd >= 2 and self._start_helper():
+            mid = (nd + 1) // 2
+            self._job = (self.fd, b_data, b_len, b_idx, b_count, k, ip_c, port_c, mid, nd, fb)
+            self._go.release()
+            sent = lib.rn_fanout_batch(self.fd, b_data, b_len, b_idx, b_count, k, ip_c, port_c,
+                                       0, mid, fa)  # fmt: skip
+            self._done.acquire()
+            sent += self._job_sent
+            split = True
+        else:
+            sent = lib.rn_fanout_batch(self.fd, b_data, b_len, b_idx, b_count, k, ip_c, port_c,
+                                       0, nd, fa)  # fmt: skip
+            split = False
+        if sent < total and self.group is not None:  # fanout() counted them all as sent
+            stats = self.group.stats
+            for j, (_, size, _, _) in enumerate(items):
+                failed = fa[j] + (fb[j] if split else 0)
+                if failed:
+                    stats.datagrams_out -= failed
+                    stats.bytes_out -= failed * size
+                    stats.drops["send_failed"] += failed
+
+    def _start_helper(self) -> bool:
+        if self._helper is None:
+            if self._stop:
+                return False
+            self._go.acquire()
+            self._done.acquire()
+            self._helper = threading.Thread(
+                target=self._help, name=f"relay-{self.port}-send", daemon=True
+            )
+            self._helper.start()
+        return True
+
+    def _help(self) -> None:
+        lib = self._lib
+        while True:
+            self._go.acquire()
+            job = self._job
+            if job is None:
+                return
+            try:
+                self._job_sent = lib.rn_fanout_batch(*job)
+            except Exception:  # pragma: no cover - never leave the group thread waiting
+                self._job_sent = 0
+                log.exception("relay: helper sender failed")
+            self._done.release()
+
+    def _stop_helper(self) -> None:
+        helper = self._helper
+        if helper is not None:
+            self._job = None
+            self._go.release()
+            helper.join(1.0)
+            self._helper = None
 
     def fanout(self, data: bytes | memoryview, dests: Destinations, idx: np.ndarray | None) -> int:
         count = dests.count if idx is None else len(idx)
@@ -165,6 +287,14 @@ class NativeDataPort:
                 ffi.from_buffer("uint32_t[]", dests.ip_be),
                 ffi.from_buffer("uint16_t[]", dests.port_be),
             )
+        if self._collect:  # sent with the rest of the batch (counted as sent; see _flush)
+            pending = self._pending
+            if pending and (tables is not self._pending_tables or len(pending) >= self._batch):
+                self._flush()  # membership changed: earlier datagrams go to the old table
+            self._pending_tables, self._pending_dests = tables, dests.count
+            picks = None if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
+            self._pending.append((ffi.from_buffer(data), len(data), picks, count))
+            return count
         picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
         sent = self._lib.rn_fanout_send(
             self.fd, ffi.from_buffer(data), len(data), tables[0], tables[1], picks, count
@@ -174,6 +304,8 @@ class NativeDataPort:
         return max(sent, 0)
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
+        if self._pending:  # a reply goes out after the datagrams handled before it
+            self._flush()
         with contextlib.suppress(OSError):
             self.sock.sendto(data, (int_to_ip(ip), port))
 
