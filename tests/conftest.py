@@ -42,3 +42,16 @@ def spec_data() -> Path:
     if not SPEC_DATA.is_dir():
         pytest.skip(f"spec data folder not found at {SPEC_DATA}")
     return SPEC_DATA
+
+
+@pytest.fixture(scope="module", params=("c", "python"))
+def codec_engine(request: pytest.FixtureRequest) -> str:
+    """Run a module's tests once with the C wire codec and once with the Python fallback."""
+    from rinions import protocol
+
+    assert request.param in protocol.ENGINES
+    if request.param == "c" and protocol._wire is None:
+        pytest.skip("C codec not built (python csrc/build_ffi.py)")
+    previous = protocol.set_engine(request.param)
+    yield request.param
+    protocol.set_engine(previous)

@@ -20,14 +20,8 @@ KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"
 
 
-@pytest.fixture(autouse=True, scope="module", params=p.ENGINES)
-def engine(request):
-    """Every test here runs with the C codec and with the numpy fallback."""
-    if request.param == "c" and p._wire is None:
-        pytest.skip("C codec not built (python csrc/build_ffi.py)")
-    previous = p.set_engine(request.param)
-    yield request.param
-    p.set_engine(previous)
+#: every test here runs with the C codec and with the Python fallback (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("codec_engine")
 
 names = st.binary(max_size=16).map(lambda b: b.replace(b"\0", b"a"))
 u16 = st.integers(0, 0xFFFF)
