@@ -77,6 +77,12 @@ class Driver(abc.ABC):
         return f"<{type(self).__name__} name={self.name!r} kind={self.kind!r}>"
 
 
+def untracked_frame(timestamp: float, joint_set: str, joints: int) -> SensorFrame:
+    """A frame with no tracked user: zero positions and confidence, ``tracking=False``."""
+    positions, confidence = np.zeros((joints, 3)), np.zeros(joints)
+    return SensorFrame(timestamp, joint_set, positions, confidence, tracking=False)
+
+
 def require_option(driver: Driver, key: str) -> Any:
     """The value of a mandatory option, or a DriverError naming it."""
     value = driver.config.get(key)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rinions.drivers.base import DEVICE, Driver, UserChooser
+from rinions.drivers.base import DEVICE, Driver, UserChooser, untracked_frame
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
 
@@ -154,10 +154,7 @@ class KinectDriver(Driver):
                 distances[tid] = float(joints_of[tid]["Position"][0, 2])
             chosen = self._chooser.choose(distances)
             if chosen is None:
-                yield SensorFrame(
-                    timestamp, V2_JOINT_SET, np.zeros((V2_JOINTS, 3)), np.zeros(V2_JOINTS),
-                    tracking=False,
-                )  # fmt: skip
+                yield untracked_frame(timestamp, V2_JOINT_SET, V2_JOINTS)
                 continue
             joints = joints_of[chosen]
             state = np.clip(joints["TrackingState"], 0, 2)
@@ -186,10 +183,7 @@ class KinectDriver(Driver):
             }  # fmt: skip
             chosen = self._chooser.choose({k: float(s.Position.z) for k, s in skeletons.items()})
             if chosen is None:
-                yield SensorFrame(
-                    timestamp, V1_JOINT_SET, np.zeros((V1_JOINTS, 3)), np.zeros(V1_JOINTS),
-                    tracking=False,
-                )  # fmt: skip
+                yield untracked_frame(timestamp, V1_JOINT_SET, V1_JOINTS)
                 continue
             skeleton = skeletons[chosen]
             points = np.frombuffer(skeleton.SkeletonPositions, dtype="<f4").reshape(-1, 4)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from rinions.drivers.base import DEVICE, Driver, UserChooser, slot_map
+from rinions.drivers.base import DEVICE, Driver, UserChooser, slot_map, untracked_frame
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
 
@@ -194,10 +194,7 @@ class OpenNI2Driver(Driver):
                 yield self._frame(timestamp, chosen, tracked[chosen].skeleton.joints)
 
     def _empty(self, timestamp: float) -> SensorFrame:
-        return SensorFrame(
-            timestamp, JOINT_SET, np.zeros((self._size, 3)), np.zeros(self._size),
-            tracking=False,
-        )  # fmt: skip
+        return untracked_frame(timestamp, JOINT_SET, self._size)
 
     def _frame(self, timestamp: float, user_id: int, joints: Any) -> SensorFrame:
         raw = _joint_records(joints)
