@@ -5,7 +5,7 @@ its own shared-memory namespace; the relay runs in another process. Each client 
 its frames with (client index, frame number) in the root position and notes the
 monotonic time just before ``send_frame``; every receiving client notes the monotonic
 time right after the frame was published in its shared memory (the ``on_frame`` hook runs
-after ``SegmentSet.publish`` returns, so the frame is readable then). CLOCK_MONOTONIC is
+after the seqlocked publish returned, so the frame is readable then). CLOCK_MONOTONIC is
 system-wide, so the two stamps compare across processes.
 
 Two client runs: with the default incoming limit (300 kbit/s: the ALIVE rate request
@@ -13,9 +13,10 @@ asks the relay for about 100 frames/s per receiver, as the original), and asking
 to forward everything (a request above 1000 fps), so each client receives N x F datagrams
 per second: the full fan-out load.
 
-Side by side, the same topology with bare sockets (the same TRANSFER bytes sent; the
-receivers only ``recv`` and stamp, no decoding, no shared memory) shows what the relay,
-loopback and process wake-ups alone cost on this machine.
+The clients use the C receive path (csrc/net_rx.c, the default); a third run uses the
+Python reference path, side by side. The same topology with bare sockets (the same
+TRANSFER bytes sent; the receivers only ``recv`` and stamp, no decoding, no shared memory)
+shows what the relay, loopback and process wake-ups alone cost on this machine.
 
     python benchmarks/bench_e2e.py [--clients 20] [--fps 30] [--seconds 30] [--no-baseline]
 """
@@ -118,7 +119,7 @@ def _pace(index, args, start_at, send) -> tuple[np.ndarray, float]:
     return sent_at, (time.process_time() - cpu0) / (time.monotonic() - wall0)
 
 
-def _client_main(index, args, login_port, start_at, results, max_kbps) -> None:
+def _client_main(index, args, login_port, start_at, results, max_kbps, engine="c") -> None:
     recorder = Recorder(int(args.clients * args.seconds * args.fps * 1.2) + 1000)
     clock = time.monotonic_ns
 
@@ -130,7 +131,7 @@ def _client_main(index, args, login_port, start_at, results, max_kbps) -> None:
         fps=args.fps, max_kbps=max_kbps, regist_wait=0.0,
     )  # fmt: skip
     shm = SegmentSet(f"e2e{os.getpid()}_")
-    client = NetworkClient(config, shm, on_frame=on_frame)
+    client = NetworkClient(config, shm, on_frame=on_frame, engine=engine)
     frame = _frame(index)
 
     def send(n: int) -> None:
@@ -181,7 +182,7 @@ def _bare_main(index, args, login_port, start_at, results, max_kbps) -> None:
     results.put((index, sent_at, *recorder.arrays(), cpu))
 
 
-def _run(target, args, max_kbps) -> tuple[dict, float, dict]:
+def _run(target, args, max_kbps, *extra) -> tuple[dict, float, dict]:
     ctx = mp.get_context("spawn")
     ready, results, stop = ctx.Queue(), ctx.Queue(), ctx.Event()
     relay = ctx.Process(target=_relay_main, args=(ready, stop, results))
@@ -189,7 +190,7 @@ def _run(target, args, max_kbps) -> tuple[dict, float, dict]:
     login_port = ready.get(timeout=30)
     start_at = time.time() + 3.0 + 0.15 * args.clients  # every client joined by then
     members = [
-        ctx.Process(target=target, args=(i, args, login_port, start_at, results, max_kbps))
+        ctx.Process(target=target, args=(i, args, login_port, start_at, results, max_kbps, *extra))
         for i in range(args.clients)
     ]
     for p in members:
@@ -236,10 +237,11 @@ def main() -> None:
     args = parser.parse_args()
 
     rows = [
-        ("client 300kbit/s", _client_main, DEFAULT_MAX_KBPS),
-        ("client all", _client_main, FORWARD_ALL_KBPS),
+        ("client 300kbit/s", _client_main, DEFAULT_MAX_KBPS, "c"),
+        ("client all", _client_main, FORWARD_ALL_KBPS, "c"),
     ]
     if not args.no_baseline:
+        rows.append(("python path all", _client_main, FORWARD_ALL_KBPS, "python"))
         rows.append(("bare sockets all", _bare_main, FORWARD_ALL_KBPS))
     print(f"end-to-end delay, {args.clients} clients x {args.fps:g} fps in one group, loopback, "
           f"{args.seconds:g} s per row (client A send_frame -> readable in client B's SHM)")
@@ -248,9 +250,9 @@ def main() -> None:
     print(f"  {'':16} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'recv %':>7} "
           f"{'CPU/client %':>13} {'relay CPU %':>12}")  # fmt: skip
     results = {}
-    for name, target, kbps in rows:
+    for name, target, kbps, *extra in rows:
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-        outcome, relay_cpu, _ = _run(target, args, kbps)
+        outcome, relay_cpu, _ = _run(target, args, kbps, *extra)
         f = results[name] = _figures(outcome)
         print(f"  {name:16} {f['p50']:8.3f} {f['p99']:8.3f} {f['max']:8.2f} {f['received']:7.2f} "
               f"{f['cpu_mean']:6.1f} (max {f['cpu_max']:.1f}) {100 * relay_cpu:7.1f}"
@@ -259,6 +261,11 @@ def main() -> None:
         verdict = "met" if results[name]["p99"] < 2.0 else "NOT met"
         print(f"  target p99 < 2 ms, {name}: {verdict}")
     client = results["client all"]
+    if "python path all" in results:
+        py = results["python path all"]
+        print(f"  C / Python receive path: p50 x{client['p50'] / py['p50']:.2f}, "
+              f"p99 x{client['p99'] / py['p99']:.2f}, "
+              f"CPU x{client['cpu_mean'] / py['cpu_mean']:.2f}")  # fmt: skip
     if "bare sockets all" in results:
         bare = results["bare sockets all"]
         print(f"  client / bare: p50 x{client['p50'] / bare['p50']:.2f}, "

@@ -29,7 +29,7 @@ from collections import Counter
 
 import numpy as np
 
-from rinions import protocol
+from rinions import client_native, protocol
 from rinions.client_channels import ChannelStore, FrameObserver, RemoteChannels
 from rinions.client_config import ClientConfig
 from rinions.client_pacing import Backoff, FrameRateCap
@@ -56,7 +56,10 @@ from rinions.minute_clock import minute_clock, minute_elapsed
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ClientConfig", "ClientStats", "NetworkClient"]
+__all__ = ["ENGINES", "ClientConfig", "ClientStats", "NetworkClient"]
+
+#: Receive paths: "c" (csrc/net_rx.c, GIL-free) and "python" (the reference).
+ENGINES = ("c", "python")
 
 _RECV_BYTES = 65536
 _SOCKET_BUFFER = 1 << 20
@@ -92,7 +95,9 @@ class NetworkClient:
     ``shm`` is the writable :class:`rinions.shm.SegmentSet` the viewer reads; the client
     owns its network slots and channels 1..21 (and, in ``"net"`` output mode, clears
     local slot 0 while joined). ``on_frame`` is called in the receive thread after each
-    remote frame is published (tests and the end-to-end benchmark use it).
+    remote frame is published (tests and the end-to-end benchmark use it). ``engine``
+    chooses the receive path; by default the C one when the core is built and ``shm`` is
+    a real :class:`rinions.shm.SegmentSet`.
     """
 
     def __init__(
@@ -101,13 +106,25 @@ class NetworkClient:
         shm: ChannelStore,
         *,
         on_frame: FrameObserver | None = None,
+        engine: str | None = None,
     ) -> None:
         self.config = config
         self._shm = shm
         self._uuid_b = config.uuid.encode("ascii")
         self._own_key = self._uuid_b.lower()
         self._drops: Counter = Counter()
-        self._channels = RemoteChannels(shm, self._drops, on_frame=on_frame)
+        if engine is None:
+            engine = "c" if client_native.available(shm) else "python"
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
+        self.engine = engine
+        self._native: client_native.NativeRemoteChannels | None = None
+        if engine == "c":
+            self._native = client_native.NativeRemoteChannels(shm, self._drops, on_frame=on_frame)
+            self._channels: RemoteChannels | client_native.NativeRemoteChannels = self._native
+        else:
+            self._channels = RemoteChannels(shm, self._drops, on_frame=on_frame)
+        self._native_seen = (0, 0)  # C counters (datagrams, bytes) already in self._in
         self._cap = FrameRateCap(config.fps)
         self._backoff = Backoff(config.backoff_initial, config.backoff_max)
         self._encoder = protocol.TransferEncoder()
@@ -134,6 +151,7 @@ class NetworkClient:
         self._last_error: str | None = None
         self._silence = config.effective_silence_timeout
         self._tick = min(0.1, config.keepalive / 4, self._silence / 4)
+        self._tick_ms = max(1, int(self._tick * 1000))
         mask = np.full(JOINT_COUNT, _ALL_BITS if config.send_positions == "all" else _NO_POSITION)
         mask[0] = _ALL_BITS
         self._send_mask = mask.astype(np.uint16)
@@ -248,6 +266,11 @@ class NetworkClient:
         now = time.monotonic()
         out_pps, out_kbps = self._out.rates(now)
         in_pps, in_kbps = self._in.rates(now)
+        drops, malformed = Counter(self._drops), self._malformed
+        if self._native is not None:
+            native = self._native.drop_counts()
+            drops.update(native)
+            malformed += client_native.malformed_count(native)
         return ClientStats(
             state=self._state,
             group=self.config.group,
@@ -263,8 +286,8 @@ class NetworkClient:
             datagrams_received=self._in.total_packets,
             joins=self._joins,
             alives_sent=self._alives_sent,
-            malformed=self._malformed,
-            drops=dict(self._drops),
+            malformed=malformed,
+            drops=dict(drops),
             last_error=self._last_error,
         )
 
@@ -272,20 +295,20 @@ class NetworkClient:
     def _receive_loop(self) -> None:
         sock = self._sock
         assert sock is not None
-        buf, view, clock = self._recv_buf, self._recv_view, time.monotonic
-        _block_with_timeout(sock, self._tick)
+        receive = self._receive_native if self._native is not None else self._receive_python
+        self._prepare_socket(sock)
         while not self._stopping.is_set():
             session = self._session
-            now = clock()
+            now = time.monotonic()
             if session is None:
                 self._rejoin_when_due(now)
-                _block_with_timeout(sock, self._tick)  # join() used Python timeouts
+                self._prepare_socket(sock)  # join() used Python timeouts
                 continue
             self._keep_alive(session, now)
             if self._session is not session:
                 continue
             try:
-                n, source = sock.recvfrom_into(buf)  # one syscall; returns after the tick
+                receive(session, sock)  # returns after a datagram or after the tick
             except (BlockingIOError, TimeoutError, InterruptedError):
                 continue
             except ConnectionRefusedError:  # ICMP after an ALIVE to a port that closed
@@ -294,22 +317,58 @@ class NetworkClient:
                 if not self._stopping.is_set():
                     log.warning("receive failed: %s", exc)
                     self._stopping.wait(self._tick)
-                continue
-            if source != session.data_addr:
-                self._drops["foreign_address"] += 1
-                continue
-            try:
-                self._handle(session, view[:n], clock())
-            except Exception:  # a bug or a closed SHM set must not end reception
-                self._drops["internal_error"] += 1
-                log.exception("network client: error while handling a datagram")
+
+    def _prepare_socket(self, sock: socket.socket) -> None:
+        if self._native is not None:
+            sock.setblocking(False)  # rn_rx_poll waits itself, without the GIL
+        else:
+            _block_with_timeout(sock, self._tick)
+
+    def _receive_python(self, session: Session, sock: socket.socket) -> None:
+        """One datagram (or the tick) through the Python reference path."""
+        n, source = sock.recvfrom_into(self._recv_buf)  # one syscall; returns after the tick
+        if source != session.data_addr:
+            self._drops["foreign_address"] += 1
+            return
+        try:
+            self._handle(session, self._recv_view[:n], time.monotonic())
+        except Exception:  # a bug or a closed SHM set must not end reception
+            self._count_internal_error()
+
+    def _receive_native(self, session: Session, sock: socket.socket) -> None:
+        """Up to one tick in C: TRANSFERs are published there; other commands come back."""
+        native = self._native
+        assert native is not None
+        try:
+            data = native.poll(sock.fileno(), self._tick_ms)
+            now = time.monotonic()
+            self._absorb_native_counters(native, now)
+            if data is not None:
+                self._dispatch(memoryview(data), now)
+        except OSError:
+            raise
+        except Exception:  # an observer's bug or a closed SHM set must not end reception
+            self._count_internal_error()
+
+    def _absorb_native_counters(
+        self, native: client_native.NativeRemoteChannels, now: float
+    ) -> None:
+        """Fold what the C path received since the last look into the rate meter."""
+        counters = native.counters()
+        packets, nbytes = self._native_seen
+        if counters.datagrams != packets:
+            self._in.add(counters.bytes - nbytes, now, packets=counters.datagrams - packets)
+            self._native_seen = (counters.datagrams, counters.bytes)
+            self._last_rx = now
+        if counters.rtt_ms >= 0:
+            self._rtt_ms = int(counters.rtt_ms)
+
+    def _count_internal_error(self) -> None:
+        self._drops["internal_error"] += 1
+        log.exception("network client: error while handling a datagram")
 
     def _handle(self, session: Session, data: memoryview, now: float) -> None:
-        """One datagram from the relay's address.
-
-        TRANSFER (nearly all traffic) reads its few header fields in place, with the
-        formats' offsets, as the relay does; everything else goes through the codec.
-        """
+        """One datagram from the relay's address (Python path): key, then the command."""
         size = len(data)
         if size < HEADER_SIZE:
             self._count_malformed("runt")
@@ -320,6 +379,12 @@ class NetworkClient:
             return
         self._last_rx = now
         self._in.add(size, now)
+        self._dispatch(data, now)
+
+    def _dispatch(self, data: memoryview, now: float) -> None:
+        """A datagram with our key. TRANSFER (nearly all traffic) reads its few header
+        fields in place, with the formats' offsets, as the relay does; everything else goes
+        through the codec."""
         command = data[HDR_OFF_COM]
         try:
             if command == _TRANSFER:
@@ -437,6 +502,8 @@ class NetworkClient:
         self._key_field = session.key.ljust(KEY_LENGTH, b"\0")
         self._key_field_lower = self._key_field.lower()
         self._last_rx = session.joined_at
+        if self._native is not None:
+            self._native.set_session(session.data_addr, session.key, self._uuid_b)
         if self.config.output == "net":
             self._shm.set_local_uuid(None)  # spec 1.6: we see ourselves through the echo
         self._last_error = None

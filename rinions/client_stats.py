@@ -33,13 +33,13 @@ class RateMeter:
         #: average packet size of the last closed window in whole kbit; None before one closed
         self.kbpf: int | None = None
 
-    def add(self, nbytes: int, now: float) -> None:
-        """Count one packet of ``nbytes`` seen at monotonic time ``now``."""
-        self.total_packets += 1
+    def add(self, nbytes: int, now: float, packets: int = 1) -> None:
+        """Count ``packets`` packets of ``nbytes`` in all, seen at monotonic time ``now``."""
+        self.total_packets += packets
         self.total_bytes += nbytes
         if self._start is None:
             self._start = now
-        self._packets += 1
+        self._packets += packets
         self._bytes += nbytes
         elapsed = now - self._start
         if elapsed >= self.window:

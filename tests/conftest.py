@@ -55,3 +55,18 @@ def codec_engine(request: pytest.FixtureRequest) -> str:
     previous = protocol.set_engine(request.param)
     yield request.param
     protocol.set_engine(previous)
+
+
+@pytest.fixture(scope="module", params=("c", "python"))
+def client_engine(request: pytest.FixtureRequest) -> str:
+    """Run a module's client tests once with the C receive path and once with Python's."""
+    from rinions import _native, client_native
+
+    if request.param == "c":
+        if _native.lib is None:
+            pytest.skip("C core not built (python csrc/build_ffi.py)")
+        yield "c"
+        return
+    with pytest.MonkeyPatch.context() as patch:  # a client then picks the Python path
+        patch.setattr(client_native, "available", lambda store: False)
+        yield "python"

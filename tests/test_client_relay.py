@@ -26,6 +26,10 @@ def _relay(login_port: int = 0) -> RelayThread:
     return RelayThread("127.0.0.1", login_port, config=config).start()
 
 
+#: every test here runs with the C receive path and with the Python reference
+pytestmark = pytest.mark.usefixtures("client_engine")
+
+
 @pytest.fixture
 def relay():
     server = _relay()

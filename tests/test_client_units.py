@@ -11,9 +11,10 @@ from conftest import unique_prefix
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rinions import protocol
+from rinions import _native, protocol
 from rinions.client_channels import RemoteChannels
 from rinions.client_config import ClientConfig
+from rinions.client_native import NativeRemoteChannels
 from rinions.client_pacing import Backoff, FrameRateCap
 from rinions.client_stats import ClientStats, RateMeter, rate_request
 from rinions.errors import ConfigError, ProtocolError
@@ -143,15 +144,25 @@ def shm(shm_prefix):
         segments.close()
 
 
+#: the channel rules in Python (the reference) and in C (csrc/net_rx.c): same results
+CHANNEL_ENGINES = [
+    pytest.param(RemoteChannels, id="python"),
+    pytest.param(NativeRemoteChannels, id="c",
+                 marks=pytest.mark.skipif(_native.lib is None, reason="C core not built")),
+]  # fmt: skip
+by_engine = pytest.mark.parametrize("make", CHANNEL_ENGINES)
+
+
 def _decoded(uuid: str, msec: int, seed: float):
     data = transfer(uuid, msec, seed)
     header = protocol.decode_header(data)
     return header, protocol.decode_joints(data, header.num)
 
 
-def test_channels_write_present_records_and_keep_the_rest(shm):
+@by_engine
+def test_channels_write_present_records_and_keep_the_rest(shm, make):
     drops = Counter()
-    channels = RemoteChannels(shm, drops)
+    channels = make(shm, drops)
     uuid = make_uuid()
     h, joints = _decoded(uuid, 100, 0.25)
     assert channels.write(h.uuid, h.msec, joints, now=0.0) == 1
@@ -171,9 +182,10 @@ def test_channels_write_present_records_and_keep_the_rest(shm):
     np.testing.assert_allclose(after.rotations[1], want.rotations[1], atol=1e-7)
 
 
-def test_channels_drop_duplicates_and_reordered_but_resync_after_a_clock_jump(shm):
+@by_engine
+def test_channels_drop_duplicates_and_reordered_but_resync_after_a_clock_jump(shm, make):
     drops = Counter()
-    channels = RemoteChannels(shm, drops, resync_ms=5000, resync_after=1.0)
+    channels = make(shm, drops, resync_ms=5000, resync_after=1.0)
     uuid = make_uuid()
     for msec, seed, now in [(59990, 0.1, 0.0), (20, 0.2, 0.03), (59995, 0.3, 0.04),
                             (20, 0.4, 0.05)]:  # fmt: skip
@@ -186,15 +198,17 @@ def test_channels_drop_duplicates_and_reordered_but_resync_after_a_clock_jump(sh
     assert shm.read_channel(1).positions[0, 0] == pytest.approx(0.7)
 
 
+@by_engine
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.integers(-300, 300), min_size=2, max_size=40))
-def test_channels_never_move_backwards_in_time(offsets):
+def test_channels_never_move_backwards_in_time(make, offsets):
     published: list[int] = []
     with SegmentSet(unique_prefix("tch")) as segments:
+
         def observe(uuid, channel, msec, frame):
             published.append(msec)
 
-        channels = RemoteChannels(segments, Counter(), on_frame=observe)
+        channels = make(segments, Counter(), on_frame=observe)
         uuid = make_uuid()
         for i, offset in enumerate(offsets):  # jittered arrival order around a steady clock
             msec = (59000 + 33 * i + offset) % MINUTE_CLOCK_MODULO
@@ -204,9 +218,10 @@ def test_channels_never_move_backwards_in_time(offsets):
     assert all(step > 0 for step in steps)
 
 
-def test_channels_fill_1_to_21_then_count_the_refused(shm):
+@by_engine
+def test_channels_fill_1_to_21_then_count_the_refused(shm, make):
     drops = Counter()
-    channels = RemoteChannels(shm, drops, retry_full_after=1.0)
+    channels = make(shm, drops, retry_full_after=1.0)
     uuids = [make_uuid() for _ in range(22)]
     for i, uuid in enumerate(uuids):
         h, joints = _decoded(uuid, 10, i / 100)
@@ -221,8 +236,9 @@ def test_channels_fill_1_to_21_then_count_the_refused(shm):
     assert drops["channels_full"] == 2
 
 
-def test_delete_clears_the_slot_and_the_channel(shm):
-    channels = RemoteChannels(shm, Counter())
+@by_engine
+def test_delete_clears_the_slot_and_the_channel(shm, make):
+    channels = make(shm, Counter())
     uuid = make_uuid()
     h, joints = _decoded(uuid, 10, 0.3)
     channels.write(h.uuid, h.msec, joints, now=0.0)
@@ -232,14 +248,67 @@ def test_delete_clears_the_slot_and_the_channel(shm):
     assert channels.channels_in_use == 0
 
 
-def test_bad_uuid_bytes_are_counted_not_written(shm):
+@by_engine
+def test_bad_uuid_bytes_are_counted_not_written(shm, make):
     drops = Counter()
-    channels = RemoteChannels(shm, drops)
+    channels = make(shm, drops)
     h, joints = _decoded(make_uuid(), 10, 0.3)
     assert channels.write(b"\xff" * 36, 10, joints, now=0.0) is None
     assert channels.write(b"short", 10, joints, now=0.0) is None
     assert drops["bad_uuid"] == 2
     assert shm.index_uuids()[1] is None
+
+
+_OPS = st.lists(
+    st.tuples(
+        st.sampled_from(["write", "write", "write", "delete"]),
+        st.integers(0, 3),  # which sender (two channels are free: some get refused)
+        st.booleans(),  # its UUID in upper case
+        st.integers(-400, 400),  # minute-clock step from the last msec
+        st.sampled_from([0.0, 0.01, 0.5, 1.5]),  # time since the last operation
+        st.sampled_from([(0, 1, 2, 4), (4,), (0, 3, 3, 5)]),  # joints in the datagram
+    ),
+    min_size=1,
+    max_size=30,
+)
+
+
+@pytest.mark.skipif(_native.lib is None, reason="C core not built")
+@settings(max_examples=60, deadline=None)
+@given(_OPS)
+def test_c_channel_rules_leave_the_same_shared_memory_as_the_python_reference(ops):
+    uuids = [make_uuid(9000 + i) for i in range(4)]
+    with SegmentSet(unique_prefix("tpy")) as a, SegmentSet(unique_prefix("tc")) as b:
+        for shm in (a, b):  # 19 channels taken by others: 2 left for our 4 senders
+            for channel in range(1, 20):
+                shm.set_uuid(channel, make_uuid(8000 + channel))
+        drops_a, drops_b = Counter(), Counter()
+        ref = RemoteChannels(a, drops_a, resync_ms=5000, resync_after=1.0, retry_full_after=1.0)
+        nat = NativeRemoteChannels(b, drops_b, resync_ms=5000, resync_after=1.0,
+                                   retry_full_after=1.0)  # fmt: skip
+        msec, now = 30000, 0.0
+        for i, (op, who, upper, step, pause, joints) in enumerate(ops):
+            uuid = uuids[who].upper() if upper else uuids[who]
+            now += pause
+            if op == "delete":
+                assert ref.delete(uuid.encode()) == nat.delete(uuid.encode())
+                continue
+            msec = (msec + step) % MINUTE_CLOCK_MODULO
+            frame = pose(i / 40, joints=joints)
+            data = protocol.encode_transfer(b"k" * 16, uuid, 1, msec, frame)
+            decoded = protocol.decode_joints(data, protocol.decode_header(data).num)
+            got = ref.write(uuid.encode(), msec, decoded, now)
+            assert nat.write(uuid.encode(), msec, decoded, now) == got
+        assert drops_a == drops_b
+        assert a.index_uuids() == b.index_uuids()
+        assert ref.channels_in_use == nat.channels_in_use
+        for uuid in uuids:
+            assert ref.channel_of(uuid.upper()) == nat.channel_of(uuid.upper())
+        for channel in range(1, 22):
+            x, y = a.read_channel(channel), b.read_channel(channel)
+            assert np.array_equal(x.flags, y.flags)
+            assert np.array_equal(x.positions, y.positions)
+            assert np.array_equal(x.rotations, y.rotations)
 
 
 # -- the one codec: C engine and fallback agree on what the client receives ---------------

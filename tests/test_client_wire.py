@@ -30,6 +30,9 @@ from rinions.formats import HDR_OFF_NUM, HEADER_SIZE, Command, Flag, Reply
 from rinions.minute_clock import minute_clock, minute_delta
 from rinions.shm import SegmentSet
 
+#: every test here runs with the C receive path and with the Python reference
+pytestmark = pytest.mark.usefixtures("client_engine")
+
 
 @pytest.fixture
 def relay():
@@ -283,3 +286,32 @@ def test_forwarded_transfer_log_is_written_like_transfer(relay, shm_prefix):
         got = shm.read_channel(shm.find_channel(sender))
         np.testing.assert_allclose(got.positions[0], frame.positions[0], atol=1e-7)
         assert client.stats().malformed == 0
+
+
+def test_both_receive_paths_share_one_channel_table_and_the_stats(relay, shm_prefix, client_engine):
+    """TRANSFER (C fast path) and TRANSFER_LOG (handed back) order against each other."""
+    config = quick_config(relay.port, silence_timeout=30.0)
+    sender = make_uuid()
+    with running_client(config, shm_prefix) as (client, shm):
+        assert client.engine == client_engine
+        wait_for(lambda: relay.client_addr is not None)
+        relay.inject(transfer(sender, 500, 0.3))
+        assert wait_for(lambda: shm.find_channel(sender) == 1)
+        older = protocol.encode_transfer(KEY, sender, 9, 400, pose(0.9),
+                                         command=Command.TRANSFER_LOG)  # fmt: skip
+        relay.inject(older[: protocol.decode_header(older).tsz])
+        assert wait_for(lambda: client.stats().drops.get("stale") == 1)
+        assert shm.read_channel(1).positions[0, 0] == pytest.approx(0.3)
+        newer = protocol.encode_transfer(KEY, sender, 9, 600, pose(0.7),
+                                         command=Command.TRANSFER_LOG)  # fmt: skip
+        relay.inject(newer[: protocol.decode_header(newer).tsz])
+        assert wait_for(lambda: shm.read_channel(1).positions[0, 0] == pytest.approx(0.7))
+        relay.inject(transfer(sender, 550, 0.1))  # older than the TRANSFER_LOG
+        assert wait_for(lambda: client.stats().drops.get("stale") == 2)
+        relay.inject(transfer(config.uuid, minute_clock(), 0.2))  # our own echo
+        assert wait_for(lambda: client.stats().rtt_ms is not None)
+        stats = client.stats()
+        assert stats.rtt_ms < 1000 and stats.channels_in_use == 2
+        assert stats.own_channel == shm.find_channel(config.uuid)
+        assert stats.datagrams_received >= 5 and stats.frames_in_per_s > 0
+        assert stats.malformed == 0 and stats.kbps_in > 0

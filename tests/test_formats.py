@@ -78,3 +78,27 @@ def test_other_c_cores_use_the_same_numbers() -> None:
     assert lib.RN_WIRE_JOINT_COUNT == formats.JOINT_COUNT
     assert lib.RN_WIRE_HEADER_SIZE == formats.HEADER_SIZE
     assert lib.RN_WIRE_MAX_RECORD == formats.RESERVED_RECORD_SIZE
+
+
+def test_client_receive_path_uses_the_same_numbers() -> None:
+    """csrc/net_rx.c reads the UDP header by its own offsets: they must be the formats'."""
+    assert lib.RN_RX_KEY_LENGTH == formats.KEY_LENGTH
+    assert lib.RN_RX_UUID_LENGTH == formats.UUID_LENGTH
+    assert lib.RN_RX_REMOTES == formats.LAST_NETWORK_CHANNEL - formats.FIRST_NETWORK_CHANNEL + 1
+    assert lib.RN_RX_SLOT == lib.RN_FANOUT_SLOT  # what the relay forwards fits
+    source = (CSRC / "net_rx.c").read_text()
+    defines = dict(re.findall(r"^#define (RX_\w+) (0x[0-9a-fA-F]+|\d+)", source, re.M))
+    assert int(defines["RX_OFF_COM"]) == formats.HDR_OFF_COM
+    assert int(defines["RX_OFF_MSEC"]) == formats.HDR_OFF_MSEC
+    assert int(defines["RX_OFF_KEY"]) == formats.HDR_OFF_KEY
+    assert int(defines["RX_OFF_UUID"]) == formats.HDR_OFF_UUID
+    assert int(defines["RX_OFF_NUM"]) == formats.HDR_OFF_NUM
+    assert int(defines["RX_TRANSFER"], 0) == formats.Command.TRANSFER
+    assert int(defines["RX_MINUTE"]) == formats.MINUTE_CLOCK_MODULO
+    header = (CSRC / "net_rx.h").read_text()
+    cdef = (CSRC / "net_rx.cdef").read_text()
+    assert set(re.findall(r"^#define (RN_RX_\w+) ", header, re.M)) == set(
+        re.findall(r"^#define (RN_RX_\w+) \.\.\.", cdef, re.M)
+    )
+    for fn in re.findall(r"^\w[\w *]*?\b(rn_rx_\w+)\(", header, re.M):
+        assert fn + "(" in cdef, fn

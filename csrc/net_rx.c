@@ -1,0 +1,547 @@
+/* The network client's receive path; see net_rx.h. */
+#if defined(__linux__) && !defined(_GNU_SOURCE)
+#define _GNU_SOURCE
+#endif
+#if !defined(_WIN32) && !defined(_GNU_SOURCE) && !defined(_POSIX_C_SOURCE)
+#define _POSIX_C_SOURCE 200809L /* clock_gettime under -std=c99 */
+#endif
+
+#include "net_rx.h"
+
+#include <errno.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "fanout.h"
+#include "wire_codec.h"
+
+#ifdef _WIN32
+#include <windows.h>
+#else
+#include <time.h>
+#endif
+
+/* Header offsets (RINIONS_SPEC.md Appendix A; rinions/formats.py HDR_OFF_*). */
+#define RX_OFF_COM 0
+#define RX_OFF_MSEC 2
+#define RX_OFF_KEY 4
+#define RX_OFF_UUID 21
+#define RX_OFF_NUM 60
+#define RX_TRANSFER 0x04
+#define RX_MINUTE 60000
+#define RX_BATCH 32
+#define RX_MAX_RECORDS ((RN_RX_SLOT - RN_WIRE_HEADER_SIZE) / 16)
+
+typedef struct rx_remote {
+    char key[RN_RX_UUID_LENGTH];  /* the UUID field in lower case */
+    char text[RN_RX_UUID_LENGTH + 1]; /* as first seen, for the index */
+    int key_len;
+    int channel; /* 0: slot unused */
+    int last_msec;
+    int64_t last_accepted_ns;
+} rx_remote;
+
+typedef struct rx_refused {
+    char key[RN_RX_UUID_LENGTH];
+    int key_len; /* 0: slot unused */
+    int64_t at_ns;
+} rx_refused;
+
+struct rn_rx {
+    rj_set *shm;
+    int resync_ms;
+    int64_t resync_after_ns, retry_full_after_ns;
+    uint32_t relay_ip;
+    uint16_t relay_port;
+    unsigned char key[RN_RX_KEY_LENGTH]; /* lower case, NUL padded */
+    char own[RN_RX_UUID_LENGTH];
+    int own_len;
+    int observe;
+    rx_remote remotes[RN_RX_REMOTES];
+    rx_refused refused[RN_RX_REFUSED];
+    /* the last frame published */
+    uint16_t flags[RN_WIRE_JOINT_COUNT];
+    double positions[RN_WIRE_JOINT_COUNT * 3];
+    double rotations[RN_WIRE_JOINT_COUNT * 4];
+    int last_channel, last_msec;
+    char last_uuid[RN_RX_UUID_LENGTH + 1];
+    /* decoded records of one datagram */
+    uint16_t numbers[RX_MAX_RECORDS], modes[RX_MAX_RECORDS];
+    double rec_pos[RX_MAX_RECORDS * 3], rec_rot[RX_MAX_RECORDS * 4];
+    /* one receive batch, kept across calls */
+    unsigned char *buf;
+    int32_t lens[RX_BATCH];
+    uint32_t ips[RX_BATCH];
+    uint16_t ports[RX_BATCH];
+    int count, next;
+    rn_rx_counters c;
+};
+
+int64_t rn_rx_now_ns(void)
+{
+#ifdef _WIN32
+    return (int64_t)GetTickCount64() * 1000000;
+#else
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
+#endif
+}
+
+/* Milliseconds within the wall-clock minute (rinions/minute_clock.py). */
+static int rx_minute_clock(void)
+{
+#ifdef _WIN32
+    FILETIME ft;
+    ULARGE_INTEGER t;
+    GetSystemTimeAsFileTime(&ft);
+    t.LowPart = ft.dwLowDateTime;
+    t.HighPart = ft.dwHighDateTime;
+    return (int)((t.QuadPart / 10000) % RX_MINUTE); /* 1601 and 1970 are whole minutes apart */
+#else
+    struct timespec ts;
+    clock_gettime(CLOCK_REALTIME, &ts);
+    return (int)(((int64_t)ts.tv_sec * 1000 + ts.tv_nsec / 1000000) % RX_MINUTE);
+#endif
+}
+
+/* Signed shortest distance later - earlier on the minute circle (minute_delta). */
+static int rx_minute_delta(int later, int earlier)
+{
+    int d = (later - earlier + RX_MINUTE / 2) % RX_MINUTE;
+    if (d < 0)
+        d += RX_MINUTE;
+    return d - RX_MINUTE / 2;
+}
+
+static char rx_lower(char ch)
+{
+    return (ch >= 'A' && ch <= 'Z') ? (char)(ch - 'A' + 'a') : ch;
+}
+
+/* The UUID field cut at its first NUL, lower-cased into key; returns its length. */
+static int rx_key(const char *uuid, size_t len, char *key)
+{
+    int n = 0;
+    while ((size_t)n < len && n < RN_RX_UUID_LENGTH && uuid[n] != '\0') {
+        key[n] = rx_lower(uuid[n]);
+        n++;
+    }
+    return n;
+}
+
+static rx_remote *rx_find(const rn_rx *rx, const char *key, int len)
+{
+    int i;
+    for (i = 0; i < RN_RX_REMOTES; i++) {
+        const rx_remote *r = &rx->remotes[i];
+        if (r->channel != 0 && r->key_len == len && memcmp(r->key, key, (size_t)len) == 0)
+            return (rx_remote *)r;
+    }
+    return NULL;
+}
+
+static rx_refused *rx_find_refused(const rn_rx *rx, const char *key, int len)
+{
+    int i;
+    for (i = 0; i < RN_RX_REFUSED; i++) {
+        const rx_refused *r = &rx->refused[i];
+        if (r->key_len == len && memcmp(r->key, key, (size_t)len) == 0)
+            return (rx_refused *)r;
+    }
+    return NULL;
+}
+
+static void rx_remember_refused(rn_rx *rx, const char *key, int len, int64_t now)
+{
+    rx_refused *slot = rx_find_refused(rx, key, len);
+    int i;
+    if (slot == NULL) { /* a free slot, else the oldest */
+        slot = &rx->refused[0];
+        for (i = 0; i < RN_RX_REFUSED && slot->key_len != 0; i++) {
+            rx_refused *r = &rx->refused[i];
+            if (r->key_len == 0 || r->at_ns < slot->at_ns)
+                slot = r;
+        }
+    }
+    memcpy(slot->key, key, (size_t)len);
+    slot->key_len = len;
+    slot->at_ns = now;
+}
+
+/* Printable ASCII of the UUID length (client_channels._text). */
+static int rx_valid_text(const char *uuid, int len)
+{
+    int i;
+    if (len != RN_RX_UUID_LENGTH)
+        return 0;
+    for (i = 0; i < len; i++)
+        if ((unsigned char)uuid[i] < 0x20 || (unsigned char)uuid[i] > 0x7e)
+            return 0;
+    return 1;
+}
+
+static int rx_is_newer(const rn_rx *rx, const rx_remote *r, int msec, int64_t now)
+{
+    int step = rx_minute_delta(msec, r->last_msec);
+    if (step > 0)
+        return 1;
+    return step < -rx->resync_ms || now - r->last_accepted_ns > rx->resync_after_ns;
+}
+
+/* A new remote's channel; the scratch frame is its first frame. NULL with *code set. */
+static rx_remote *rx_allocate(rn_rx *rx, const char *key, int len, const char *uuid, int msec,
+                              int64_t now, int *code)
+{
+    rx_refused *refused = rx_find_refused(rx, key, len);
+    char text[RN_RX_UUID_LENGTH + 1];
+    rx_remote *slot = NULL;
+    int i, ch;
+
+    if (refused != NULL && now - refused->at_ns < rx->retry_full_after_ns) {
+        *code = RN_RX_CHANNELS_FULL;
+        return NULL;
+    }
+    if (!rx_valid_text(uuid, len)) {
+        *code = RN_RX_BAD_UUID;
+        return NULL;
+    }
+    memcpy(text, uuid, (size_t)len);
+    text[len] = '\0';
+    ch = rj_allocate_channel_with(rx->shm, text, rx->flags, rx->positions, rx->rotations);
+    if (ch == RJ_EFULL) {
+        rx_remember_refused(rx, key, len, now);
+        *code = RN_RX_CHANNELS_FULL;
+        return NULL;
+    }
+    if (ch == RJ_EUUID) {
+        *code = RN_RX_BAD_UUID;
+        return NULL;
+    }
+    if (ch < 0) {
+        *code = RN_RX_SHM_ERROR;
+        return NULL;
+    }
+    for (i = 0; i < RN_RX_REMOTES; i++) {
+        rx_remote *r = &rx->remotes[i];
+        if (r->channel == ch) { /* an entry whose slot someone else cleared */
+            slot = r;
+            break;
+        }
+        if (r->channel == 0 && slot == NULL)
+            slot = r;
+    }
+    if (slot == NULL) { /* cannot happen: at most 21 network channels */
+        *code = RN_RX_SHM_ERROR;
+        return NULL;
+    }
+    if (refused != NULL)
+        refused->key_len = 0;
+    memcpy(slot->key, key, (size_t)len);
+    slot->key_len = len;
+    memcpy(slot->text, text, sizeof text);
+    slot->channel = ch;
+    slot->last_msec = msec;
+    slot->last_accepted_ns = now;
+    return slot;
+}
+
+/* The shared rule of rn_rx_write and TRANSFER: records k < count are in rx's arrays. */
+static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int msec,
+                            const uint16_t *numbers, const uint16_t *modes,
+                            const double *positions, const double *rotations, int count,
+                            int64_t now)
+{
+    char key[RN_RX_UUID_LENGTH];
+    int len = rx_key(uuid, uuid_len, key);
+    rx_remote *remote = rx_find(rx, key, len);
+    int k, code = 0;
+
+    if (count <= 0)
+        return RN_RX_EMPTY;
+    if (remote != NULL && !rx_is_newer(rx, remote, msec, now))
+        return RN_RX_STALE;
+    memset(rx->flags, 0, sizeof rx->flags);
+    for (k = 0; k < count; k++) { /* a repeated joint ends as its last record says */
+        int j = numbers[k];
+        if (j >= RN_WIRE_JOINT_COUNT) /* rn_wire_decode_joints never yields one */
+            continue;
+        rx->flags[j] = modes[k];
+        memcpy(&rx->positions[3 * j], &positions[3 * k], 3 * sizeof(double));
+        memcpy(&rx->rotations[4 * j], &rotations[4 * k], 4 * sizeof(double));
+    }
+    if (remote == NULL) {
+        remote = rx_allocate(rx, key, len, uuid, msec, now, &code);
+        if (remote == NULL)
+            return code;
+    }
+    remote->last_msec = msec;
+    remote->last_accepted_ns = now;
+    if (rj_publish(rx->shm, remote->channel, rx->flags, rx->positions, rx->rotations) < 0)
+        return RN_RX_SHM_ERROR;
+    rx->last_channel = remote->channel;
+    rx->last_msec = msec;
+    memcpy(rx->last_uuid, remote->text, sizeof rx->last_uuid);
+    return remote->channel;
+}
+
+int rn_rx_create(rn_rx **out, rj_set *shm, int resync_ms, int64_t resync_after_ns,
+                 int64_t retry_full_after_ns)
+{
+    rn_rx *rx;
+    if (out == NULL || shm == NULL)
+        return RJ_EINVAL;
+    *out = NULL;
+    rx = (rn_rx *)calloc(1, sizeof *rx);
+    if (rx == NULL)
+        return RJ_ESYS;
+    rx->buf = (unsigned char *)malloc((size_t)RX_BATCH * RN_RX_SLOT);
+    if (rx->buf == NULL) {
+        free(rx);
+        return RJ_ESYS;
+    }
+    rx->shm = shm;
+    rx->resync_ms = resync_ms;
+    rx->resync_after_ns = resync_after_ns;
+    rx->retry_full_after_ns = retry_full_after_ns;
+    rx->c.rtt_ms = -1;
+    *out = rx;
+    return RJ_OK;
+}
+
+void rn_rx_destroy(rn_rx *rx)
+{
+    if (rx == NULL)
+        return;
+    free(rx->buf);
+    free(rx);
+}
+
+int rn_rx_set_session(rn_rx *rx, uint32_t relay_ip_be, uint16_t relay_port_be,
+                      const char *key, size_t key_len, const char *own_uuid, size_t uuid_len)
+{
+    size_t i;
+    if (rx == NULL || key == NULL || own_uuid == NULL || key_len > RN_RX_KEY_LENGTH)
+        return RJ_EINVAL;
+    rx->relay_ip = relay_ip_be;
+    rx->relay_port = relay_port_be;
+    memset(rx->key, 0, sizeof rx->key);
+    for (i = 0; i < key_len; i++)
+        rx->key[i] = (unsigned char)rx_lower(key[i]);
+    rx->own_len = rx_key(own_uuid, uuid_len, rx->own);
+    rx->count = rx->next = 0; /* datagrams of an earlier session are not ours */
+    return RJ_OK;
+}
+
+void rn_rx_observe(rn_rx *rx, int on)
+{
+    if (rx != NULL)
+        rx->observe = on != 0;
+}
+
+static int rx_key_matches(const rn_rx *rx, const unsigned char *field)
+{
+    int i;
+    for (i = 0; i < RN_RX_KEY_LENGTH; i++)
+        if ((unsigned char)rx_lower((char)field[i]) != rx->key[i])
+            return 0;
+    return 1;
+}
+
+static void rx_count_decode_error(rn_rx_counters *c, int code)
+{
+    switch (code) {
+    case RN_WIRE_E_NUM_TOO_LARGE: c->num_too_large++; break;
+    case RN_WIRE_E_RECORD_PAST_END: c->record_past_end++; break;
+    case RN_WIRE_E_BAD_MODE: c->bad_mode++; break;
+    case RN_WIRE_E_BAD_JOINT: c->bad_joint++; break;
+    case RN_WIRE_E_NON_FINITE: c->non_finite++; break;
+    default: c->runt++; break;
+    }
+}
+
+/* One received datagram: RN_RX_IDLE when handled here, else what rn_rx_poll returns. */
+static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *out_len)
+{
+    const unsigned char *d = rx->buf + (size_t)i * RN_RX_SLOT;
+    int32_t len = rx->lens[i];
+    rn_rx_counters *c = &rx->c;
+    int64_t now;
+    const char *uuid;
+    int msec, num, count, own, r;
+    char key[RN_RX_UUID_LENGTH];
+
+    if (rx->ips[i] != rx->relay_ip || rx->ports[i] != rx->relay_port) {
+        c->foreign_address++;
+        return RN_RX_IDLE;
+    }
+    if (len < 0) {
+        c->too_long++;
+        return RN_RX_IDLE;
+    }
+    if (len < RN_WIRE_HEADER_SIZE) {
+        c->runt++;
+        return RN_RX_IDLE;
+    }
+    if (!rx_key_matches(rx, d + RX_OFF_KEY)) {
+        c->wrong_key++;
+        return RN_RX_IDLE;
+    }
+    now = rn_rx_now_ns();
+    c->datagrams++;
+    c->bytes += len;
+    c->last_rx_ns = now;
+    if (d[RX_OFF_COM] != RX_TRANSFER) {
+        if (out == NULL || cap < (size_t)len)
+            return RN_RX_IDLE;
+        memcpy(out, d, (size_t)len);
+        *out_len = len;
+        return RN_RX_OTHER;
+    }
+    msec = (d[RX_OFF_MSEC] << 8) | d[RX_OFF_MSEC + 1];
+    num = (d[RX_OFF_NUM] << 8) | d[RX_OFF_NUM + 1];
+    count = rn_wire_decode_joints(d, (size_t)len, num, RX_MAX_RECORDS, rx->numbers, rx->modes,
+                                  rx->rec_pos, rx->rec_rot);
+    if (count < 0) {
+        rx_count_decode_error(c, count);
+        return RN_RX_IDLE;
+    }
+    if (count == 0) {
+        c->empty++;
+        return RN_RX_IDLE;
+    }
+    uuid = (const char *)d + RX_OFF_UUID;
+    own = rx_key(uuid, RN_RX_UUID_LENGTH, key);
+    if (own == rx->own_len && memcmp(key, rx->own, (size_t)own) == 0)
+        c->rtt_ms = ((rx_minute_clock() - msec) % RX_MINUTE + RX_MINUTE) % RX_MINUTE;
+    r = rx_write_records(rx, uuid, RN_RX_UUID_LENGTH, msec, rx->numbers, rx->modes,
+                         rx->rec_pos, rx->rec_rot, count, now);
+    switch (r) {
+    case RN_RX_STALE: c->stale++; return RN_RX_IDLE;
+    case RN_RX_CHANNELS_FULL: c->channels_full++; return RN_RX_IDLE;
+    case RN_RX_BAD_UUID: c->bad_uuid++; return RN_RX_IDLE;
+    case RN_RX_SHM_ERROR: c->shm_error++; return RN_RX_IDLE;
+    default: break;
+    }
+    c->published++;
+    return rx->observe ? RN_RX_PUBLISHED : RN_RX_IDLE;
+}
+
+int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_t cap,
+               int32_t *out_len)
+{
+    int64_t deadline;
+    if (rx == NULL)
+        return -EINVAL;
+    deadline = rn_rx_now_ns() + (int64_t)(timeout_ms > 0 ? timeout_ms : 0) * 1000000;
+    for (;;) {
+        int64_t left;
+        int r;
+        while (rx->next < rx->count) {
+            r = rx_handle(rx, rx->next++, out, cap, out_len);
+            if (r != RN_RX_IDLE)
+                return r;
+        }
+        rx->count = rx->next = 0;
+        left = deadline - rn_rx_now_ns();
+        if (left <= 0)
+            return RN_RX_IDLE;
+        r = rn_recv_wait(fd, rx->buf, RN_RX_SLOT, RX_BATCH, rx->lens, rx->ips, rx->ports, 0,
+                         (int)((left + 999999) / 1000000));
+        if (r == -ECONNREFUSED || r == -EINTR)
+            continue; /* ICMP after an ALIVE to a closed port: nothing lost */
+        if (r < 0)
+            return r;
+        rx->count = r;
+    }
+}
+
+int rn_rx_write(rn_rx *rx, const char *uuid, size_t uuid_len, int msec,
+                const uint16_t *numbers, const uint16_t *modes, const double *positions,
+                const double *rotations, int count, int64_t now_ns)
+{
+    if (rx == NULL || uuid == NULL || (count > 0 && (numbers == NULL || modes == NULL ||
+                                                     positions == NULL || rotations == NULL)))
+        return RN_RX_SHM_ERROR;
+    return rx_write_records(rx, uuid, uuid_len, msec, numbers, modes, positions, rotations,
+                            count, now_ns);
+}
+
+int rn_rx_delete(rn_rx *rx, const char *uuid, size_t uuid_len)
+{
+    char key[RN_RX_UUID_LENGTH], text[RN_RX_UUID_LENGTH + 1];
+    int len, ch;
+    rx_remote *remote;
+    rx_refused *refused;
+
+    if (rx == NULL || uuid == NULL)
+        return RJ_EINVAL;
+    len = rx_key(uuid, uuid_len, key);
+    refused = rx_find_refused(rx, key, len);
+    if (refused != NULL)
+        refused->key_len = 0;
+    remote = rx_find(rx, key, len);
+    if (remote != NULL) {
+        memcpy(text, remote->text, sizeof text);
+        remote->channel = 0;
+    } else {
+        int n = rx_key(uuid, uuid_len, text); /* lower case: the index compares without case */
+        if (!rx_valid_text(uuid, n))
+            return 0;
+        memcpy(text, uuid, (size_t)n);
+        text[n] = '\0';
+    }
+    ch = rj_release_uuid(rx->shm, text);
+    return ch == RJ_ENOTFOUND ? 0 : ch;
+}
+
+int rn_rx_clear(rn_rx *rx)
+{
+    if (rx == NULL)
+        return RJ_EINVAL;
+    memset(rx->remotes, 0, sizeof rx->remotes);
+    memset(rx->refused, 0, sizeof rx->refused);
+    rx->last_channel = 0;
+    return rj_clear_network(rx->shm);
+}
+
+int rn_rx_channel_of(const rn_rx *rx, const char *uuid, size_t uuid_len)
+{
+    char key[RN_RX_UUID_LENGTH];
+    const rx_remote *remote;
+    if (rx == NULL || uuid == NULL)
+        return 0;
+    remote = rx_find(rx, key, rx_key(uuid, uuid_len, key));
+    return remote == NULL ? 0 : remote->channel;
+}
+
+int rn_rx_channels_in_use(const rn_rx *rx)
+{
+    int i, n = 0;
+    if (rx == NULL)
+        return 0;
+    for (i = 0; i < RN_RX_REMOTES; i++)
+        n += rx->remotes[i].channel != 0;
+    return n;
+}
+
+void rn_rx_get_counters(const rn_rx *rx, rn_rx_counters *out)
+{
+    if (rx != NULL && out != NULL)
+        *out = rx->c;
+}
+
+int rn_rx_last(const rn_rx *rx, char *uuid_out, int *msec)
+{
+    if (rx == NULL)
+        return 0;
+    if (uuid_out != NULL)
+        memcpy(uuid_out, rx->last_uuid, sizeof rx->last_uuid);
+    if (msec != NULL)
+        *msec = rx->last_msec;
+    return rx->last_channel;
+}
+
+uint16_t *rn_rx_scratch_flags(rn_rx *rx) { return rx == NULL ? NULL : rx->flags; }
+double *rn_rx_scratch_positions(rn_rx *rx) { return rx == NULL ? NULL : rx->positions; }
+double *rn_rx_scratch_rotations(rn_rx *rx) { return rx == NULL ? NULL : rx->rotations; }

@@ -1,0 +1,193 @@
+"""The client's C receive path (csrc/net_rx.c) on its own: what it handles, hands back, counts."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from client_support import KEY, make_uuid, pose, transfer
+
+from rinions import _native, protocol
+from rinions.formats import Command
+from rinions.minute_clock import minute_clock
+from rinions.shm import SegmentSet
+
+CSRC = Path(__file__).resolve().parents[1] / "csrc"
+pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
+
+
+@pytest.fixture
+def rig(shm_prefix):
+    """A receive path on a socket, a 'relay' socket that may talk to it, and a stranger."""
+    from rinions.client_native import NativeRemoteChannels
+
+    shm = SegmentSet(shm_prefix)
+    seen: list[tuple[str, int, int, float]] = []
+    rx = NativeRemoteChannels(
+        shm, Counter(), on_frame=lambda u, ch, ms, f: seen.append((u, ch, ms, f.positions[0, 0]))
+    )
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.bind(("127.0.0.1", 0))
+    client.setblocking(False)
+    relay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    relay.bind(("127.0.0.1", 0))
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    own = make_uuid()
+    rx.set_session(relay.getsockname(), KEY, own.encode())
+    to = client.getsockname()
+
+    def poll_all(timeout_ms: int = 50) -> list[bytes]:
+        """Poll until a quiet timeout; the datagrams handed back."""
+        handed = []
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            before = rx.counters().datagrams + _drops(rx)
+            data = rx.poll(client.fileno(), timeout_ms)
+            if data is not None:
+                handed.append(data)
+            elif rx.counters().datagrams + _drops(rx) == before:
+                break
+        return handed
+
+    yield rx, shm, seen, (lambda d: relay.sendto(d, to)), (lambda d: stranger.sendto(d, to)), \
+        poll_all, own  # fmt: skip
+    for s in (client, relay, stranger):
+        s.close()
+    shm.close()
+
+
+def _drops(rx) -> int:
+    return sum(rx.drop_counts().values())
+
+
+def test_transfers_are_published_in_c_and_other_commands_handed_back(rig):
+    rx, shm, seen, send, _, poll_all, _ = rig
+    sender = make_uuid()
+    send(transfer(sender, 100, 0.25))
+    send(protocol.server_delete(KEY, sender))
+    send(transfer(sender, 200, 0.5))
+    handed = poll_all()
+    assert [protocol.decode_header(d).command for d in handed] == [Command.DELETE]
+    assert [(u, ch, ms) for u, ch, ms, _ in seen] == [(sender, 1, 100), (sender, 1, 200)]
+    got, want = shm.read_channel(1), pose(0.5)
+    assert np.array_equal(got.flags, want.flags)
+    np.testing.assert_allclose(got.positions[0], want.positions[0], atol=1e-7)  # root only
+    np.testing.assert_allclose(got.rotations[want.valid], want.rotations[want.valid], atol=1e-7)
+    counters = rx.counters()
+    assert (counters.datagrams, counters.published) == (3, 2)
+    assert counters.bytes == sum(len(d) for d in (transfer(sender, 1, 0.1),) * 2) + len(handed[0])
+    assert counters.last_rx_ns > 0
+
+
+def test_every_bad_datagram_is_counted_by_reason_and_touches_nothing(rig):
+    rx, shm, seen, send, stranger, poll_all, _ = rig
+    sender = make_uuid()
+    good = transfer(sender, 100, 0.25)
+    send(good)
+    poll_all()
+    before = shm.read_channel(1)
+    stranger(transfer(sender, 200, 0.9))  # right key, wrong address
+    send(transfer(sender, 200, 0.9, key=b"NotTheKeyAtAll!!"))
+    send(good[:40])  # runt
+    send(good + b"\0" * 3000)  # larger than any slot
+    bad_joint = bytearray(good)
+    bad_joint[66] = 40
+    send(bytes(bad_joint))
+    send(good[:-3])  # record past the end
+    nan = bytearray(good)
+    nan[68:72] = np.float32("nan").tobytes()
+    send(bytes(nan))
+    send(good)  # a duplicate: stale
+    empty = bytearray(good[:64])
+    empty[60:62] = b"\0\0"
+    send(bytes(empty))
+    assert poll_all() == []
+    assert rx.drop_counts() == Counter({
+        "foreign_address": 1, "wrong_key": 1, "malformed:runt": 1, "malformed:too_long": 1,
+        "malformed:bad_joint": 1, "malformed:record_past_end": 1,
+        "malformed:non_finite": 1, "stale": 1, "empty": 1,
+    })  # fmt: skip
+    after = shm.read_channel(1)
+    assert np.array_equal(after.positions, before.positions)
+    assert np.array_equal(after.rotations, before.rotations)
+    assert len(seen) == 1
+
+
+def test_own_echo_gives_the_round_trip_and_the_key_ignores_case(rig):
+    rx, shm, _, send, _, poll_all, own = rig
+    assert rx.counters().rtt_ms == -1
+    send(transfer(own.upper(), (minute_clock() - 25) % 60000, 0.1, key=KEY.swapcase()))
+    poll_all()
+    assert 20 <= rx.counters().rtt_ms < 1000
+    assert rx.channel_of(own) == 1 and shm.find_channel(own) == 1
+
+
+def test_a_full_table_is_counted_and_a_new_session_drops_the_old_relay(rig, shm_prefix):
+    rx, shm, _, send, stranger, poll_all, _ = rig
+    uuids = [make_uuid() for _ in range(22)]
+    for i, uuid in enumerate(uuids):
+        send(transfer(uuid, 10, i / 100))
+    poll_all()
+    assert shm.index_uuids()[1:] == uuids[:21]
+    assert rx.channels_in_use == 21 and rx.drop_counts()["channels_full"] == 1
+    rx.set_session(("127.0.0.1", 9), KEY, make_uuid().encode())  # the relay moved
+    send(transfer(uuids[0], 20, 0.7))
+    poll_all()
+    assert rx.drop_counts()["foreign_address"] == 1
+    rx.clear()
+    assert rx.channels_in_use == 0 and shm.index_uuids()[1:] == [None] * 21
+
+
+def test_poll_waits_its_timeout_and_reports_socket_errors(rig):
+    rx, *_ = rig
+    quiet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    quiet.bind(("127.0.0.1", 0))
+    quiet.setblocking(False)
+    started = time.monotonic()
+    assert rx.poll(quiet.fileno(), 120) is None
+    assert 0.1 <= time.monotonic() - started < 1.0
+    fd = quiet.fileno()
+    quiet.close()
+    with pytest.raises(OSError):
+        rx.poll(fd, 10)
+
+
+def test_icmp_refusals_do_not_end_the_receive(rig):
+    """An ALIVE to a closed port brings ECONNREFUSED on the next receive: not an error."""
+    rx, *_ = rig
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    closed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    closed.bind(("127.0.0.1", 0))
+    dead = closed.getsockname()
+    closed.close()
+    s.connect(dead)  # Linux reports ICMP errors on connected sockets
+    s.send(b"x" * 64)
+    time.sleep(0.05)
+    s.setblocking(False)
+    assert rx.poll(s.fileno(), 20) is None
+    s.close()
+
+
+@pytest.mark.parametrize(
+    ("compiler", "flags"),
+    [
+        ("cc", ["-D_GNU_SOURCE"]),
+        ("cc", ["-U__linux__"]),
+        ("x86_64-w64-mingw32-gcc", []),
+    ],
+)
+def test_receive_path_compiles_cleanly_everywhere(compiler, flags, tmp_path):
+    tool = shutil.which(compiler) or (shutil.which("gcc") if compiler == "cc" else None)
+    if tool is None:
+        pytest.skip(f"{compiler} not installed")
+    cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
+           "-c", str(CSRC / "net_rx.c"), "-o", str(tmp_path / "net_rx.o")]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
