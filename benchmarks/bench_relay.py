@@ -10,7 +10,10 @@ and the forwarding delay p50/p99 (feeder send -> last receiver) at half that rat
 Receivers other than the timed one are not drained (their kernel queues drop once full);
 that costs the forwarder the same as delivery and is the same for both forwarders.
 
-Usage: python benchmarks/bench_relay.py [--quick]
+Usage: python benchmarks/bench_relay.py [--quick] [--compare-split SENDS] [--delay-at RATE]
+
+``--compare-split 42`` runs a second relay with ``--split-min 42`` side by side (same
+ramp, same delay runs, alternating), to choose the split threshold.
 """
 
 from __future__ import annotations
@@ -155,7 +158,7 @@ def drain(sock: socket.socket) -> None:
 class Relay:
     """``python -m rinions.relay`` in a child process; counters via SIGUSR1."""
 
-    def __init__(self, native: bool, spin_us: int = 0) -> None:
+    def __init__(self, native: bool, spin_us: int = 0, split_min: int | None = None) -> None:
         self.login_port = free_port()
         low = 30000 + os.getpid() % 20000
         args = [sys.executable, "-m", "rinions.relay", "-p", str(self.login_port),
@@ -163,6 +166,8 @@ class Relay:
         if not native:
             args.append("--no-native")
         args += ["--spin-us", str(spin_us)]
+        if split_min is not None:
+            args += ["--split-min", str(split_min)]
         self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)  # fmt: skip
         pin(self.proc.pid, FORWARDER_CPUS)
@@ -273,6 +278,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short steps")
     parser.add_argument("--no-native", action="store_true", help="relay without the C core")
+    parser.add_argument("--delay-at", type=float, metavar="RATE",
+                        help="skip the ramp: only the delays at RATE TRANSFERs/s in")
+    parser.add_argument("--repeats", type=int, default=REPEATS, help="delay runs per forwarder")
+    parser.add_argument("--compare-split", type=int, action="append", default=[],
+                        metavar="SENDS", help="also run a relay with --split-min SENDS")
     args = parser.parse_args()
     seconds = 0.5 if args.quick else 1.5
     rates = [1000.0 * k for k in range(2, 80)]
@@ -284,21 +294,30 @@ def main() -> int:
     print(f"{RECEIVERS} receivers, 504-byte TRANSFERs, {seconds} s per rate step")
 
     cpkts = packets(b"K" * 16, b"0" * 36, dests[0][1])
-    relay = Relay(native=not args.no_native)
+    relays = {"relay": Relay(native=not args.no_native)}
+    for sends in args.compare_split:
+        relays[f"split {sends}"] = Relay(native=not args.no_native, split_min=sends)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        key, port = join_group(relay, receivers)
-        pkts = packets(key, f"{0:036d}".encode(), dests[0][1])
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        targets = {}
+        for name, relay in relays.items():
+            key, port = join_group(relay, receivers)
+            targets[name] = (relay, port, packets(key, f"{0:036d}".encode(), dests[0][1]))
 
-        def relay_step(rate: float, count: int) -> tuple[int, int, float]:
-            before = relay.stats()
-            achieved = feed(tx, (HOST, port), pkts, rate, count)
-            time.sleep(0.3)
-            after = relay.stats()
-            for r in receivers:
-                drain(r)
-            return (after["datagrams_in"] - before["datagrams_in"],
-                    after["datagrams_out"] - before["datagrams_out"], achieved)  # fmt: skip
+        def relay_step(name: str):
+            relay, port, pkts = targets[name]
+
+            def step(rate: float, count: int) -> tuple[int, int, float]:
+                before = relay.stats()
+                achieved = feed(tx, (HOST, port), pkts, rate, count)
+                time.sleep(0.3)
+                after = relay.stats()
+                for r in receivers:
+                    drain(r)
+                return (after["datagrams_in"] - before["datagrams_in"],
+                        after["datagrams_out"] - before["datagrams_out"], achieved)  # fmt: skip
+
+            return step
 
         def c_step(rate: float, count: int) -> tuple[int, int, float]:
             result = c_forwarder_step(dests, count, rate, cpkts)
@@ -306,41 +325,56 @@ def main() -> int:
                 drain(r)
             return result
 
+        steps = {name: relay_step(name) for name in relays}
+        steps["C"] = c_step
         print(f"relay: {'sendmmsg' if not args.no_native else 'python'} fan-out;"
               " C: rn_forward_loop (recvmmsg + sendmmsg)")  # fmt: skip
-        best = ramp({"relay": relay_step, "C": c_step}, rates, seconds)
-        (r_rate, r_fwd), (c_rate, c_fwd) = best["relay"], best["C"]
+        if args.delay_at:  # warm up every forwarder (an idle VM's cores start slow), no ramp
+            for _ in range(3):
+                for step in steps.values():
+                    step(args.delay_at * 1.5, int(args.delay_at * 1.5 * seconds))
+            best = {name: (2 * args.delay_at, 0.0) for name in steps}
+        else:
+            best = ramp(steps, rates, seconds)
 
-        half = max(r_rate / 2, 500.0)
+        half = max(best["relay"][0] / 2, 500.0)
         count = min(int(half * 2.0), 60000)
         timed = receivers[-1]  # the last one of the fan-out: the longest delay
-        relay_runs, c_runs = [], []
-        for _ in range(REPEATS):  # alternate: machine noise hits both alike
-            relay_runs.append(measure_delay(timed, (HOST, port), pkts, half, count))
-            drain(timed)
+        runs: dict[str, list] = {name: [] for name in steps}
+        for _ in range(args.repeats):  # alternate: machine noise hits every forwarder alike
+            for name, (_, port, pkts) in targets.items():
+                runs[name].append(measure_delay(timed, (HOST, port), pkts, half, count))
+                drain(timed)
             proc, cport = start_c_forwarder(dests, count)
-            c_runs.append(measure_delay(timed, (HOST, cport), cpkts, half, count))
+            runs["C"].append(measure_delay(timed, (HOST, cport), cpkts, half, count))
             proc.wait(10)
             drain(timed)
     finally:
-        relay.close()
-    p50, p99 = (float(np.median([run[k] for run in relay_runs])) for k in (0, 1))
-    c50, c99 = (float(np.median([run[k] for run in c_runs])) for k in (0, 1))
-    timed_n = min(run[2] for run in relay_runs)
+        for relay in relays.values():
+            relay.close()
+    names = list(steps)
+    p50 = {n: float(np.median([run[0] for run in runs[n]])) for n in names}
+    p99 = {n: float(np.median([run[1] for run in runs[n]])) for n in names}
+    timed_n = min(run[2] for run in runs["relay"])
 
     print()
-    print(f"{'':34}{'relay':>14}{'C ceiling':>14}{'ratio':>8}")
-    ratio = r_fwd / c_fwd if c_fwd else float("nan")
-    print(f"{'forwarded datagrams/s (lossless)':34}{r_fwd:14.0f}{c_fwd:14.0f}{ratio:8.2f}")
-    print(f"{'input TRANSFERs/s (lossless)':34}{r_rate:14.0f}{c_rate:14.0f}")
-    print(f"{'delay p50 at half rate, us':34}{p50:14.0f}{c50:14.0f}")
-    print(f"{'delay p99 at half rate, us':34}{p99:14.0f}{c99:14.0f}")
-    runs = ", ".join(f"{r[1]:.0f}/{c[1]:.0f}" for r, c in zip(relay_runs, c_runs))
+    print(f"{'':34}" + "".join(f"{n:>14}" for n in names) + f"{'relay/C':>9}")
+    fwd = {n: best[n][1] for n in names}
+    ratio = fwd["relay"] / fwd["C"] if fwd["C"] else float("nan")
+    if not args.delay_at:
+        print(f"{'forwarded datagrams/s (lossless)':34}" + "".join(f"{fwd[n]:14.0f}" for n in names)
+              + f"{ratio:9.2f}")  # fmt: skip
+        print(f"{'input TRANSFERs/s (lossless)':34}"
+              + "".join(f"{best[n][0]:14.0f}" for n in names))  # fmt: skip
+    print(f"{'delay p50 at half rate, us':34}" + "".join(f"{p50[n]:14.0f}" for n in names))
+    print(f"{'delay p99 at half rate, us':34}" + "".join(f"{p99[n]:14.0f}" for n in names))
+    per_run = "; ".join(f"{n}: " + "/".join(f"{r[1]:.0f}" for r in runs[n]) for n in names)
     print(f"(half rate = {half:.0f} TRANSFERs/s in, {timed_n}/{count} timed at the last receiver;"
-          f" median of {REPEATS} runs, p99 relay/C per run: {runs} us)")  # fmt: skip
-    print(f"targets: >= 400000/s {'met' if r_fwd >= 400000 else 'NOT met'}, "
-          f">= 0.7x C {'met' if ratio >= 0.7 else 'NOT met'}, "
-          f"p99 < 1 ms {'met' if p99 < 1000 else 'NOT met'}")  # fmt: skip
+          f" median of {args.repeats} runs; p99 per run, us: {per_run})")  # fmt: skip
+    if not args.delay_at:
+        print(f"targets: >= 400000/s {'met' if fwd['relay'] >= 400000 else 'NOT met'}, "
+              f">= 0.7x C {'met' if ratio >= 0.7 else 'NOT met'}, "
+              f"p99 < 1 ms {'met' if p99['relay'] < 1000 else 'NOT met'}")  # fmt: skip
     return 0
 
 

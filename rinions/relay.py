@@ -3,15 +3,16 @@
 The protocol itself lives in :mod:`rinions.relay_state` (sans-I/O); this module only moves
 datagrams. One process serves every group. The login port runs on an asyncio loop (uvloop
 when installed). With the C core built, each group's data port gets its own thread that
-waits in ``rn_recv_wait`` (``recvmmsg`` batches) and forwards each datagram to the whole
-group with one ``rn_fanout_send`` (``sendmmsg``); both calls run without the GIL, so the
-kernel work of several groups' fan-outs uses both cores while only ~3 us of Python per
-datagram is serialised. When one receive batch of a big group has enough sends
-(``SPLIT_MIN_SENDS``), the relay logic first decides every datagram's destinations, then
-the sends of the whole batch are split by receiver between the group thread and a helper
-sender thread (``rn_fanout_batch``, both halves without the GIL): one group's fan-out then
-uses both cores, and each receiver still gets its datagrams in order from one thread.
-Without the C core every port is a plain asyncio endpoint.
+waits in ``rn_recv_wait`` (``recvmmsg`` batches, without the GIL). A good TRANSFER, nearly
+all traffic, is then forwarded by the C fast path (``rn_relay_transfers``: key, sender and
+UUID check, rate limits, one ``sendmmsg`` to the group) with no Python per datagram; any
+other datagram stops the fast path and goes to the relay logic, in arrival order. Several
+groups' threads use both cores. When one receive batch of a big group holds enough sends
+(``SPLIT_MIN_SENDS``: a backlog built up), the relay logic decides every datagram's
+destinations, then the sends of the whole batch are split by receiver between the group
+thread and a helper sender thread (``rn_fanout_batch``, both halves without the GIL): one
+group's fan-out then uses both cores, and each receiver still gets its datagrams in order
+from one thread. Without the C core every port is a plain asyncio endpoint.
 
 In-process use (tests, the client's tests)::
 
@@ -45,6 +46,7 @@ import numpy as np
 from rinions import __version__, _native
 from rinions.datalog import DataLog
 from rinions.errors import ConfigError, RinionsError
+from rinions.formats import KEY_LENGTH
 from rinions.relay_config import DEFAULT_CONFIG_FILE, RelayConfig, ip_to_int
 from rinions.relay_state import Destinations, Group, RelayCore, Stats, int_to_ip
 
@@ -55,13 +57,14 @@ SOCKET_BUFFER = 4 * 1024 * 1024  #: receive/send buffer asked for on data ports
 WAIT_MS = 50  #: a data-port thread checks for shutdown this often
 DEFAULT_SPIN_US = 0  #: busy-poll window after traffic (lower latency for CPU), --spin-us
 #: A receive batch whose fan-out has at least this many sends is split by receiver between
-#: the group thread and its helper sender thread. Measured on 2 cores: the handoff breaks
-#: even at about 20 sends (one datagram to 20 receivers); benchmarks/bench_relay.py
-#: forwarded more with 20 than with 48 (which splits only batches of 3+ datagrams), but
-#: splitting single datagrams doubles the delay at moderate load (p50 ~75 -> ~200 us, p99
-#: past 1 ms). 42 splits only batches of 2+ datagrams of a 21-member group, i.e. when a
-#: queue builds: p99 stayed under 1 ms at half rate and throughput reached the C ceiling.
-SPLIT_MIN_SENDS = 42
+#: the group thread and its helper sender thread. Waking the helper costs tens to hundreds
+#: of microseconds on a virtual machine, and that delay lands on half the receivers: with
+#: 42 (batches of 2+ datagrams of a 21-member group) benchmarks/bench_relay.py measured a
+#: p99 of 0.7-1.2 ms at half rate, against ~0.1 ms without splitting on a quiet machine.
+#: 336 (16 datagrams of a 21-member group, ~0.5 ms of sends) splits only a real backlog,
+#: where halving the work outweighs the wake-up, and still forwarded 1.1x the
+#: single-threaded C ceiling at full rate.
+SPLIT_MIN_SENDS = 336
 
 __all__ = ["RelayServer", "RelayThread", "add_arguments", "main", "run", "serve"]
 
@@ -131,7 +134,7 @@ class NativeDataPort:
         self._stop = False
         self._thread = threading.Thread(target=self._serve, name=f"relay-{port}", daemon=True)
         # split fan-out: sends of one receive batch collected, then sent by two threads
-        self.split_min = SPLIT_MIN_SENDS if os.cpu_count() and os.cpu_count() > 1 else 0
+        self.split_min = server.split_min if os.cpu_count() and os.cpu_count() > 1 else 0
         self._collect = False
         self._pending: list[tuple[Any, int, Any, int]] = []
         self._pending_tables: Any = None
@@ -147,6 +150,7 @@ class NativeDataPort:
         self._done = threading.Lock()  # released by the helper when the job is sent
         self._job: tuple[Any, ...] | None = None
         self._job_sent = 0
+        self._fast: tuple[Any, ...] | None = None  # C view of the group tables
 
     def attach(self, group: Group) -> None:
         self.group = group
@@ -155,9 +159,9 @@ class NativeDataPort:
     def _serve(self) -> None:
         group = self.group
         assert group is not None
-        lib, slot, view, batch = self._lib, self._slot, self._view, self._batch
+        lib, slot, batch = self._lib, self._slot, self._batch
         lens, ips, ports, buf, fd = self._lens, self._ips, self._ports, self._buf, self.fd
-        ntohl, ntohs, monotonic = socket.ntohl, socket.ntohs, time.monotonic
+        monotonic = time.monotonic
         spin, wait_ms = self.server.spin_us, WAIT_MS
         lock = group.lock
         try:
@@ -170,27 +174,95 @@ class NativeDataPort:
                     continue
                 now = monotonic()
                 with lock:
-                    # a big batch: collect its sends, then split them by receiver
-                    collect = self.split_min > 0 and n * group.dests.count >= self.split_min
-                    self._collect = collect
-                    try:
-                        for i in range(n):
-                            size = lens[i]
-                            if size < 0:
-                                group.stats.datagrams_in += 1
-                                group.drop("oversize", ntohl(ips[i]))
-                                continue
-                            at = i * slot
-                            group.handle(view[at : at + size], ntohl(ips[i]), ntohs(ports[i]), now)
-                    except Exception:  # never let one datagram stop the relay
-                        _count_internal_error(group.stats)
-                    finally:
-                        if collect:
-                            self._collect = False
-                            self._flush_guarded(group)
+                    self._handle_batch(group, n, now)
         finally:
             self._stop_helper()
             self.sock.close()
+
+    def _handle_batch(self, group: Group, n: int, now: float) -> None:
+        """The n datagrams in the receive buffers, in order (the caller holds the lock).
+
+        Good TRANSFERs go through the C fast path; every other datagram through the relay
+        logic. A big batch instead has all its sends collected and split by receiver.
+        """
+        lens, ips, ports, view, slot = self._lens, self._ips, self._ports, self._view, self._slot
+        collect = self.split_min > 0 and n * group.dests.count >= self.split_min
+        self._collect = collect
+        try:
+            i = 0
+            while i < n:
+                if not collect:  # TRANSFERs in C until one needs the relay logic
+                    i = self._fast_path(group, i, n, now)
+                    if i >= n:
+                        break
+                size = lens[i]
+                if size < 0:
+                    group.stats.datagrams_in += 1
+                    group.drop("oversize", socket.ntohl(ips[i]))
+                else:
+                    at = i * slot
+                    data = view[at : at + size]
+                    group.handle(data, socket.ntohl(ips[i]), socket.ntohs(ports[i]), now)
+                i += 1
+        except Exception:  # never let one datagram stop the relay
+            _count_internal_error(group.stats)
+        finally:
+            if collect:
+                self._collect = False
+                self._flush_guarded(group)
+
+    # -- TRANSFER fast path ---------------------------------------------------------------
+
+    def _fast_path(self, group: Group, start: int, n: int, now: float) -> int:
+        """Forward datagrams start.. in C (``rn_relay_transfers``) while they are good
+        TRANSFERs; returns the index of the first one the relay logic must handle."""
+        g = self._fast_tables(group)
+        if g is None:
+            return start
+        g.throttled = group.throttled
+        g.last_activity = group.last_activity
+        end = self._lib.rn_relay_transfers(self.fd, g, self._buf, self._slot, self._lens,
+                                           self._ips, self._ports, start, n, now)  # fmt: skip
+        if end > start:
+            stats = group.stats
+            stats.datagrams_in += g.datagrams_in
+            stats.bytes_in += g.bytes_in
+            stats.datagrams_out += g.datagrams_out
+            stats.bytes_out += g.bytes_out
+            if g.send_failed:
+                stats.drops["send_failed"] += g.send_failed
+            g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
+            group.last_activity = g.last_activity
+        return end
+
+    def _fast_tables(self, group: Group) -> Any:
+        """The C view of the group's tables, rebuilt when membership replaced an array."""
+        dests = group.dests
+        arrays = (dests.ip_be, group.last_seen, group.period, group.due)
+        cache = self._fast
+        if cache is not None and all(a is b for a, b in zip(cache[0], arrays)):
+            return cache[1]
+        if dests.count == 0 or len(group.key) != KEY_LENGTH:
+            self._fast = None
+            return None
+        ffi = self._ffi
+        keep = (
+            ffi.from_buffer(group.key),
+            ffi.from_buffer("uint32_t[]", dests.ip_be),
+            ffi.from_buffer("uint16_t[]", dests.port_be),
+            ffi.from_buffer(dests.uuid_fields),
+            ffi.from_buffer(dests.uuid_keys),
+            ffi.from_buffer("double[]", group.period),
+            ffi.from_buffer("double[]", group.last_seen),
+            ffi.from_buffer("double[]", group.due),
+            ffi.new("int32_t[]", dests.count),
+        )
+        g = ffi.new("rn_relay_group *")
+        g.key, g.ip_be, g.port_be, g.uuid_field, g.uuid_key = keep[:5]
+        g.period, g.last_seen, g.due, g.picks = keep[5:]
+        g.members = dests.count
+        self._fast = (arrays, g, keep)
+        return g
 
     # -- split fan-out -----------------------------------------------------------------
 
@@ -415,10 +487,16 @@ class RelayServer:
     """A running relay on the current event loop; create it with :func:`serve`."""
 
     def __init__(
-        self, config: RelayConfig, *, native: bool | None = None, spin_us: int = DEFAULT_SPIN_US
+        self,
+        config: RelayConfig,
+        *,
+        native: bool | None = None,
+        spin_us: int = DEFAULT_SPIN_US,
+        split_min: int | None = None,
     ) -> None:
         self.config = config
         self.spin_us = spin_us
+        self.split_min = max(0, SPLIT_MIN_SENDS if split_min is None else split_min)
         self.loop = asyncio.get_running_loop()
         use_native = _native.lib is not None if native is None else native
         if use_native and not hasattr(_native.lib, "rn_recv_batch"):
@@ -517,14 +595,17 @@ async def serve(
     config: RelayConfig | None = None,
     native: bool | None = None,
     spin_us: int = DEFAULT_SPIN_US,
+    split_min: int | None = None,
 ) -> RelayServer:
     """Start a relay on the running loop; ``host``/``login_port`` override ``config``.
 
     ``native`` forces the C fan-out on (True) or off (False); default: use it if built.
     ``spin_us`` lets data-port threads busy-poll that long after traffic before sleeping.
+    ``split_min``: sends of one receive batch from which they are split between two
+    threads (0: never; default ``SPLIT_MIN_SENDS``).
     """
     cfg = replace(config or RelayConfig(), bind=host, login_port=login_port)
-    server = RelayServer(cfg, native=native, spin_us=spin_us)
+    server = RelayServer(cfg, native=native, spin_us=spin_us, split_min=split_min)
     await server._start()
     return server
 
@@ -657,6 +738,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--spin-us", type=int, default=DEFAULT_SPIN_US, metavar="US",
         help="busy-poll a data port this long after traffic (lower delay, more CPU)",
     )  # fmt: skip
+    parser.add_argument(
+        "--split-min", type=int, default=SPLIT_MIN_SENDS, metavar="SENDS",
+        help="split a receive batch's fan-out between two threads from this many sends "
+             f"(0: never; default {SPLIT_MIN_SENDS})",
+    )  # fmt: skip
 
 
 def config_from_args(args: argparse.Namespace) -> RelayConfig:
@@ -702,7 +788,7 @@ def _drop_privileges(user: str) -> None:
 async def _serve_until_signalled(args: argparse.Namespace, config: RelayConfig) -> int:
     server = await serve(config.bind, config.login_port, config=config,
                          native=False if args.no_native else None,
-                         spin_us=args.spin_us)  # fmt: skip
+                         spin_us=args.spin_us, split_min=args.split_min)  # fmt: skip
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -163,6 +163,10 @@ class Destinations:
         self.ip_be = np.zeros(0, np.uint32)  #: network-order IPv4 (as the C sockaddr wants)
         self.port_be = np.zeros(0, np.uint16)  #: network-order ports
         self.addresses: list[tuple[str, int]] = []  #: for the pure-Python path
+        #: members x 36 bytes: UUID fields as registered, and their keys (_uuid_key, NUL
+        #: padded), for the C TRANSFER fast path's sender check
+        self.uuid_fields = b""
+        self.uuid_keys = b""
         self.count = 0
         self.native: object = None  #: the I/O layer's cached view of the arrays
 
@@ -171,6 +175,10 @@ class Destinations:
         ports = np.array([m.nat_port for m in members], np.uint16)
         self.ip_be = ips.byteswap() if np.little_endian else ips
         self.port_be = ports.byteswap() if np.little_endian else ports
+        self.uuid_fields = b"".join(m.uuid_field.ljust(UUID_LENGTH, b"\0") for m in members)
+        self.uuid_keys = b"".join(
+            _uuid_key(m.uuid_field).ljust(UUID_LENGTH, b"\0") for m in members
+        )
         self.addresses = [(m.ip_text, m.nat_port) for m in members]
         self.count = len(members)
         self.native = None

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import shutil
 import socket
-import subprocess
 import time
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +15,6 @@ from rinions.formats import Command
 from rinions.minute_clock import minute_clock
 from rinions.shm import SegmentSet
 
-CSRC = Path(__file__).resolve().parents[1] / "csrc"
 pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 
 
@@ -173,21 +169,3 @@ def test_icmp_refusals_do_not_end_the_receive(rig):
     s.setblocking(False)
     assert rx.poll(s.fileno(), 20) is None
     s.close()
-
-
-@pytest.mark.parametrize(
-    ("compiler", "flags"),
-    [
-        ("cc", ["-D_GNU_SOURCE"]),
-        ("cc", ["-U__linux__"]),
-        ("x86_64-w64-mingw32-gcc", []),
-    ],
-)
-def test_receive_path_compiles_cleanly_everywhere(compiler, flags, tmp_path):
-    tool = shutil.which(compiler) or (shutil.which("gcc") if compiler == "cc" else None)
-    if tool is None:
-        pytest.skip(f"{compiler} not installed")
-    cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
-           "-c", str(CSRC / "net_rx.c"), "-o", str(tmp_path / "net_rx.o")]  # fmt: skip
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr

@@ -102,3 +102,17 @@ def test_client_receive_path_uses_the_same_numbers() -> None:
     )
     for fn in re.findall(r"^\w[\w *]*?\b(rn_rx_\w+)\(", header, re.M):
         assert fn + "(" in cdef, fn
+
+
+def test_relay_fast_path_uses_the_same_numbers() -> None:
+    """csrc/relay_path.c reads the UDP header by its own offsets: they must be the formats'."""
+    assert lib.RN_RELAY_KEY_LENGTH == formats.KEY_LENGTH
+    assert lib.RN_RELAY_UUID_LENGTH == formats.UUID_LENGTH
+    source = (CSRC / "relay_path.c").read_text()
+    defines = dict(re.findall(r"^#define (RP_\w+) (0x[0-9a-fA-F]+|\d+)", source, re.M))
+    assert int(defines["RP_OFF_COM"]) == formats.HDR_OFF_COM
+    assert int(defines["RP_OFF_KEY"]) == formats.HDR_OFF_KEY
+    assert int(defines["RP_OFF_UUID"]) == formats.HDR_OFF_UUID
+    assert int(defines["RP_OFF_PORT"]) == formats.HDR_OFF_PORT
+    assert int(defines["RP_HEADER_SIZE"]) == formats.HEADER_SIZE
+    assert int(defines["RP_TRANSFER"], 0) == formats.Command.TRANSFER

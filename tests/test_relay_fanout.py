@@ -81,6 +81,7 @@ def test_recv_batch_reports_sources_and_truncation():
     rx.close()
 
 
+@pytest.mark.parametrize("source", ["fanout.c", "relay_path.c", "net_rx.c"])
 @pytest.mark.parametrize(
     ("compiler", "flags"),
     [
@@ -89,11 +90,13 @@ def test_recv_batch_reports_sources_and_truncation():
         ("x86_64-w64-mingw32-gcc", []),  # Windows
     ],
 )
-def test_fanout_compiles_cleanly_everywhere(compiler, flags, tmp_path):
+def test_network_c_cores_compile_cleanly_everywhere(compiler, flags, source, tmp_path):
+    """The relay's fan-out and fast path and the client's receive path: no Python, and
+    warning-free on every platform branch."""
     tool = shutil.which(compiler) or (shutil.which("gcc") if compiler == "cc" else None)
     if tool is None:
         pytest.skip(f"{compiler} not installed")
-    cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-c",
-           str(CSRC / "fanout.c"), "-o", str(tmp_path / "fanout.o")]  # fmt: skip
+    cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
+           "-c", str(CSRC / source), "-o", str(tmp_path / "out.o")]  # fmt: skip
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

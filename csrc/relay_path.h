@@ -1,0 +1,48 @@
+/* The relay's TRANSFER fast path (rinions/relay.py), without Python.
+ *
+ * Plain C99, no Python. The relay logic lives in rinions/relay_state.py (sans-I/O); this
+ * file repeats only its rule for the one datagram that is nearly all traffic: a TRANSFER
+ * with the group's key from a registrant (source address and header port) whose UUID
+ * matches is forwarded unchanged to every registrant whose rate limit allows it, and the
+ * sender's last-seen time is refreshed. Anything else stops the fast path and goes to the
+ * Python logic, in arrival order, so a REGIST or LOGOUT takes effect for the datagrams
+ * after it exactly as there. The tables are the group's own arrays (numpy); the caller
+ * holds the group's lock while the fast path runs.
+ */
+#ifndef RINIONS_RELAY_PATH_H
+#define RINIONS_RELAY_PATH_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define RN_RELAY_KEY_LENGTH 16
+#define RN_RELAY_UUID_LENGTH 36
+
+typedef struct rn_relay_group {
+    /* the group (read) */
+    const unsigned char *key; /* the 16-byte key field, compared exactly */
+    int members;
+    const uint32_t *ip_be;           /* member source IPv4 = destination, network order */
+    const uint16_t *port_be;         /* member NAT port = destination = header port */
+    const unsigned char *uuid_field; /* members x 36: the UUID fields as registered */
+    const unsigned char *uuid_key;   /* members x 36: up to the NUL, lower case, NUL padded */
+    const double *period;            /* seconds between forwards per receiver (0: all) */
+    int throttled;                   /* any period > 0 */
+    /* the group (written) */
+    double *last_seen; /* per member: refreshed by its TRANSFERs */
+    double *due;       /* per member: next time a forward to it is allowed */
+    int32_t *picks;    /* members scratch entries */
+    double last_activity;
+    /* counters, added to (the caller folds them into its Stats and zeroes them) */
+    int64_t datagrams_in, bytes_in, datagrams_out, bytes_out, send_failed;
+} rn_relay_group;
+
+/* Handle datagrams start..count-1 of a receive batch (rn_recv_batch's buf, slot, lens,
+ * ip_be, port_be) through the fast path at time now, forwarding from socket fd. Returns
+ * the index of the first datagram the fast path does not handle (count when it handled
+ * them all); that one and the rest are the caller's. */
+int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf, size_t slot,
+                       const int32_t *lens, const uint32_t *ip_be, const uint16_t *port_be,
+                       int start, int count, double now);
+
+#endif
