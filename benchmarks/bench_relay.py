@@ -39,7 +39,7 @@ from rinions.formats import Flag  # noqa: E402
 from rinions.frame import PoseFrame  # noqa: E402
 
 RECEIVERS = 21
-REPEATS = 3  #: delay runs per forwarder (the median is printed)
+REPEATS = 5  #: delay runs per forwarder (the median is printed)
 HOST = "127.0.0.1"
 ROT15 = [0, 1, 2, 3, 4, 10, 11, 12, 13, 15, 16, 17, 18, 20, 21]
 

@@ -86,15 +86,13 @@ def test_client_receive_path_uses_the_same_numbers() -> None:
     assert lib.RN_RX_UUID_LENGTH == formats.UUID_LENGTH
     assert lib.RN_RX_REMOTES == formats.LAST_NETWORK_CHANNEL - formats.FIRST_NETWORK_CHANNEL + 1
     assert lib.RN_RX_SLOT == lib.RN_FANOUT_SLOT  # what the relay forwards fits
-    source = (CSRC / "net_rx.c").read_text()
-    defines = dict(re.findall(r"^#define (RX_\w+) (0x[0-9a-fA-F]+|\d+)", source, re.M))
-    assert int(defines["RX_OFF_COM"]) == formats.HDR_OFF_COM
-    assert int(defines["RX_OFF_MSEC"]) == formats.HDR_OFF_MSEC
-    assert int(defines["RX_OFF_KEY"]) == formats.HDR_OFF_KEY
-    assert int(defines["RX_OFF_UUID"]) == formats.HDR_OFF_UUID
-    assert int(defines["RX_OFF_NUM"]) == formats.HDR_OFF_NUM
-    assert int(defines["RX_TRANSFER"], 0) == formats.Command.TRANSFER
-    assert int(defines["RX_MINUTE"]) == formats.MINUTE_CLOCK_MODULO
+    defines = _private_defines("net_rx.c", "RX_")
+    assert defines == {
+        "RX_OFF_COM": formats.HDR_OFF_COM, "RX_OFF_MSEC": formats.HDR_OFF_MSEC,
+        "RX_OFF_KEY": formats.HDR_OFF_KEY, "RX_OFF_UUID": formats.HDR_OFF_UUID,
+        "RX_OFF_NUM": formats.HDR_OFF_NUM, "RX_TRANSFER": formats.Command.TRANSFER,
+        "RX_MINUTE": formats.MINUTE_CLOCK_MODULO, "RX_BATCH": defines["RX_BATCH"],
+    }  # fmt: skip
     header = (CSRC / "net_rx.h").read_text()
     cdef = (CSRC / "net_rx.cdef").read_text()
     assert set(re.findall(r"^#define (RN_RX_\w+) ", header, re.M)) == set(
@@ -108,11 +106,15 @@ def test_relay_fast_path_uses_the_same_numbers() -> None:
     """csrc/relay_path.c reads the UDP header by its own offsets: they must be the formats'."""
     assert lib.RN_RELAY_KEY_LENGTH == formats.KEY_LENGTH
     assert lib.RN_RELAY_UUID_LENGTH == formats.UUID_LENGTH
-    source = (CSRC / "relay_path.c").read_text()
-    defines = dict(re.findall(r"^#define (RP_\w+) (0x[0-9a-fA-F]+|\d+)", source, re.M))
-    assert int(defines["RP_OFF_COM"]) == formats.HDR_OFF_COM
-    assert int(defines["RP_OFF_KEY"]) == formats.HDR_OFF_KEY
-    assert int(defines["RP_OFF_UUID"]) == formats.HDR_OFF_UUID
-    assert int(defines["RP_OFF_PORT"]) == formats.HDR_OFF_PORT
-    assert int(defines["RP_HEADER_SIZE"]) == formats.HEADER_SIZE
-    assert int(defines["RP_TRANSFER"], 0) == formats.Command.TRANSFER
+    assert _private_defines("relay_path.c", "RP_") == {
+        "RP_OFF_COM": formats.HDR_OFF_COM, "RP_OFF_KEY": formats.HDR_OFF_KEY,
+        "RP_OFF_UUID": formats.HDR_OFF_UUID, "RP_OFF_PORT": formats.HDR_OFF_PORT,
+        "RP_HEADER_SIZE": formats.HEADER_SIZE, "RP_TRANSFER": formats.Command.TRANSFER,
+    }  # fmt: skip
+
+
+def _private_defines(source: str, prefix: str) -> dict[str, int]:
+    """A C file's own numeric #defines with ``prefix`` (header offsets it repeats)."""
+    text = (CSRC / source).read_text()
+    found = re.findall(rf"^#define ({prefix}\w+) (0x[0-9a-fA-F]+|\d+)\b", text, re.M)
+    return {name: int(value, 0) for name, value in found}
