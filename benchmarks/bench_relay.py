@@ -10,10 +10,10 @@ and the forwarding delay p50/p99 (feeder send -> last receiver) at half that rat
 Receivers other than the timed one are not drained (their kernel queues drop once full);
 that costs the forwarder the same as delivery and is the same for both forwarders.
 
-Usage: python benchmarks/bench_relay.py [--quick] [--compare-split SENDS] [--delay-at RATE]
+Usage: python benchmarks/bench_relay.py [--quick] [--compare OPTIONS] [--delay-at RATE]
 
-``--compare-split 42`` runs a second relay with ``--split-min 42`` side by side (same
-ramp, same delay runs, alternating), to choose the split threshold.
+``--compare '--split-min 42'`` runs a second relay with those options side by side (same
+ramp, same delay runs, alternating), e.g. to choose the split threshold or spin window.
 """
 
 from __future__ import annotations
@@ -158,16 +158,14 @@ def drain(sock: socket.socket) -> None:
 class Relay:
     """``python -m rinions.relay`` in a child process; counters via SIGUSR1."""
 
-    def __init__(self, native: bool, spin_us: int = 0, split_min: int | None = None) -> None:
+    def __init__(self, native: bool, extra: list[str] | None = None) -> None:
         self.login_port = free_port()
         low = 30000 + os.getpid() % 20000
         args = [sys.executable, "-m", "rinions.relay", "-p", str(self.login_port),
                 "--bind", HOST, "--min-port", str(low), "--max-port", str(low + 50)]  # fmt: skip
         if not native:
             args.append("--no-native")
-        args += ["--spin-us", str(spin_us)]
-        if split_min is not None:
-            args += ["--split-min", str(split_min)]
+        args += extra or []
         self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)  # fmt: skip
         pin(self.proc.pid, FORWARDER_CPUS)
@@ -233,6 +231,22 @@ def c_forwarder_step(dests: list[tuple[str, int]], count: int, rate: float, pkts
     return received, sent, achieved
 
 
+def cpu_ticks() -> tuple[int, int]:
+    """(all, stolen) CPU ticks of this machine so far (Linux /proc/stat; zeros elsewhere)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return sum(fields[:8]), fields[7] if len(fields) > 7 else 0
+
+
+def steal_share(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Percent of CPU time the hypervisor took from this VM between two cpu_ticks()."""
+    total = after[0] - before[0]
+    return 100.0 * (after[1] - before[1]) / total if total > 0 else float("nan")
+
+
 def measure_delay(timed: socket.socket, dest: tuple[str, int], pkts, rate: float,
                   count: int) -> tuple[float, float, int]:  # fmt: skip
     """p50/p99 (us) from the feeder's send to the timed receiver's arrival."""
@@ -281,8 +295,8 @@ def main() -> int:
     parser.add_argument("--delay-at", type=float, metavar="RATE",
                         help="skip the ramp: only the delays at RATE TRANSFERs/s in")
     parser.add_argument("--repeats", type=int, default=REPEATS, help="delay runs per forwarder")
-    parser.add_argument("--compare-split", type=int, action="append", default=[],
-                        metavar="SENDS", help="also run a relay with --split-min SENDS")
+    parser.add_argument("--compare", action="append", default=[], metavar="OPTIONS",
+                        help="also run a relay with these options, e.g. '--split-min 42'")
     args = parser.parse_args()
     seconds = 0.5 if args.quick else 1.5
     rates = [1000.0 * k for k in range(2, 80)]
@@ -295,8 +309,8 @@ def main() -> int:
 
     cpkts = packets(b"K" * 16, b"0" * 36, dests[0][1])
     relays = {"relay": Relay(native=not args.no_native)}
-    for sends in args.compare_split:
-        relays[f"split {sends}"] = Relay(native=not args.no_native, split_min=sends)
+    for options in args.compare:
+        relays[options.strip("- ")] = Relay(native=not args.no_native, extra=options.split())
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         targets = {}
@@ -341,6 +355,7 @@ def main() -> int:
         count = min(int(half * 2.0), 60000)
         timed = receivers[-1]  # the last one of the fan-out: the longest delay
         runs: dict[str, list] = {name: [] for name in steps}
+        ticks = cpu_ticks()
         for _ in range(args.repeats):  # alternate: machine noise hits every forwarder alike
             for name, (_, port, pkts) in targets.items():
                 runs[name].append(measure_delay(timed, (HOST, port), pkts, half, count))
@@ -349,6 +364,7 @@ def main() -> int:
             runs["C"].append(measure_delay(timed, (HOST, cport), cpkts, half, count))
             proc.wait(10)
             drain(timed)
+        steal = steal_share(ticks, cpu_ticks())
     finally:
         for relay in relays.values():
             relay.close()
@@ -370,7 +386,8 @@ def main() -> int:
     print(f"{'delay p99 at half rate, us':34}" + "".join(f"{p99[n]:14.0f}" for n in names))
     per_run = "; ".join(f"{n}: " + "/".join(f"{r[1]:.0f}" for r in runs[n]) for n in names)
     print(f"(half rate = {half:.0f} TRANSFERs/s in, {timed_n}/{count} timed at the last receiver;"
-          f" median of {args.repeats} runs; p99 per run, us: {per_run})")  # fmt: skip
+          f" median of {args.repeats} runs; p99 per run, us: {per_run};"
+          f" CPU time stolen by the hypervisor meanwhile: {steal:.1f} %)")  # fmt: skip
     if not args.delay_at:
         print(f"targets: >= 400000/s {'met' if fwd['relay'] >= 400000 else 'NOT met'}, "
               f">= 0.7x C {'met' if ratio >= 0.7 else 'NOT met'}, "
