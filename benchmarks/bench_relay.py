@@ -3,7 +3,9 @@
 For the relay (``python -m rinions.relay`` in its own process) and, in the same run, a
 minimal C forwarder (``rn_forward_loop`` in csrc/fanout.c: recvmmsg + sendmmsg to the same
 21 addresses, the ceiling), the feeder sends at increasing rates; a step is lossless when
-the forwarder received every datagram (and the relay sent 21 copies of each). Printed:
+the forwarder received every datagram (and the relay sent 21 copies of each); each
+forwarder's highest lossless rate is then confirmed over a 6 s step (stepping down until
+it holds), so socket buffers cannot hide a deficit. Printed:
 datagrams forwarded per second at the highest lossless rate, side by side and as a ratio,
 and the forwarding delay p50/p99 (feeder send -> last receiver) at half that rate.
 
@@ -288,6 +290,30 @@ def ramp(steps: dict, rates: list[float], seconds: float) -> dict[str, tuple[flo
     return best
 
 
+CONFIRM_SECONDS = 6.0  #: a candidate maximum must also be lossless for this long
+
+
+def confirm(steps: dict, best: dict, seconds: float = CONFIRM_SECONDS) -> dict:
+    """Re-run each forwarder's highest lossless rate for ``seconds``, stepping down until
+    it is lossless again: a short step can hide a deficit in socket buffers (the relay's
+    4 MiB buffer holds about a quarter second at full rate)."""
+    confirmed = {}
+    for name, step in steps.items():
+        rate, forwarded = best[name]
+        while rate > 0:
+            count = int(rate * seconds)
+            received, sent, achieved = step(rate, count)
+            lossless = received == count and sent == count * RECEIVERS
+            print(f"  {name:8} confirm {rate:7.0f}/s for {seconds:g} s: received "
+                  f"{received}/{count} {'ok' if lossless else 'LOSS'}")  # fmt: skip
+            if lossless and achieved >= 0.97 * rate:
+                forwarded = sent / seconds
+                break
+            rate -= 1000.0
+        confirmed[name] = (rate, forwarded)
+    return confirmed
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short steps")
@@ -349,7 +375,7 @@ def main() -> int:
                     step(args.delay_at * 1.5, int(args.delay_at * 1.5 * seconds))
             best = {name: (2 * args.delay_at, 0.0) for name in steps}
         else:
-            best = ramp(steps, rates, seconds)
+            best = confirm(steps, ramp(steps, rates, seconds))
 
         half = max(best["relay"][0] / 2, 500.0)
         count = min(int(half * 2.0), 60000)
