@@ -16,9 +16,12 @@
 #include "wire_codec.h"
 
 #ifdef _WIN32
+#include <winsock2.h>
 #include <windows.h>
+#define RX_ECONNRESET WSAECONNRESET /* Windows reports a UDP port unreachable so */
 #else
 #include <time.h>
+#define RX_ECONNRESET ECONNRESET
 #endif
 
 /* Header offsets (RINIONS_SPEC.md Appendix A; rinions/formats.py HDR_OFF_*). */
@@ -448,7 +451,7 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
             return RN_RX_IDLE;
         r = rn_recv_wait(fd, rx->buf, RN_RX_SLOT, RX_BATCH, rx->lens, rx->ips, rx->ports, 0,
                          (int)((left + 999999) / 1000000));
-        if (r == -ECONNREFUSED || r == -EINTR)
+        if (r == -ECONNREFUSED || r == -EINTR || r == -RX_ECONNRESET)
             continue; /* ICMP after an ALIVE to a closed port: nothing lost */
         if (r < 0)
             return r;
