@@ -113,6 +113,7 @@ class NativeRemoteChannels:
     def write(self, uuid: bytes, msec: int, joints: DecodedJoints, now: float) -> int | None:
         """Publish one decoded datagram (TRANSFER_LOG, LOG, tests); the channel or None."""
         ffi = self._ffi
+        self._require_open()
         numbers = np.ascontiguousarray(joints.numbers, np.uint16)
         modes = np.ascontiguousarray(joints.modes, np.uint16)
         positions = np.ascontiguousarray(joints.positions, np.float64)
@@ -131,11 +132,13 @@ class NativeRemoteChannels:
 
     def delete(self, uuid: bytes) -> int | None:
         """A DELETE for ``uuid``: clear its slot and channel; returns the channel cleared."""
+        self._require_open()
         rc = self._lib.rn_rx_delete(self._rx, uuid, len(uuid))
         return int(rc) if rc > 0 else None
 
     def clear(self) -> None:
         """Forget every remote and clear network slots and channels 1..21."""
+        self._require_open()
         self._lib.rn_rx_clear(self._rx)
 
     # -- receiving -------------------------------------------------------------------
@@ -151,6 +154,7 @@ class NativeRemoteChannels:
         None also after a frame was handed to the observer, so the caller's keep-alive
         checks run between frames. A socket error raises OSError.
         """
+        self._require_open()
         out, out_len = self._out, self._out_len
         rc = self._lib.rn_rx_poll(self._rx, fd, timeout_ms, out, len(out), out_len)
         if rc == self._lib.RN_RX_OTHER:
@@ -171,6 +175,10 @@ class NativeRemoteChannels:
         c = self.counters()
         counts = {name: getattr(c, field) for field, name in DROP_COUNTERS.items()}
         return Counter({name: n for name, n in counts.items() if n})
+
+    def _require_open(self) -> None:
+        """Raise ShmError once the segment set is closed: rn_rx keeps its pointer."""
+        self._store._handle  # noqa: B018 - the property raises
 
     def _notify(self) -> None:
         if self._on_frame is None:

@@ -169,3 +169,18 @@ def test_icmp_refusals_do_not_end_the_receive(rig):
     s.setblocking(False)
     assert rx.poll(s.fileno(), 20) is None
     s.close()
+
+
+def test_a_closed_segment_set_is_an_error_not_a_crash(shm_prefix):
+    from rinions.client_native import NativeRemoteChannels
+    from rinions.errors import ShmError
+
+    shm = SegmentSet(shm_prefix)
+    rx = NativeRemoteChannels(shm, Counter())
+    shm.close()
+    data = transfer(make_uuid(), 10, 0.1)
+    joints = protocol.decode_joints(data, protocol.decode_header(data).num)
+    for call in (rx.clear, lambda: rx.delete(b"x" * 36), lambda: rx.poll(0, 1),
+                 lambda: rx.write(b"x" * 36, 10, joints, 0.0)):  # fmt: skip
+        with pytest.raises(ShmError):
+            call()
