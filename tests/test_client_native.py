@@ -9,8 +9,11 @@ from collections import Counter
 import numpy as np
 import pytest
 from client_support import KEY, make_uuid, pose, transfer
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from rinions import _native, protocol
+from rinions.errors import ProtocolError
 from rinions.formats import Command
 from rinions.minute_clock import minute_clock
 from rinions.shm import SegmentSet
@@ -38,7 +41,7 @@ def rig(shm_prefix):
     rx.set_session(relay.getsockname(), KEY, own.encode())
     to = client.getsockname()
 
-    def poll_all(timeout_ms: int = 50) -> list[bytes]:
+    def poll_all(timeout_ms: int = 10) -> list[bytes]:
         """Poll until a quiet timeout; the datagrams handed back."""
         handed = []
         deadline = time.monotonic() + 2.0
@@ -184,3 +187,48 @@ def test_a_closed_segment_set_is_an_error_not_a_crash(shm_prefix):
                  lambda: rx.write(b"x" * 36, 10, joints, 0.0)):  # fmt: skip
         with pytest.raises(ShmError):
             call()
+
+
+def _expected(datagram: bytes) -> str:
+    """What the Python reference path makes of one datagram from the relay's address."""
+    if len(datagram) < 64:
+        return "malformed:runt"
+    if datagram[4:20].lower() != KEY.lower():
+        return "wrong_key"
+    if datagram[0] != Command.TRANSFER:
+        return "handed"
+    previous = protocol.set_engine("python")
+    try:
+        joints = protocol.decode_joints(datagram, int.from_bytes(datagram[60:62], "big"))
+    except ProtocolError as exc:
+        return f"malformed:{exc.reason}"
+    finally:
+        protocol.set_engine(previous)
+    return "empty" if len(joints) == 0 else "written"
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the fallback, on NaN
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+@given(st.lists(st.tuples(st.integers(0, 600), st.integers(0, 255)), max_size=8),
+       st.integers(1, 700))  # fmt: skip
+def test_mutated_datagrams_get_the_python_verdict_and_are_counted_once(rig, mutations, cut):
+    rx, _, _, send, _, poll_all, _ = rig
+    datagram = bytearray(transfer(make_uuid(), 100, 0.4))  # a new sender each time
+    for at, value in mutations:
+        if at < len(datagram):
+            datagram[at] = value
+    datagram = bytes(datagram[:cut])
+    before_drops, before_published = rx.drop_counts(), rx.counters().published
+    send(datagram)
+    handed = poll_all()
+    drops = rx.drop_counts() - before_drops
+    published = rx.counters().published - before_published
+    assert len(handed) + sum(drops.values()) + published == 1
+    want = _expected(datagram)
+    if want == "handed":
+        assert handed == [datagram]
+    elif want == "written":  # published, or refused by the channel rules
+        assert published == 1 or set(drops) <= {"bad_uuid", "channels_full", "stale"}
+    else:
+        assert drops == Counter({want: 1})
