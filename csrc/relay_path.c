@@ -60,6 +60,8 @@ int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf,
         int k, n, sent;
         const int32_t *idx = NULL;
 
+        if (g->collect && g->items >= g->max_items)
+            return i; /* the caller sends what was collected, then calls again */
         if (len < RP_HEADER_SIZE || d[RP_OFF_COM] != RP_TRANSFER ||
             memcmp(d + RP_OFF_KEY, g->key, RN_RELAY_KEY_LENGTH) != 0)
             return i;
@@ -84,6 +86,21 @@ int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf,
                 continue;
             idx = g->picks;
             n = m;
+        }
+        if (g->collect) {
+            int j = g->items++;
+            g->item_data[j] = (void *)d;
+            g->item_len[j] = (size_t)len;
+            g->item_count[j] = n;
+            g->item_idx[j] = NULL;
+            if (idx != NULL) {
+                int32_t *copy = g->item_picks + (size_t)j * (size_t)g->members;
+                memcpy(copy, idx, (size_t)n * sizeof *copy);
+                g->item_idx[j] = copy;
+            }
+            g->datagrams_out += n; /* failures are taken back when the batch is sent */
+            g->bytes_out += (int64_t)n * len;
+            continue;
         }
         sent = rn_fanout_send(fd, d, (size_t)len, g->ip_be, g->port_be, idx, n);
         if (sent < 0)

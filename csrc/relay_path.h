@@ -35,6 +35,17 @@ typedef struct rn_relay_group {
     double last_activity;
     /* counters, added to (the caller folds them into its Stats and zeroes them) */
     int64_t datagrams_in, bytes_in, datagrams_out, bytes_out, send_failed;
+    /* collect mode (a big batch whose sends are split between two threads, see
+     * rn_fanout_batch): instead of sending, item `items` gets the datagram (a pointer into
+     * buf), its size, its destinations (NULL: all, else a copy in item_picks) and their
+     * count, counted as sent; the fast path stops when max_items are collected */
+    int collect;
+    int items, max_items;
+    void **item_data;
+    size_t *item_len;
+    int32_t **item_idx;
+    int32_t *item_count;
+    int32_t *item_picks; /* max_items x members */
 } rn_relay_group;
 
 /* Handle datagrams start..count-1 of a receive batch (rn_recv_batch's buf, slot, lens,

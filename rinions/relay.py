@@ -8,9 +8,9 @@ all traffic, is then forwarded by the C fast path (``rn_relay_transfers``: key, 
 UUID check, rate limits, one ``sendmmsg`` to the group) with no Python per datagram; any
 other datagram stops the fast path and goes to the relay logic, in arrival order. Several
 groups' threads use both cores. When one receive batch of a big group holds enough sends
-(``SPLIT_MIN_SENDS``: a backlog built up), the relay logic decides every datagram's
-destinations, then the sends of the whole batch are split by receiver between the group
-thread and a helper sender thread (``rn_fanout_batch``, both halves without the GIL): one
+(``SPLIT_MIN_SENDS``: a backlog built up), the fast path and the relay logic only decide
+every datagram's destinations, then the sends of the whole batch are split by receiver
+between the group thread and a helper sender thread (``rn_fanout_batch``, both halves without the GIL): one
 group's fan-out then uses both cores, and each receiver still gets its datagrams in order
 from one thread. Without the C core every port is a plain asyncio endpoint.
 
@@ -136,7 +136,8 @@ class NativeDataPort:
         # split fan-out: sends of one receive batch collected, then sent by two threads
         self.split_min = server.split_min if os.cpu_count() and os.cpu_count() > 1 else 0
         self._collect = False
-        self._pending: list[tuple[Any, int, Any, int]] = []
+        self._items = 0  # sends collected in the _b_* arrays (split fan-out)
+        self._keep: list[Any] = []  # what those arrays point into
         self._pending_tables: Any = None
         self._pending_dests = 0
         cap = self._batch
@@ -191,10 +192,12 @@ class NativeDataPort:
         try:
             i = 0
             while i < n:
-                if not collect:  # TRANSFERs in C until one needs the relay logic
-                    i = self._fast_path(group, i, n, now)
-                    if i >= n:
-                        break
+                i = self._fast_path(group, i, n, now)  # TRANSFERs in C, then the logic
+                if i >= n:
+                    break
+                if self._items >= self._batch:  # the fast path stopped: the arrays are full
+                    self._flush()
+                    continue
                 size = lens[i]
                 if size < 0:
                     group.stats.datagrams_in += 1
@@ -221,8 +224,17 @@ class NativeDataPort:
             return start
         g.throttled = group.throttled
         g.last_activity = group.last_activity
+        g.collect = self._collect
+        if self._collect:
+            tables = self._tables(group.dests)
+            if self._items and tables is not self._pending_tables:
+                self._flush()  # membership changed: earlier datagrams go to the old table
+            self._pending_tables, self._pending_dests = tables, group.dests.count
+            g.items = self._items
         end = self._lib.rn_relay_transfers(self.fd, g, self._buf, self._slot, self._lens,
                                            self._ips, self._ports, start, n, now)  # fmt: skip
+        if self._collect:
+            self._items = g.items
         if end > start:
             stats = group.stats
             stats.datagrams_in += g.datagrams_in
@@ -246,23 +258,41 @@ class NativeDataPort:
             self._fast = None
             return None
         ffi = self._ffi
+        ip_c, port_c = self._tables(dests)
         keep = (
             ffi.from_buffer(group.key),
-            ffi.from_buffer("uint32_t[]", dests.ip_be),
-            ffi.from_buffer("uint16_t[]", dests.port_be),
+            ip_c,
+            port_c,
             ffi.from_buffer(dests.uuid_fields),
             ffi.from_buffer(dests.uuid_keys),
             ffi.from_buffer("double[]", group.period),
             ffi.from_buffer("double[]", group.last_seen),
             ffi.from_buffer("double[]", group.due),
             ffi.new("int32_t[]", dests.count),
+            ffi.new("int32_t[]", dests.count * self._batch),
         )
         g = ffi.new("rn_relay_group *")
         g.key, g.ip_be, g.port_be, g.uuid_field, g.uuid_key = keep[:5]
-        g.period, g.last_seen, g.due, g.picks = keep[5:]
+        g.period, g.last_seen, g.due, g.picks, g.item_picks = keep[5:]
         g.members = dests.count
+        g.max_items = self._batch
+        g.item_data, g.item_len, g.item_idx, g.item_count = (
+            self._b_data, self._b_len, self._b_idx, self._b_count,
+        )  # fmt: skip
         self._fast = (arrays, g, keep)
         return g
+
+    def _tables(self, dests: Destinations) -> tuple[Any, Any]:
+        """C pointers to a destination table, cached on it until membership changes (its
+        identity also tells collected sends which table they were decided for)."""
+        tables = dests.native
+        if tables is None:
+            ffi = self._ffi
+            tables = dests.native = (
+                ffi.from_buffer("uint32_t[]", dests.ip_be),
+                ffi.from_buffer("uint16_t[]", dests.port_be),
+            )
+        return tables  # type: ignore[return-value]
 
     # -- split fan-out -----------------------------------------------------------------
 
@@ -275,20 +305,14 @@ class NativeDataPort:
     def _flush(self) -> None:
         """Send the collected datagrams of this batch: split by receiver between this
         thread and the helper when there are enough sends, else in one call."""
-        items = self._pending
-        if not items:
+        k = self._items
+        if not k:
             return
-        self._pending = []
-        ffi, lib = self._ffi, self._lib
+        self._items = 0
+        keep, self._keep = self._keep, []  # alive until the sends are done
+        lib = self._lib
         b_data, b_len, b_idx, b_count = self._b_data, self._b_len, self._b_idx, self._b_count
-        total = 0
-        for j, (cdata, size, picks, count) in enumerate(items):
-            b_data[j] = cdata
-            b_len[j] = size
-            b_idx[j] = ffi.NULL if picks is None else picks
-            b_count[j] = count
-            total += count
-        k = len(items)
+        total = sum(b_count[j] for j in range(k))
         ip_c, port_c = self._pending_tables
         nd = self._pending_dests
         fa, fb = self._b_failed
@@ -305,14 +329,15 @@ class NativeDataPort:
             sent = lib.rn_fanout_batch(self.fd, b_data, b_len, b_idx, b_count, k, ip_c, port_c,
                                        0, nd, fa)  # fmt: skip
             split = False
-        if sent < total and self.group is not None:  # fanout() counted them all as sent
+        if sent < total and self.group is not None:  # collected sends counted as sent
             stats = self.group.stats
-            for j, (_, size, _, _) in enumerate(items):
+            for j in range(k):
                 failed = fa[j] + (fb[j] if split else 0)
                 if failed:
                     stats.datagrams_out -= failed
-                    stats.bytes_out -= failed * size
+                    stats.bytes_out -= failed * b_len[j]
                     stats.drops["send_failed"] += failed
+        del keep
 
     def _start_helper(self) -> bool:
         if self._helper is None:
@@ -353,19 +378,18 @@ class NativeDataPort:
         if count == 0:
             return 0
         ffi = self._ffi
-        tables = dests.native
-        if tables is None:
-            tables = dests.native = (
-                ffi.from_buffer("uint32_t[]", dests.ip_be),
-                ffi.from_buffer("uint16_t[]", dests.port_be),
-            )
+        tables = self._tables(dests)
         if self._collect:  # sent with the rest of the batch (counted as sent; see _flush)
-            pending = self._pending
-            if pending and (tables is not self._pending_tables or len(pending) >= self._batch):
+            if self._items and (tables is not self._pending_tables or self._items >= self._batch):
                 self._flush()  # membership changed: earlier datagrams go to the old table
             self._pending_tables, self._pending_dests = tables, dests.count
-            picks = None if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
-            self._pending.append((ffi.from_buffer(data), len(data), picks, count))
+            j = self._items
+            cdata = ffi.from_buffer(data)
+            picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
+            self._keep.append((cdata, picks))
+            self._b_data[j], self._b_len[j] = cdata, len(data)
+            self._b_idx[j], self._b_count[j] = picks, count
+            self._items = j + 1
             return count
         picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
         sent = self._lib.rn_fanout_send(
@@ -376,7 +400,7 @@ class NativeDataPort:
         return max(sent, 0)
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
-        if self._pending:  # a reply goes out after the datagrams handled before it
+        if self._items:  # a reply goes out after the datagrams handled before it
             self._flush()
         with contextlib.suppress(OSError):
             self.sock.sendto(data, (int_to_ip(ip), port))

@@ -53,8 +53,10 @@ class Recorder:
         self.sent.setdefault((socket.inet_ntoa(struct.pack("!I", ip)), port), []).append(data)
 
 
-@pytest.fixture
-def rig():
+@pytest.fixture(params=[0, 2], ids=["direct", "split"])
+def rig(request):
+    """A data port that sends each datagram at once (split_min 0) or collects every batch
+    and splits its sends with the helper thread (split_min 2), and member sockets."""
     from rinions.relay import NativeDataPort
 
     members = []
@@ -66,9 +68,10 @@ def rig():
         members.append(s)
     data_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     data_sock.bind((HOST, 0))
-    server = SimpleNamespace(spin_us=0, split_min=0)
+    server = SimpleNamespace(spin_us=0, split_min=request.param)
     port = NativeDataPort(server, data_sock, data_sock.getsockname()[1])
     yield port, members
+    port._stop_helper()
     data_sock.close()
     for s in members:
         s.close()
