@@ -10,9 +10,10 @@ other datagram stops the fast path and goes to the relay logic, in arrival order
 groups' threads use both cores. When one receive batch of a big group holds enough sends
 (``SPLIT_MIN_SENDS``: a backlog built up), the fast path and the relay logic only decide
 every datagram's destinations, then the sends of the whole batch are split by receiver
-between the group thread and a helper sender thread (``rn_fanout_batch``, both halves without the GIL): one
-group's fan-out then uses both cores, and each receiver still gets its datagrams in order
-from one thread. Without the C core every port is a plain asyncio endpoint.
+between the group thread and a helper sender thread (``rn_fanout_batch``, both halves
+without the GIL): one group's fan-out then uses both cores, and each receiver still gets
+its datagrams in order from one thread. Without the C core every port is a plain asyncio
+endpoint.
 
 In-process use (tests, the client's tests)::
 
