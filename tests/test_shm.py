@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from rinions import formats
-from rinions.errors import ShmArgumentError, ShmChannelsFull, ShmError
+from rinions.errors import ShmArgumentError, ShmBusy, ShmChannelsFull, ShmError
 from rinions.formats import Flag
 from rinions.frame import PoseFrame
 from rinions.shm import SegmentSet, ViewerReader
@@ -310,7 +310,10 @@ def test_a_new_channel_holds_its_first_frame_before_the_index_names_it(shm_prefi
                 channel = reader.find_channel(uuid)
                 if channel is not None:
                     found_hits.append(channel)
-                    empty = not reader.read_channel(channel).flags.any()
+                    try:
+                        empty = not reader.read_channel(channel).flags.any()
+                    except ShmBusy:  # the writer was descheduled mid-frame: read again later
+                        continue
                     if empty and releases[0] == before:
                         empty_hits.append(channel)
 
