@@ -130,15 +130,16 @@ def _datagram(op, members, seq):
 
 
 def _received(members) -> dict[tuple[str, int], list[bytes]]:
-    """Everything queued on each member socket (loopback sends are queued on return)."""
+    """Everything that reaches each member socket (loopback delivers within microseconds,
+    later only when the kernel defers it to ksoftirqd: 5 ms of quiet ends the wait)."""
     got = {}
     for s in members:
         out = []
-        s.setblocking(False)
+        s.settimeout(0.005)
         while True:
             try:
                 out.append(s.recv(4096))
-            except BlockingIOError:
+            except (TimeoutError, socket.timeout):
                 break
         got[s.getsockname()] = out
     return got
