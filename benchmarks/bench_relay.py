@@ -129,9 +129,11 @@ def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: fl
     return count / (clock() - t0)
 
 
-def timed_receiver(sock: socket.socket, count: int, conn) -> None:  # pragma: no cover
-    """Child process: arrival time (ns) of each sequence number on one receiver."""
-    arrivals = np.zeros(count, np.int64)
+def timed_receiver(sock, count: int, conn, span: int = 0) -> None:  # pragma: no cover
+    """Child process: arrival time (ns) of each sequence number (below ``span``, default
+    ``count``) on one receiver, until ``count`` arrived."""
+    span = span or count
+    arrivals = np.zeros(span, np.int64)
     sock.settimeout(2.0)
     got = 0
     try:
@@ -139,7 +141,7 @@ def timed_receiver(sock: socket.socket, count: int, conn) -> None:  # pragma: no
             data = sock.recv(2048)
             t = time.perf_counter_ns()
             seq = int.from_bytes(data[2:4], "big")
-            if seq < count:
+            if seq < span:
                 arrivals[seq] = t
                 got += 1
     except OSError:
@@ -268,6 +270,39 @@ def measure_delay(timed: socket.socket, dest: tuple[str, int], pkts, rate: float
     return float(p50), float(p99), int(ok.sum())
 
 
+def measure_interleaved(timed: socket.socket, relay_dest: tuple[str, int], rpkts, dests,
+                        cpkts, rate: float, count: int, window: float = 0.25) -> dict:  # fmt: skip
+    """p50/p99 (us) of the relay and the C forwarder fed in alternating ``window``-second
+    turns, so that bursts of machine noise hit both alike. Relay datagrams carry sequence
+    numbers 0.., the C forwarder's 32768.."""
+    count = min(count, 32768)
+    proc, cport = start_c_forwarder(dests, count)
+    stamps = np.zeros(65536, np.int64)
+    parent, child = mp.Pipe()
+    rx = mp.Process(target=timed_receiver, args=(timed, 2 * count, child, 65536))
+    rx.start()
+    time.sleep(0.3)
+    turns = (("relay", relay_dest, rpkts, 0), ("C", (HOST, cport), cpkts, 32768))
+    per_turn, done = max(1, int(rate * window)), 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        while done < count:
+            n = min(per_turn, count - done)
+            for _, dest, pkts, base in turns:
+                at = base + done
+                feed(tx, dest, pkts[at : at + n], rate, n, stamps[at : at + n])
+            done += n
+    arrivals = parent.recv()
+    rx.join(5)
+    proc.wait(10)
+    out = {}
+    for name, _, _, base in turns:
+        got, sent = arrivals[base : base + count], stamps[base : base + count]
+        ok = got > 0
+        delays = (got[ok] - sent[ok]) / 1000.0
+        out[name] = tuple(np.percentile(delays, [50, 99])) if ok.any() else (np.nan, np.nan)
+    return out
+
+
 def ramp(steps: dict, rates: list[float], seconds: float) -> dict[str, tuple[float, float]]:
     """Highest lossless (input rate, forwarded/s) per forwarder; the forwarders take turns
     at each rate so that machine noise hits both alike."""
@@ -391,6 +426,11 @@ def main() -> int:
             proc.wait(10)
             drain(timed)
         steal = steal_share(ticks, cpu_ticks())
+        mixed = {}
+        for name, (_, rport, rpkts) in targets.items():
+            mixed[name] = measure_interleaved(timed, (HOST, rport), rpkts, dests, cpkts, half,
+                                              int(half * args.repeats))  # fmt: skip
+            drain(timed)
     finally:
         for relay in relays.values():
             relay.close()
@@ -414,6 +454,10 @@ def main() -> int:
     print(f"(half rate = {half:.0f} TRANSFERs/s in, {timed_n}/{count} timed at the last receiver;"
           f" median of {args.repeats} runs; p99 per run, us: {per_run};"
           f" CPU time stolen by the hypervisor meanwhile: {steal:.1f} %)")  # fmt: skip
+    for name, pair in mixed.items():
+        (m50, m99), (n50, n99) = pair["relay"], pair["C"]
+        print(f"{name} and C interleaved in 0.25 s turns (the same noise for both): "
+              f"p50 {m50:.0f} / {n50:.0f} us, p99 {m99:.0f} / {n99:.0f} us")  # fmt: skip
     if not args.delay_at:
         print(f"targets: >= 400000/s {'met' if fwd['relay'] >= 400000 else 'NOT met'}, "
               f">= 0.7x C {'met' if ratio >= 0.7 else 'NOT met'}, "
