@@ -1,9 +1,28 @@
 /* The relay's TRANSFER fast path; see relay_path.h. */
+#if !defined(_WIN32) && !defined(_GNU_SOURCE) && !defined(_POSIX_C_SOURCE)
+#define _POSIX_C_SOURCE 200809L /* clock_gettime under -std=c99 */
+#endif
+
 #include "relay_path.h"
 
+#include <errno.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include "fanout.h"
+
+#ifdef _WIN32
+#include <windows.h>
+struct rn_relay_lock {
+    CRITICAL_SECTION cs;
+};
+#else
+#include <pthread.h>
+#include <time.h>
+struct rn_relay_lock {
+    pthread_mutex_t mutex;
+};
+#endif
 
 /* Header offsets (RINIONS_SPEC.md Appendix A; rinions/formats.py HDR_OFF_*). */
 #define RP_OFF_COM 0
@@ -110,4 +129,97 @@ int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf,
         g->send_failed += n - sent;
     }
     return count;
+}
+
+int rn_relay_lock_create(rn_relay_lock **out)
+{
+    rn_relay_lock *lock = (rn_relay_lock *)malloc(sizeof *lock);
+    *out = lock;
+    if (lock == NULL)
+        return -1;
+#ifdef _WIN32
+    InitializeCriticalSection(&lock->cs);
+#else
+    if (pthread_mutex_init(&lock->mutex, NULL) != 0) {
+        free(lock);
+        *out = NULL;
+        return -1;
+    }
+#endif
+    return 0;
+}
+
+void rn_relay_lock_destroy(rn_relay_lock *lock)
+{
+    if (lock == NULL)
+        return;
+#ifdef _WIN32
+    DeleteCriticalSection(&lock->cs);
+#else
+    pthread_mutex_destroy(&lock->mutex);
+#endif
+    free(lock);
+}
+
+void rn_relay_lock_acquire(rn_relay_lock *lock)
+{
+#ifdef _WIN32
+    EnterCriticalSection(&lock->cs);
+#else
+    pthread_mutex_lock(&lock->mutex);
+#endif
+}
+
+void rn_relay_lock_release(rn_relay_lock *lock)
+{
+#ifdef _WIN32
+    LeaveCriticalSection(&lock->cs);
+#else
+    pthread_mutex_unlock(&lock->mutex);
+#endif
+}
+
+double rn_relay_now(void)
+{
+#ifdef _WIN32
+    return (double)GetTickCount64() / 1000.0;
+#else
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec / 1e9;
+#endif
+}
+
+int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned char *buf,
+                   size_t slot, int max, int32_t *lens, uint32_t *ip_be, uint16_t *port_be,
+                   int split_min, int spin_us, int timeout_ms, int *count, int *next,
+                   double *now)
+{
+    double deadline = rn_relay_now() + timeout_ms / 1000.0;
+    for (;;) {
+        double left = deadline - rn_relay_now();
+        int r, i;
+        if (left <= 0)
+            return RN_RELAY_IDLE;
+        r = rn_recv_wait(fd, buf, slot, max, lens, ip_be, port_be, spin_us,
+                         (int)(left * 1000.0) + 1);
+        if (r == -EINTR || r == 0)
+            continue;
+        if (r < 0)
+            return r;
+        rn_relay_lock_acquire(lock);
+        *count = r;
+        *now = rn_relay_now();
+        if (g->members == 0 || (split_min > 0 && (long)r * g->members >= split_min)) {
+            *next = 0;
+            return RN_RELAY_PYTHON;
+        }
+        g->collect = 0;
+        i = rn_relay_transfers(fd, g, buf, slot, lens, ip_be, port_be, 0, r, *now);
+        if (i < r) {
+            *next = i;
+            return RN_RELAY_PYTHON;
+        }
+        rn_relay_lock_release(lock);
+    }
 }

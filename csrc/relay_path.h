@@ -48,6 +48,33 @@ typedef struct rn_relay_group {
     int32_t *item_picks; /* max_items x members */
 } rn_relay_group;
 
+/* The group's lock: the data-port thread holds it while the fast path touches the group's
+ * tables, the relay logic and housekeeping hold it while they change them. */
+typedef struct rn_relay_lock rn_relay_lock;
+int rn_relay_lock_create(rn_relay_lock **out); /* 0, or -1 when out of memory */
+void rn_relay_lock_destroy(rn_relay_lock *lock);
+void rn_relay_lock_acquire(rn_relay_lock *lock);
+void rn_relay_lock_release(rn_relay_lock *lock);
+
+/* Seconds of the monotonic clock Python's time.monotonic reads (CLOCK_MONOTONIC; on
+ * Windows GetTickCount64, as Python before 3.13). */
+double rn_relay_now(void);
+
+#define RN_RELAY_IDLE 0   /* timeout_ms passed; the lock is not held */
+#define RN_RELAY_PYTHON 1 /* datagram *next of the *count received needs the relay logic */
+
+/* The data-port loop: wait for datagrams (lock not held), then, holding the lock, forward
+ * every good TRANSFER with rn_relay_transfers, for up to timeout_ms. Returns RN_RELAY_PYTHON
+ * with the lock HELD when datagram *next of the batch (*count datagrams in buf, received at
+ * *now) needs the relay logic, or the whole batch does (*next 0: a batch of at least
+ * split_min sends, when split_min > 0, or a group without members); the caller handles the
+ * rest of the batch and releases the lock. Returns RN_RELAY_IDLE or a negative errno without
+ * the lock. */
+int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned char *buf,
+                   size_t slot, int max, int32_t *lens, uint32_t *ip_be, uint16_t *port_be,
+                   int split_min, int spin_us, int timeout_ms, int *count, int *next,
+                   double *now);
+
 /* Handle datagrams start..count-1 of a receive batch (rn_recv_batch's buf, slot, lens,
  * ip_be, port_be) through the fast path at time now, forwarding from socket fd. Returns
  * the index of the first datagram the fast path does not handle (count when it handled

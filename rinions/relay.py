@@ -3,12 +3,14 @@
 The protocol itself lives in :mod:`rinions.relay_state` (sans-I/O); this module only moves
 datagrams. One process serves every group. The login port runs on an asyncio loop (uvloop
 when installed). With the C core built, each group's data port gets its own thread that
-waits in ``rn_recv_wait`` (``recvmmsg`` batches, without the GIL). A good TRANSFER, nearly
-all traffic, is then forwarded by the C fast path (``rn_relay_transfers``: key, sender and
-UUID check, rate limits, one ``sendmmsg`` to the group) with no Python per datagram; any
-other datagram stops the fast path and goes to the relay logic, in arrival order. Several
-groups' threads use both cores. When one receive batch of a big group holds enough sends
-(``SPLIT_MIN_SENDS``: a backlog built up), the fast path and the relay logic only decide
+runs ``rn_relay_serve``: it waits (``recvmmsg`` batches, without the GIL) and forwards a
+good TRANSFER, nearly all traffic, in C (``rn_relay_transfers``: key, sender and UUID
+check, rate limits, one ``sendmmsg`` to the group), so Python runs neither per datagram
+nor per wake-up. Any other datagram stops the fast path and comes back to the relay
+logic, in arrival order, with the group's lock (a C mutex, ``_GroupLock``) held; the
+housekeeping takes the same lock. Several groups' threads use both cores. When one
+receive batch of a big group holds enough sends (``SPLIT_MIN_SENDS``: a backlog built up),
+the fast path and the relay logic only decide
 every datagram's destinations, then the sends of the whole batch are split by receiver
 between the group thread and a helper sender thread (``rn_fanout_batch``, both halves
 without the GIL): one group's fan-out then uses both cores, and each receiver still gets
@@ -111,6 +113,33 @@ def _count_internal_error(stats: Stats) -> None:
 # --------------------------------------------------------------------------------------
 
 
+class _GroupLock:
+    """A group's lock while a C data-port thread serves it: the mutex ``rn_relay_serve``
+    holds while it forwards. Taking it folds the fast path's counters into the group;
+    leaving it hands the group's (maybe new) tables to C."""
+
+    def __init__(self, port: NativeDataPort) -> None:
+        self._port, self._lib, self._lock = port, port._lib, port._clock
+
+    def acquire(self) -> bool:
+        self._lib.rn_relay_lock_acquire(self._lock)  # without the GIL while it waits
+        self._port._sync()
+        return True
+
+    def release(self) -> None:
+        try:
+            self._port._sync()
+        finally:
+            self._lib.rn_relay_lock_release(self._lock)
+
+    def __enter__(self) -> _GroupLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
 class NativeDataPort:
     """A data port served by its own thread: ``recvmmsg`` batches and one ``sendmmsg``
     per forward (C core). Both C calls run without the GIL, so the kernel work of
@@ -152,36 +181,51 @@ class NativeDataPort:
         self._done = threading.Lock()  # released by the helper when the job is sent
         self._job: tuple[Any, ...] | None = None
         self._job_sent = 0
-        self._fast: tuple[Any, ...] | None = None  # C view of the group tables
+        self._g: Any = None  # the C view of the group (rn_relay_group), updated in place
+        self._g_arrays: tuple[Any, ...] | None = None  # the group arrays it points into
+        self._g_keep: tuple[Any, ...] = ()
+        out = ffi.new("rn_relay_lock **")
+        if lib.rn_relay_lock_create(out) != 0:
+            raise MemoryError("cannot create a relay group lock")
+        self._clock = ffi.gc(out[0], lib.rn_relay_lock_destroy)
 
     def attach(self, group: Group) -> None:
         self.group = group
+        group.lock = _GroupLock(self)  # type: ignore[assignment]  # before the thread runs
         self._thread.start()
 
     def _serve(self) -> None:
+        """The data-port thread: ``rn_relay_serve`` waits and forwards good TRANSFERs in
+        C; it comes back, holding the group's lock, only for what needs the relay logic."""
         group = self.group
         assert group is not None
-        lib, slot, batch = self._lib, self._slot, self._batch
-        lens, ips, ports, buf, fd = self._lens, self._ips, self._ports, self._buf, self.fd
-        monotonic = time.monotonic
-        spin, wait_ms = self.server.spin_us, WAIT_MS
-        lock = group.lock
+        ffi, lib, fd, lock = self._ffi, self._lib, self.fd, self._clock
+        buf, slot, batch = self._buf, self._slot, self._batch
+        lens, ips, ports = self._lens, self._ips, self._ports
+        state, when = ffi.new("int[2]"), ffi.new("double *")
+        need_python, spin = lib.RN_RELAY_PYTHON, self.server.spin_us
+        with group.lock:  # tables ready before the first datagram
+            g = self._g
         try:
             while not self._stop:
-                n = lib.rn_recv_wait(fd, buf, slot, batch, lens, ips, ports, spin, wait_ms)
-                if n <= 0:
-                    if n < 0:
-                        log.debug("recv on port %d failed: %s", self.port, os.strerror(-n))
-                        time.sleep(0.01)
-                    continue
-                now = monotonic()
-                with lock:
-                    self._handle_batch(group, n, now)
+                r = lib.rn_relay_serve(fd, g, lock, buf, slot, batch, lens, ips, ports,
+                                       self.split_min, spin, WAIT_MS, state, state + 1,
+                                       when)  # fmt: skip
+                if r == need_python:  # rn_relay_serve holds the lock
+                    try:
+                        self._sync()
+                        self._handle_batch(group, state[0], when[0], start=state[1])
+                    finally:
+                        self._sync()
+                        lib.rn_relay_lock_release(lock)
+                elif r < 0:
+                    log.debug("recv on port %d failed: %s", self.port, os.strerror(-r))
+                    time.sleep(0.01)
         finally:
             self._stop_helper()
             self.sock.close()
 
-    def _handle_batch(self, group: Group, n: int, now: float) -> None:
+    def _handle_batch(self, group: Group, n: int, now: float, start: int = 0) -> None:
         """The n datagrams in the receive buffers, in order (the caller holds the lock).
 
         Good TRANSFERs go through the C fast path; every other datagram through the relay
@@ -191,7 +235,7 @@ class NativeDataPort:
         collect = self.split_min > 0 and n * group.dests.count >= self.split_min
         self._collect = collect
         try:
-            i = 0
+            i = start
             while i < n:
                 i = self._fast_path(group, i, n, now)  # TRANSFERs in C, then the logic
                 if i >= n:
@@ -249,39 +293,66 @@ class NativeDataPort:
         return end
 
     def _fast_tables(self, group: Group) -> Any:
-        """The C view of the group's tables, rebuilt when membership replaced an array."""
+        """The C view of the group's tables (one struct, updated in place when membership
+        replaced an array); None while the fast path has nothing to do (no members)."""
+        ffi = self._ffi
+        g = self._g
+        if g is None:
+            g = self._g = ffi.new("rn_relay_group *")
+            self._g_key = ffi.from_buffer(group.key.ljust(KEY_LENGTH, b"\0")[:KEY_LENGTH])
+            g.key = self._g_key
+            g.max_items = self._batch
+            g.item_data, g.item_len, g.item_idx, g.item_count = (
+                self._b_data, self._b_len, self._b_idx, self._b_count,
+            )  # fmt: skip
         dests = group.dests
         arrays = (dests.ip_be, group.last_seen, group.period, group.due)
-        cache = self._fast
-        if cache is not None and all(a is b for a, b in zip(cache[0], arrays)):
-            return cache[1]
-        if dests.count == 0 or len(group.key) != KEY_LENGTH:
-            self._fast = None
-            return None
-        ffi = self._ffi
-        ip_c, port_c = self._tables(dests)
-        keep = (
-            ffi.from_buffer(group.key),
-            ip_c,
-            port_c,
-            ffi.from_buffer(dests.uuid_fields),
-            ffi.from_buffer(dests.uuid_keys),
-            ffi.from_buffer("double[]", group.period),
-            ffi.from_buffer("double[]", group.last_seen),
-            ffi.from_buffer("double[]", group.due),
-            ffi.new("int32_t[]", dests.count),
-            ffi.new("int32_t[]", dests.count * self._batch),
-        )
-        g = ffi.new("rn_relay_group *")
-        g.key, g.ip_be, g.port_be, g.uuid_field, g.uuid_key = keep[:5]
-        g.period, g.last_seen, g.due, g.picks, g.item_picks = keep[5:]
-        g.members = dests.count
-        g.max_items = self._batch
-        g.item_data, g.item_len, g.item_idx, g.item_count = (
-            self._b_data, self._b_len, self._b_idx, self._b_count,
-        )  # fmt: skip
-        self._fast = (arrays, g, keep)
-        return g
+        cached = self._g_arrays
+        if cached is None or not all(a is b for a, b in zip(cached, arrays)):
+            self._g_arrays = arrays
+            if dests.count == 0 or len(group.key) != KEY_LENGTH:
+                g.members = 0  # every datagram goes to the relay logic
+                self._g_keep = ()
+            else:
+                ip_c, port_c = self._tables(dests)
+                keep = (
+                    ip_c,
+                    port_c,
+                    ffi.from_buffer(dests.uuid_fields),
+                    ffi.from_buffer(dests.uuid_keys),
+                    ffi.from_buffer("double[]", group.period),
+                    ffi.from_buffer("double[]", group.last_seen),
+                    ffi.from_buffer("double[]", group.due),
+                    ffi.new("int32_t[]", dests.count),
+                    ffi.new("int32_t[]", dests.count * self._batch),
+                )
+                g.ip_be, g.port_be, g.uuid_field, g.uuid_key = keep[:4]
+                g.period, g.last_seen, g.due, g.picks, g.item_picks = keep[4:]
+                g.members = dests.count
+                self._g_keep = keep
+        return g if g.members else None
+
+    def _sync(self) -> None:
+        """Under the group's lock: the C fast path's counts into the group's Stats, then the
+        group's tables, rate-limit flag and activity time into C."""
+        group = self.group
+        g = self._g
+        if group is None:
+            return
+        if g is not None:
+            if g.datagrams_in or g.send_failed:
+                stats = group.stats
+                stats.datagrams_in += g.datagrams_in
+                stats.bytes_in += g.bytes_in
+                stats.datagrams_out += g.datagrams_out
+                stats.bytes_out += g.bytes_out
+                if g.send_failed:
+                    stats.drops["send_failed"] += g.send_failed
+                g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
+            group.last_activity = max(group.last_activity, g.last_activity)
+        g = self._fast_tables(group) or self._g
+        g.throttled = group.throttled
+        g.last_activity = group.last_activity
 
     def _tables(self, dests: Destinations) -> tuple[Any, Any]:
         """C pointers to a destination table, cached on it until membership changes (its

@@ -540,7 +540,8 @@ class RelayCore:
         self.groups.pop(group.name, None)
         self.by_port.pop(group.port, None)
         group.transport.close()
-        self.stats.add(group.stats)
+        with group.lock:  # the I/O layer's last counts are in
+            self.stats.add(group.stats)
         self.stats.groups_closed += 1
         log.info("group %s name=%s port=%d", why, _text(group.name), group.port)
 
@@ -552,7 +553,8 @@ class RelayCore:
         total = Stats()
         total.add(self.stats)
         for group in list(self.groups.values()):
-            total.add(group.stats)
+            with group.lock:  # the I/O layer may keep counts of its own until then
+                total.add(group.stats)
         members = sum(len(g.members) for g in list(self.groups.values()))
         return total.snapshot(len(self.groups), members)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -176,7 +177,7 @@ OPS = st.lists(
 def test_a_mixed_batch_is_relayed_exactly_as_the_python_logic_relays_it(rig, ops, steps):
     port, members = rig
     _received(members)  # nothing left from an earlier example
-    port._fast = None
+    port._g = port._g_arrays = None  # a fresh C view for the fresh groups
     native, twin = _groups(port)
     first = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(MEMBERS - 1)]
     n = _fill(port, first)
@@ -255,3 +256,33 @@ def test_fast_path_counters_fold_into_the_group_stats(rig):
     assert native.stats.datagrams_out - before.datagrams_out == 20
     assert native.stats.bytes_out - before.bytes_out == 20 * len(datagram)
     assert native.last_activity == 2.0 and native.last_seen[1] == 2.0
+
+
+def test_the_serving_loop_keeps_expiry_stats_and_membership_right():
+    """The real data-port thread (rn_relay_serve) with housekeeping on the other thread:
+    TRANSFERs forwarded in C keep their sender alive, a silent member expires and gets no
+    more datagrams, and the counters are current at every snapshot."""
+    from test_relay import group_of
+
+    relay, (a, b) = group_of(True, 2, registrant_timeout=0.5)  # housekeeping every 50 ms
+    try:
+        sent, echoes = 0, []
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:  # only a talks, and only TRANSFERs
+            a.send(a.transfer(sent))
+            sent += 1
+            time.sleep(0.005)
+            echoes += a.recv_all(0.0005)  # keep a's socket buffer from overflowing
+        stats = relay.stats()
+        assert stats["datagrams_in"] >= 2 + sent  # 2 REGISTs, every TRANSFER counted
+        assert stats["registrants"] == 1 and stats["expired"] == 1  # b, not a
+        got_b = b.recv_all(0.2)
+        announce = p.server_delete(a.key, b.uuid)
+        assert announce in got_b
+        after = got_b[got_b.index(announce) + 1 :]
+        assert after == []  # nothing for b once it expired
+        echoes += a.recv_all(0.2)
+        assert len([d for d in echoes if d[0] == Command.TRANSFER]) == sent
+        assert stats["datagrams_out"] >= sent + len(got_b)
+    finally:
+        relay.stop()
