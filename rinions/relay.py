@@ -10,12 +10,11 @@ nor per wake-up. Any other datagram stops the fast path and comes back to the re
 logic, in arrival order, with the group's lock (a C mutex, ``_GroupLock``) held; the
 housekeeping takes the same lock. Several groups' threads use both cores. When one
 receive batch of a big group holds enough sends (``SPLIT_MIN_SENDS``: a backlog built up),
-the fast path and the relay logic only decide
-every datagram's destinations, then the sends of the whole batch are split by receiver
-between the group thread and a helper sender thread (``rn_fanout_batch``, both halves
-without the GIL): one group's fan-out then uses both cores, and each receiver still gets
-its datagrams in order from one thread. Without the C core every port is a plain asyncio
-endpoint.
+the fast path and the relay logic only decide every datagram's destinations, then the
+sends of the whole batch are split by receiver between the group thread and a helper
+sender thread (``rn_fanout_batch``, both halves without the GIL): one group's fan-out then
+uses both cores, and each receiver still gets its datagrams in order from one thread.
+Without the C core every port is a plain asyncio endpoint.
 
 In-process use (tests, the client's tests)::
 
