@@ -112,6 +112,21 @@ def _count_internal_error(stats: Stats) -> None:
 # --------------------------------------------------------------------------------------
 
 
+def _fold_counters(g: Any, group: Group) -> None:
+    """Move the C fast path's counts (an ``rn_relay_group``) into the group's Stats, and its
+    latest activity time (the caller holds the group's lock)."""
+    if g.datagrams_in or g.send_failed:
+        stats = group.stats
+        stats.datagrams_in += g.datagrams_in
+        stats.bytes_in += g.bytes_in
+        stats.datagrams_out += g.datagrams_out
+        stats.bytes_out += g.bytes_out
+        if g.send_failed:
+            stats.drops["send_failed"] += g.send_failed
+        g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
+    group.last_activity = max(group.last_activity, g.last_activity)
+
+
 class _GroupLock:
     """A group's lock while a C data-port thread serves it: the mutex ``rn_relay_serve``
     holds while it forwards. Taking it folds the fast path's counters into the group;
@@ -280,15 +295,7 @@ class NativeDataPort:
         if self._collect:
             self._items = g.items
         if end > start:
-            stats = group.stats
-            stats.datagrams_in += g.datagrams_in
-            stats.bytes_in += g.bytes_in
-            stats.datagrams_out += g.datagrams_out
-            stats.bytes_out += g.bytes_out
-            if g.send_failed:
-                stats.drops["send_failed"] += g.send_failed
-            g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
-            group.last_activity = g.last_activity
+            _fold_counters(g, group)
         return end
 
     def _fast_tables(self, group: Group) -> Any:
@@ -339,16 +346,7 @@ class NativeDataPort:
         if group is None:
             return
         if g is not None:
-            if g.datagrams_in or g.send_failed:
-                stats = group.stats
-                stats.datagrams_in += g.datagrams_in
-                stats.bytes_in += g.bytes_in
-                stats.datagrams_out += g.datagrams_out
-                stats.bytes_out += g.bytes_out
-                if g.send_failed:
-                    stats.drops["send_failed"] += g.send_failed
-                g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
-            group.last_activity = max(group.last_activity, g.last_activity)
+            _fold_counters(g, group)
         g = self._fast_tables(group) or self._g
         g.throttled = group.throttled
         g.last_activity = group.last_activity
