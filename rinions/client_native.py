@@ -29,6 +29,7 @@ from rinions.errors import ShmError
 from rinions.formats import JOINT_COUNT, UUID_LENGTH
 from rinions.frame import PoseFrame
 from rinions.protocol import DecodedJoints
+from rinions.shm import SegmentSet
 
 #: rn_rx_counters fields that are drops, by the client's drop reason names
 DROP_COUNTERS = {
@@ -52,8 +53,6 @@ _NATIVE_U32 = struct.Struct("=I")
 
 def available(store: object) -> bool:
     """Whether the C path can serve ``store`` (a real SegmentSet and the built core)."""
-    from rinions.shm import SegmentSet
-
     return _native.lib is not None and isinstance(store, SegmentSet)
 
 

@@ -285,10 +285,7 @@ class NativeDataPort:
         g.last_activity = group.last_activity
         g.collect = self._collect
         if self._collect:
-            tables = self._tables(group.dests)
-            if self._items and tables is not self._pending_tables:
-                self._flush()  # membership changed: earlier datagrams go to the old table
-            self._pending_tables, self._pending_dests = tables, group.dests.count
+            self._collect_for(group.dests)
             g.items = self._items
         end = self._lib.rn_relay_transfers(self.fd, g, self._buf, self._slot, self._lens,
                                            self._ips, self._ports, start, n, now)  # fmt: skip
@@ -350,6 +347,14 @@ class NativeDataPort:
         g = self._fast_tables(group) or self._g
         g.throttled = group.throttled
         g.last_activity = group.last_activity
+
+    def _collect_for(self, dests: Destinations) -> None:
+        """Collected sends all go to one destination table: send those decided for an older
+        table (membership changed) or filling the arrays first."""
+        tables = self._tables(dests)
+        if self._items and (tables is not self._pending_tables or self._items >= self._batch):
+            self._flush()
+        self._pending_tables, self._pending_dests = tables, dests.count
 
     def _tables(self, dests: Destinations) -> tuple[Any, Any]:
         """C pointers to a destination table, cached on it until membership changes (its
@@ -447,22 +452,19 @@ class NativeDataPort:
         if count == 0:
             return 0
         ffi = self._ffi
-        tables = self._tables(dests)
+        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
         if self._collect:  # sent with the rest of the batch (counted as sent; see _flush)
-            if self._items and (tables is not self._pending_tables or self._items >= self._batch):
-                self._flush()  # membership changed: earlier datagrams go to the old table
-            self._pending_tables, self._pending_dests = tables, dests.count
+            self._collect_for(dests)
             j = self._items
             cdata = ffi.from_buffer(data)
-            picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
             self._keep.append((cdata, picks))
             self._b_data[j], self._b_len[j] = cdata, len(data)
             self._b_idx[j], self._b_count[j] = picks, count
             self._items = j + 1
             return count
-        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
+        ip_c, port_c = self._tables(dests)
         sent = self._lib.rn_fanout_send(
-            self.fd, ffi.from_buffer(data), len(data), tables[0], tables[1], picks, count
+            self.fd, ffi.from_buffer(data), len(data), ip_c, port_c, picks, count
         )
         if sent < count and self.group is not None:
             self.group.stats.drops["send_failed"] += count - max(sent, 0)
