@@ -17,8 +17,17 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rinions"))
 
 _counter = itertools.count()
 
-#: ../shared/spec/data next to the repository (read-only test data).
-SPEC_DATA = Path(__file__).resolve().parents[2] / "shared" / "spec" / "data"
+def _spec_data() -> Path:
+    """The read-only test data: $RINIONS_SPEC_DATA, else shared/spec/data next to the
+    repository or next to any folder above it (the first that exists)."""
+    if os.environ.get("RINIONS_SPEC_DATA"):
+        return Path(os.environ["RINIONS_SPEC_DATA"])
+    parents = Path(__file__).resolve().parents[1:]
+    candidates = [parent / "shared" / "spec" / "data" for parent in parents]
+    return next((c for c in candidates if c.is_dir()), candidates[1])
+
+
+SPEC_DATA = _spec_data()
 
 
 def unique_prefix(tag: str = "t") -> str:

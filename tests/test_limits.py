@@ -20,8 +20,6 @@ from rinions.limits import (
     parse_restriction,
 )
 
-SPEC_DATA = Path(__file__).resolve().parents[2] / "shared" / "spec" / "data"
-
 
 def test_orders_and_table_values_of_the_spec() -> None:
     assert JOINT_EULER_ORDERS[JOINT["mTorso"]] == "zxy"
@@ -116,10 +114,8 @@ def test_parse_restriction_file_syntax() -> None:
         parse_restriction("NECK 10 -10 0 0 0 0")
 
 
-def test_the_shipped_template_changes_nothing() -> None:
-    template = SPEC_DATA / "joint_restriction.txt"
-    if not template.exists():
-        pytest.skip("spec data not available")
+def test_the_shipped_template_changes_nothing(spec_data: Path) -> None:
+    template = spec_data / "joint_restriction.txt"
     assert parse_restriction(template.read_text(encoding="latin-1")) == {}
     assert load_limits(template).degrees() == DEFAULT_LIMITS.degrees()
 
