@@ -25,9 +25,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rinions import protocol  # noqa: E402
 from rinions.formats import Flag  # noqa: E402
 from rinions.frame import PoseFrame  # noqa: E402
+from rinions.net import codec as protocol  # noqa: E402
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"

@@ -24,10 +24,10 @@ from openni import _nite2  # noqa: E402  (the fake, for the ctypes layout)
 from pykinect2 import PyKinectV2, _fake  # noqa: E402
 from pykinect2.PyKinectRuntime import KinectBody  # noqa: E402
 
-from rinions import bvh  # noqa: E402
 from rinions.drivers import kinect, openni2  # noqa: E402
 from rinions.drivers.file import DemoDriver, FileDriver, demo_motion_path  # noqa: E402
 from rinions.drivers.synthetic import SyntheticDriver  # noqa: E402
+from rinions.files import bvh  # noqa: E402
 
 
 def best(fn, repeat: int, number: int) -> float:

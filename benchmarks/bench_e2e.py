@@ -33,10 +33,6 @@ import time
 
 import numpy as np
 
-from rinions import protocol
-from rinions.client import ClientConfig, NetworkClient
-from rinions.client_session import join
-from rinions.client_stats import rate_request
 from rinions.formats import (
     DEFAULT_MAX_KBPS,
     HEADER_SIZE,
@@ -45,9 +41,13 @@ from rinions.formats import (
     Flag,
 )
 from rinions.frame import PoseFrame
+from rinions.net import codec as protocol
+from rinions.net.client.network_client import ClientConfig, NetworkClient
+from rinions.net.client.session import join
+from rinions.net.client.stats import rate_request
+from rinions.net.relay.config import RelayConfig
 from rinions.relay import RelayThread
-from rinions.relay_config import RelayConfig
-from rinions.shm import SegmentSet
+from rinions.shm.segments import SegmentSet
 
 GROUP = "BENCH_E2E"
 FORWARD_ALL_KBPS = 65535  #: rate request 65535 // kbpf > 1000 fps -> relay period 0

@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from rinions import config, pipeline  # noqa: E402
 from rinions.drivers.file import FileDriver  # noqa: E402
 from rinions.drivers.synthetic import SyntheticDriver  # noqa: E402
-from rinions.positions_file import PositionsWriter  # noqa: E402
-from rinions.shm import SegmentSet  # noqa: E402
+from rinions.files.positions import PositionsWriter  # noqa: E402
+from rinions.shm.segments import SegmentSet  # noqa: E402
 
 TARGET_FPS = 5000.0
 

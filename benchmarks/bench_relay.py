@@ -36,9 +36,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rinions import protocol  # noqa: E402
 from rinions.formats import Flag  # noqa: E402
 from rinions.frame import PoseFrame  # noqa: E402
+from rinions.net import codec as protocol  # noqa: E402
 
 RECEIVERS = 21
 REPEATS = 5  #: delay runs per forwarder (the median is printed)

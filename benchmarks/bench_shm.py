@@ -26,7 +26,7 @@ from rinions.formats import (
     Flag,
 )
 from rinions.frame import PoseFrame
-from rinions.shm import SegmentSet
+from rinions.shm.segments import SegmentSet
 
 HEAD = struct.Struct("<HH")
 SEQ = struct.Struct("<I")

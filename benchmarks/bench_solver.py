@@ -17,13 +17,13 @@ import time
 
 import numpy as np
 
-from rinions import motions
-from rinions.filters import build_filters, original_filters
 from rinions.formats import JOINT
 from rinions.frame import PoseFrame, SensorFrame
-from rinions.jointsets import JOINT_SETS, get_joint_set
-from rinions.skeleton import forward_kinematics
-from rinions.solver import Solver
+from rinions.motion import ground_truth as motions
+from rinions.motion.filters import build_filters, original_filters
+from rinions.motion.jointsets import JOINT_SETS, get_joint_set
+from rinions.motion.skeleton import forward_kinematics
+from rinions.motion.solver import Solver
 
 NOISE = 0.015  # metres per coordinate
 #: The original's SDKs, for which its root-relative form (spec 3.8-3.10) is defined.

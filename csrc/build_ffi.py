@@ -1,7 +1,9 @@
-"""The one cffi build script: compiles csrc/*.c into the private extension ``rinions._shm``.
+"""The one cffi build script: compiles csrc/**/*.c into the private extension ``rinions._shm``.
 
-Out-of-line API mode. The declarations given to cffi come from ``csrc/*.cdef`` (one file
-per area, sorted), the sources are every ``csrc/*.c``; nothing is located at run time.
+Out-of-line API mode. The C units are grouped like the Python packages (``csrc/`` the shared
+memory core, ``csrc/motion/`` the solver kernels, ``csrc/net/`` the wire codec, client receive
+path and relay fast path). The declarations given to cffi come from the ``*.cdef`` files (one per
+unit, sorted by path), the sources are every ``*.c``; nothing is located at run time.
 Run by setuptools through ``setup.py`` (``cffi_modules``), or by hand for a quick local
 build: ``python csrc/build_ffi.py`` (writes the module next to this file's package).
 """
@@ -22,10 +24,19 @@ def _relative(path: Path) -> str:
     return path.relative_to(ROOT).as_posix()
 
 
-ffibuilder = FFI()
-ffibuilder.cdef("\n".join(p.read_text() for p in sorted(HERE.glob("*.cdef"))))
+#: The folders of C units; each unit's public header is found by its bare name.
+UNIT_DIRS = (HERE, HERE / "motion", HERE / "net")
 
-_headers = "\n".join(f'#include "{p.name}"' for p in sorted(HERE.glob("*.h")))
+
+def _units(suffix: str) -> list[Path]:
+    return [p for d in UNIT_DIRS for p in sorted(d.glob(f"*{suffix}"))]
+
+
+ffibuilder = FFI()
+ffibuilder.cdef("\n".join(p.read_text() for p in _units(".cdef")))
+
+# Private headers (a leading underscore, e.g. net/_wire.h) are the units' own business.
+_headers = "\n".join(f'#include "{p.name}"' for p in _units(".h") if not p.name.startswith("_"))
 _libraries: list[str] = []
 _compile_args: list[str] = []
 _macros: list[tuple[str, str | None]] = []
@@ -40,8 +51,8 @@ else:
 ffibuilder.set_source(
     "rinions._shm",
     _headers,
-    sources=[_relative(p) for p in sorted(HERE.glob("*.c"))],
-    include_dirs=[_relative(HERE)],
+    sources=[_relative(p) for p in _units(".c")],
+    include_dirs=[_relative(d) for d in UNIT_DIRS],
     libraries=_libraries,
     extra_compile_args=_compile_args,
     define_macros=_macros,

@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Write the looping dummy animation whose curves the patched viewer "
         "replaces with live data. Upload it, play it, and give its UUID to --uuid.",
     )
-    _attach_delegate(target, "rinions.target")
+    _attach_delegate(target, "rinions.files.target")
 
     cfg = sub.add_parser("config", help="show the effective configuration",
                          description="Configuration commands.")

@@ -104,7 +104,7 @@ class Monitor:
 
     def _open(self) -> Any:
         if self._segments is None:
-            from rinions.shm import SegmentSet
+            from rinions.shm.segments import SegmentSet
 
             self._segments = SegmentSet(self.prefix, writable=False, clear=False)
         return self._segments
@@ -187,7 +187,7 @@ def _view(channel: int, uuid: str, visible: bool, snap: Any, age: float | None) 
 
 
 def snapshot_dict(prefix: str | None, views: list[ChannelView]) -> dict:
-    from rinions.shm import default_prefix
+    from rinions.shm.segments import default_prefix
 
     return {
         "prefix": default_prefix() if prefix is None else prefix,

@@ -27,11 +27,11 @@ from typing import IO, Any, Callable
 
 import numpy as np
 
-from rinions.client_pacing import FrameRateCap
 from rinions.config import Effective, RunConfig
 from rinions.drivers.base import Driver
 from rinions.errors import DriverError
 from rinions.frame import PoseFrame, SensorFrame
+from rinions.net.client.pacing import FrameRateCap
 from rinions.status import Status, StatusBoard
 
 DEMO_DRIVER = "demo"
@@ -90,8 +90,8 @@ def driver_options(cls: type[Driver], cfg: RunConfig) -> dict[str, Any]:
 
 def make_solver(cfg: RunConfig, joint_set: str) -> Any:
     """A solver for ``joint_set`` with the user's filter and limit settings."""
-    from rinions.filters import build_filters
-    from rinions.solver import Solver
+    from rinions.motion.filters import build_filters
+    from rinions.motion.solver import Solver
 
     filters = build_filters(
         cfg.filter,
@@ -120,13 +120,13 @@ def joint_limits(setting: str) -> Any:
         return None
     if setting == "off":
         return False
-    from rinions.limits import load_limits
+    from rinions.motion.limits import load_limits
 
     return load_limits(setting)
 
 
 def client_config(cfg: RunConfig) -> Any:
-    from rinions.client_config import ClientConfig
+    from rinions.net.client.config import ClientConfig
 
     host, port = cfg.relay_address or ("127.0.0.1", 0)
     return ClientConfig(
@@ -357,7 +357,7 @@ def stop_on_sigterm() -> Iterator[None]:
 
 def run(effective: Effective) -> int:
     """``rinions run``: build the parts from the configuration, run, always clean up."""
-    from rinions.shm import SegmentSet
+    from rinions.shm.segments import SegmentSet
 
     cfg = effective.config
     cls = choose_driver(cfg.driver)
@@ -375,7 +375,7 @@ def run(effective: Effective) -> int:
                 client = _network_client(cfg, shm)
                 client.start()  # joins before capture starts; sending never blocks later
             if cfg.record:
-                from rinions.bvh import BvhRecorder
+                from rinions.files.bvh import BvhRecorder
 
                 recorder = BvhRecorder(cfg.record, cfg.fps or 30.0)
             outputs = Outputs(shm, client, recorder, local=cfg.writes_shm)
@@ -401,7 +401,7 @@ def run(effective: Effective) -> int:
 
 
 def _network_client(cfg: RunConfig, shm: Any) -> Any:
-    from rinions.client import NetworkClient
+    from rinions.net.client.network_client import NetworkClient
 
     return NetworkClient(client_config(cfg), shm)
 

@@ -1,6 +1,6 @@
 """The animation relay server (``rinions relay``): sockets, threads, event loop, CLI.
 
-The protocol itself lives in :mod:`rinions.relay_state` (sans-I/O); this module only moves
+The protocol itself lives in :mod:`rinions.net.relay.state` (sans-I/O); this module only moves
 datagrams. One process serves every group. The login port runs on an asyncio loop (uvloop
 when installed). With the C core built, each group's data port gets its own thread that
 runs ``rn_relay_serve``: it waits (``recvmmsg`` batches, without the GIL) and forwards a
@@ -46,11 +46,11 @@ from typing import Any
 import numpy as np
 
 from rinions import __version__, _native
-from rinions.datalog import DataLog
 from rinions.errors import ConfigError, RinionsError
 from rinions.formats import KEY_LENGTH
-from rinions.relay_config import DEFAULT_CONFIG_FILE, RelayConfig, ip_to_int
-from rinions.relay_state import Destinations, Group, RelayCore, Stats, int_to_ip
+from rinions.net.relay.config import DEFAULT_CONFIG_FILE, RelayConfig, ip_to_int
+from rinions.net.relay.datalog import DataLog
+from rinions.net.relay.state import Destinations, Group, RelayCore, Stats, int_to_ip
 
 log = logging.getLogger("rinions.relay")
 

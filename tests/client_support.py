@@ -11,11 +11,11 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from rinions import protocol
-from rinions.client import ClientConfig, NetworkClient
 from rinions.formats import HEADER_SIZE, JOINT_COUNT, Command, Flag, Reply
 from rinions.frame import PoseFrame
-from rinions.shm import SegmentSet
+from rinions.net import codec as protocol
+from rinions.net.client.network_client import ClientConfig, NetworkClient
+from rinions.shm.segments import SegmentSet
 
 KEY = b"K3yK3yK3yK3yK3y0"
 _uuids = itertools.count(1)

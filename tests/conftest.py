@@ -56,7 +56,7 @@ def spec_data() -> Path:
 @pytest.fixture(scope="module", params=("c", "python"))
 def codec_engine(request: pytest.FixtureRequest) -> str:
     """Run a module's tests once with the C wire codec and once with the Python fallback."""
-    from rinions import protocol
+    from rinions.net import codec as protocol
 
     assert request.param in protocol.ENGINES
     if request.param == "c" and protocol._wire is None:
@@ -69,7 +69,8 @@ def codec_engine(request: pytest.FixtureRequest) -> str:
 @pytest.fixture(scope="module", params=("c", "python"))
 def client_engine(request: pytest.FixtureRequest) -> str:
     """Run a module's client tests once with the C receive path and once with Python's."""
-    from rinions import _native, client_native
+    from rinions import _native
+    from rinions.net.client import channels_native as client_native
 
     if request.param == "c":
         if _native.lib is None:

@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rinions import motions
 from rinions.formats import JOINT
-from rinions.jointsets import JOINT_SETS
-from rinions.skeleton import forward_kinematics
-from rinions.solver import Solver
+from rinions.motion import ground_truth as motions
+from rinions.motion.jointsets import JOINT_SETS
+from rinions.motion.skeleton import forward_kinematics
+from rinions.motion.solver import Solver
 
 
 @pytest.mark.parametrize("name", sorted(JOINT_SETS))

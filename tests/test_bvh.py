@@ -9,10 +9,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rinions import bvh, bvh_names, quat, skeleton
 from rinions.errors import MotionFileError
+from rinions.files import bvh, bvh_names
 from rinions.formats import JOINT, JOINT_COUNT
 from rinions.frame import PoseFrame
+from rinions.motion import quat, skeleton
 
 WRITTEN = [JOINT[n] for n in bvh.WRITE_JOINTS]
 

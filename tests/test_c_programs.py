@@ -12,7 +12,7 @@ import pytest
 
 from rinions.formats import DEFAULT_UUID, VIEWER_JOINT_NUMBERS, Flag
 from rinions.frame import PoseFrame
-from rinions.shm import SegmentSet
+from rinions.shm.segments import SegmentSet
 
 ROOT = Path(__file__).resolve().parents[1]
 CSRC = ROOT / "csrc"

@@ -134,8 +134,6 @@ def test_openni2_without_openni_is_one_clear_line():
 
 
 def test_auto_falls_back_to_demo_with_notice():
-    pytest.importorskip("rinions.solver")
-    pytest.importorskip("rinions.drivers.file")
     result = rinions("--driver", "auto", "--seconds", "0.5", "--quiet")
     assert result.returncode == 0, result.stderr
     notices = [line for line in result.stderr.splitlines() if "demo" in line]

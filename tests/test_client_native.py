@@ -12,11 +12,12 @@ from client_support import KEY, make_uuid, pose, transfer
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rinions import _native, protocol
+from rinions import _native
 from rinions.errors import ProtocolError
 from rinions.formats import Command
-from rinions.minute_clock import minute_clock
-from rinions.shm import SegmentSet
+from rinions.net import codec as protocol
+from rinions.net.minute_clock import minute_clock
+from rinions.shm.segments import SegmentSet
 
 pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 
@@ -24,7 +25,7 @@ pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 @pytest.fixture
 def rig(shm_prefix):
     """A receive path on a socket, a 'relay' socket that may talk to it, and a stranger."""
-    from rinions.client_native import NativeRemoteChannels
+    from rinions.net.client.channels_native import NativeRemoteChannels
 
     shm = SegmentSet(shm_prefix)
     seen: list[tuple[str, int, int, float]] = []
@@ -175,8 +176,8 @@ def test_icmp_refusals_do_not_end_the_receive(rig):
 
 
 def test_a_closed_segment_set_is_an_error_not_a_crash(shm_prefix):
-    from rinions.client_native import NativeRemoteChannels
     from rinions.errors import ShmError
+    from rinions.net.client.channels_native import NativeRemoteChannels
 
     shm = SegmentSet(shm_prefix)
     rx = NativeRemoteChannels(shm, Counter())

@@ -13,10 +13,10 @@ import pytest
 from client_support import make_uuid, pose, quick_config, running_client, wait_for
 from conftest import unique_prefix
 
-from rinions import protocol
 from rinions.formats import Reply
+from rinions.net import codec as protocol
+from rinions.net.relay.config import RelayConfig
 from rinions.relay import RelayThread
-from rinions.relay_config import RelayConfig
 
 _BASE = 30000 + (os.getpid() % 200) * 50  # data ports of this test process
 

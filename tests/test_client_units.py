@@ -11,16 +11,17 @@ from conftest import unique_prefix
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rinions import _native, protocol
-from rinions.client_channels import RemoteChannels
-from rinions.client_config import ClientConfig
-from rinions.client_native import NativeRemoteChannels
-from rinions.client_pacing import Backoff, FrameRateCap
-from rinions.client_stats import ClientStats, RateMeter, rate_request
+from rinions import _native
 from rinions.errors import ConfigError, ProtocolError
 from rinions.formats import MINUTE_CLOCK_MODULO
-from rinions.minute_clock import minute_clock, minute_delta, minute_elapsed
-from rinions.shm import SegmentSet
+from rinions.net import codec as protocol
+from rinions.net.client.channels import RemoteChannels
+from rinions.net.client.channels_native import NativeRemoteChannels
+from rinions.net.client.config import ClientConfig
+from rinions.net.client.pacing import Backoff, FrameRateCap
+from rinions.net.client.stats import ClientStats, RateMeter, rate_request
+from rinions.net.minute_clock import minute_clock, minute_delta, minute_elapsed
+from rinions.shm.segments import SegmentSet
 
 # -- minute clock -------------------------------------------------------------------------
 

@@ -23,12 +23,12 @@ from client_support import (
     wait_for,
 )
 
-from rinions import protocol
-from rinions.client import NetworkClient
 from rinions.errors import RelayRefused, RelayUnreachable
 from rinions.formats import HDR_OFF_NUM, HEADER_SIZE, Command, Flag, Reply
-from rinions.minute_clock import minute_clock, minute_delta
-from rinions.shm import SegmentSet
+from rinions.net import codec as protocol
+from rinions.net.client.network_client import NetworkClient
+from rinions.net.minute_clock import minute_clock, minute_delta
+from rinions.shm.segments import SegmentSet
 
 #: every test here runs with the C receive path and with the Python reference
 pytestmark = pytest.mark.usefixtures("client_engine")

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from rinions.errors import DriverError
-from rinions.jointsets import get_joint_set
-from rinions.skeleton import SL_SKELETON
+from rinions.motion.jointsets import get_joint_set
+from rinions.motion.skeleton import SL_SKELETON
 
 FAKES = Path(__file__).parent / "fakes"
 STAND = np.array([-2.5, 0.0, -0.8])  # SL-frame shift: the user 2.5 m from the sensor
@@ -203,8 +203,8 @@ def test_openni2_without_package(monkeypatch):
 
 
 def test_openni2_frames_through_the_solver(fake_openni):
-    solver_module = pytest.importorskip("rinions.solver")
     from rinions.drivers.openni2 import OpenNI2Driver
+    from rinions.motion import solver as solver_module
 
     fake_openni.reset([{1: fake_openni.UserPose(nite_pose())}] * 4)
     solver = solver_module.Solver("nite2")

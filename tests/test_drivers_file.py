@@ -9,13 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rinions import bvh, quat, skeleton
 from rinions.drivers import base
 from rinions.drivers.file import DemoDriver, FileDriver, detect_type
 from rinions.drivers.synthetic import SENSOR_VIEW_OFFSET, SyntheticDriver
 from rinions.errors import DriverError, MotionFileError
+from rinions.files import bvh
 from rinions.formats import JOINT, JOINT_COUNT, Flag
-from rinions.jointsets import get_joint_set
+from rinions.motion import quat, skeleton
+from rinions.motion.jointsets import get_joint_set
 
 
 class FakeClock:
@@ -163,7 +164,7 @@ def test_demo_driver_loops_the_bundled_motion():
 
 @pytest.mark.parametrize("joint_set", ["nite2", "openni1", "kinect_v1", "kinect_v2", "generic"])
 def test_synthetic_positions_are_the_motion_seen_by_a_sensor(joint_set):
-    from rinions import motions
+    from rinions.motion import ground_truth as motions
 
     js = get_joint_set(joint_set)
     with SyntheticDriver(motion="waving", joint_set=joint_set, pace=False, seconds=1) as d:
@@ -197,8 +198,8 @@ def test_synthetic_options_and_pacing(monkeypatch):
 
 @pytest.mark.parametrize("joint_set", ["nite2", "kinect_v2"])
 def test_synthetic_motion_survives_the_solver(joint_set):
-    solver_module = pytest.importorskip("rinions.solver")
-    from rinions import motions
+    from rinions.motion import ground_truth as motions
+    from rinions.motion import solver as solver_module
 
     solver = solver_module.Solver(joint_set)
     with SyntheticDriver(motion="waving", joint_set=joint_set, pace=False, seconds=2) as d:

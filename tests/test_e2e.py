@@ -18,10 +18,7 @@ from pathlib import Path
 
 import pytest
 
-for needed in ("rinions.relay", "rinions.client", "rinions.solver", "rinions.drivers.synthetic"):
-    pytest.importorskip(needed)
-
-from rinions.monitor import Monitor  # noqa: E402 - after the skips above
+from rinions.monitor import Monitor
 
 ROOT = Path(__file__).resolve().parents[1]
 UUID_A = "aaaaaaaa-0000-4000-8000-00000000000a"
@@ -179,7 +176,7 @@ def test_first_command_plays_the_demo_into_channel_zero(tmp_path, shm_prefix):
     finally:
         assert stop(run) == 0, log.read_text()
     assert monitor(shm_prefix)["channels"] == []
-    from rinions.bvh import read_bvh
+    from rinions.files.bvh import read_bvh
 
     assert read_bvh(take).frame_count > 10  # SIGTERM left a finished, valid recording
 

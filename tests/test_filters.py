@@ -7,9 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rinions import quat
 from rinions.errors import ConfigError
-from rinions.filters import (
+from rinions.formats import JOINT
+from rinions.motion import quat
+from rinions.motion.filters import (
     BoneLengthCheck,
     MovingAverage,
     OneEuro,
@@ -19,7 +20,6 @@ from rinions.filters import (
     build_filters,
     original_filters,
 )
-from rinions.formats import JOINT
 
 
 def test_weights_of_the_original() -> None:

@@ -93,8 +93,8 @@ def test_client_receive_path_uses_the_same_numbers() -> None:
         "RX_OFF_NUM": formats.HDR_OFF_NUM, "RX_TRANSFER": formats.Command.TRANSFER,
         "RX_MINUTE": formats.MINUTE_CLOCK_MODULO, "RX_BATCH": defines["RX_BATCH"],
     }  # fmt: skip
-    header = (CSRC / "net_rx.h").read_text()
-    cdef = (CSRC / "net_rx.cdef").read_text()
+    header = (CSRC / "net" / "net_rx.h").read_text()
+    cdef = (CSRC / "net" / "net_rx.cdef").read_text()
     assert set(re.findall(r"^#define (RN_RX_\w+) ", header, re.M)) == set(
         re.findall(r"^#define (RN_RX_\w+) \.\.\.", cdef, re.M)
     )
@@ -115,6 +115,6 @@ def test_relay_fast_path_uses_the_same_numbers() -> None:
 
 def _private_defines(source: str, prefix: str) -> dict[str, int]:
     """A C file's own numeric #defines with ``prefix`` (header offsets it repeats)."""
-    text = (CSRC / source).read_text()
+    text = (CSRC / "net" / source).read_text()
     found = re.findall(rf"^#define ({prefix}\w+) (0x[0-9a-fA-F]+|\d+)\b", text, re.M)
     return {name: int(value, 0) for name, value in found}

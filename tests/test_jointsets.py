@@ -8,11 +8,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rinions import motions, quat
 from rinions.errors import ConfigError
 from rinions.formats import JOINT
-from rinions.jointsets import JOINT_SETS, get_joint_set, mirror_name
-from rinions.skeleton import forward_kinematics
+from rinions.motion import ground_truth as motions
+from rinions.motion import quat
+from rinions.motion.jointsets import JOINT_SETS, get_joint_set, mirror_name
+from rinions.motion.skeleton import forward_kinematics
 
 
 def test_every_required_set_with_its_sdk_joint_count() -> None:

@@ -9,10 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rinions import motions, quat
 from rinions.errors import ConfigError
 from rinions.formats import JOINT
-from rinions.limits import (
+from rinions.motion import ground_truth as motions
+from rinions.motion import quat
+from rinions.motion.limits import (
     DEFAULT_LIMITS,
     JOINT_EULER_ORDERS,
     JointLimits,

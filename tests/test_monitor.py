@@ -13,8 +13,7 @@ from scipy.spatial.transform import Rotation
 from rinions import cli, monitor
 from rinions.formats import JOINT, LAST_NETWORK_CHANNEL, Flag
 from rinions.frame import PoseFrame
-
-shm = pytest.importorskip("rinions.shm")
+from rinions.shm import segments as shm
 
 UUID_A = "aaaaaaaa-1111-2222-3333-444444444444"
 UUID_B = "bbbbbbbb-1111-2222-3333-444444444444"

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rinions import motions, quat
 from rinions.formats import JOINT
-from rinions.limits import DEFAULT_LIMITS
-from rinions.skeleton import forward_kinematics
+from rinions.motion import ground_truth as motions
+from rinions.motion import quat
+from rinions.motion.limits import DEFAULT_LIMITS
+from rinions.motion.skeleton import forward_kinematics
 
 
 @pytest.mark.parametrize("kind", motions.MOTION_KINDS)

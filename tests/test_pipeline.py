@@ -13,8 +13,7 @@ from rinions.drivers.base import SYNTHETIC, Driver
 from rinions.errors import DriverError
 from rinions.formats import DEFAULT_UUID, JOINT, Flag
 from rinions.frame import PoseFrame, SensorFrame
-
-shm_mod = pytest.importorskip("rinions.shm")
+from rinions.shm import segments as shm_mod
 
 
 class ScriptedDriver(Driver):
@@ -263,7 +262,7 @@ def test_json_status_lines(monkeypatch, prefix, tmp_path):
 
 
 def test_record_resamples_and_is_finished(monkeypatch, prefix, tmp_path):
-    bvh = pytest.importorskip("rinions.bvh")
+    from rinions.files import bvh
     path = tmp_path / "take.bvh"
     # scripted frames are 1 s apart: the recorder must see distinct frames to resample
     run_with(monkeypatch, prefix, {"frames": 4}, {"record": str(path)})

@@ -15,8 +15,8 @@ from hypothesis import strategies as st
 from rinions.drivers.file import FileDriver
 from rinions.drivers.synthetic import SyntheticDriver
 from rinions.errors import MotionFileError
-from rinions.jointsets import get_joint_set
-from rinions.positions_file import PositionsWriter, read_jtext, read_positions
+from rinions.files.positions import PositionsWriter, read_jtext, read_positions
+from rinions.motion.jointsets import get_joint_set
 
 #: A stand-in for a third-party exporter (think: a MediaPipe script). Plain json, no rinions.
 FOREIGN_EXPORTER = textwrap.dedent(
@@ -72,9 +72,9 @@ def test_foreign_file_reads(foreign_file):
 
 
 def test_foreign_file_plays_through_the_solver(foreign_file):
-    solver_module = pytest.importorskip("rinions.solver")
-    from rinions import quat
     from rinions.formats import JOINT
+    from rinions.motion import quat
+    from rinions.motion import solver as solver_module
 
     solver = solver_module.Solver("nite2")
     with FileDriver(path=foreign_file, pace=False) as driver:
@@ -171,7 +171,7 @@ def test_garbage_frame_lines_raise_motion_file_errors(tmp_path_factory, garbage)
 
 def test_original_jtext_recording_plays_as_positions(tmp_path):
     """A JText file as the original writes it (spec 6.1), minute clock wrapping."""
-    from rinions.bvh_names import COMMON_TO_SL
+    from rinions.files.bvh_names import COMMON_TO_SL
 
     common = {sl: name for name, sl in COMMON_TO_SL.items()}
     generic = get_joint_set("generic")

@@ -8,10 +8,10 @@ import struct
 import numpy as np
 import pytest
 
-from rinions import protocol as p
 from rinions.errors import ProtocolError
 from rinions.formats import HEADER_SIZE, Command, Flag, Reply
 from rinions.frame import PoseFrame
+from rinions.net import codec as p
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"

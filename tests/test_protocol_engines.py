@@ -1,4 +1,4 @@
-"""The C codec (csrc/wire_codec.c) against the numpy fallback of rinions.protocol.
+"""The C codec (csrc/wire_codec.c) against the numpy fallback of rinions.net.codec.
 
 Both engines must give identical records, identical encoded bytes and identical
 ProtocolError reasons on random, mutated and hand-made datagrams."""
@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from rinions import formats
-from rinions import protocol as p
 from rinions.errors import ProtocolError
 from rinions.formats import HEADER_SIZE, JOINT_COUNT, Command, Flag
 from rinions.frame import PoseFrame
+from rinions.net import codec as p
 
 pytestmark = [
     pytest.mark.skipif(p._wire is None, reason="C codec not built (python csrc/build_ffi.py)"),

@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rinions import protocol as p
 from rinions.errors import ProtocolError
 from rinions.formats import HEADER_SIZE, JOINT_COUNT, Command, Flag
 from rinions.frame import PoseFrame
+from rinions.net import codec as p
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
-from rinions import quat
+from rinions.motion import quat
 
 ORDERS = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx"]
 

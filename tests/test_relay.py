@@ -9,10 +9,10 @@ import time
 import pytest
 
 from rinions import _native
-from rinions import protocol as p
 from rinions.formats import Command, Reply
+from rinions.net import codec as p
+from rinions.net.relay.config import AllowList, RelayConfig
 from rinions.relay import RelayThread
-from rinions.relay_config import AllowList, RelayConfig
 
 HOST = "127.0.0.1"
 MODES = [False] + ([True] if _native.lib is not None else [])

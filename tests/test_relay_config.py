@@ -10,8 +10,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from rinions.errors import ConfigError
+from rinions.net.relay.config import AllowList, RelayConfig, parse_allow_entry, parse_config_text
 from rinions.relay import add_arguments, config_from_args
-from rinions.relay_config import AllowList, RelayConfig, parse_allow_entry, parse_config_text
 
 SAMPLE = """# anm_server sample
 MinUdpDataPort   8201

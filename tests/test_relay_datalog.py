@@ -7,10 +7,10 @@ import struct
 import numpy as np
 import pytest
 
-from rinions import protocol as p
-from rinions.datalog import DataLog, safe_component
 from rinions.formats import Command, Flag
 from rinions.frame import PoseFrame
+from rinions.net import codec as p
+from rinions.net.relay.datalog import DataLog, safe_component
 
 KEY = b"K" * 16
 UUID = b"u" * 36

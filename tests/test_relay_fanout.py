@@ -97,6 +97,7 @@ def test_network_c_cores_compile_cleanly_everywhere(compiler, flags, source, tmp
     if tool is None:
         pytest.skip(f"{compiler} not installed")
     cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
-           "-c", str(CSRC / source), "-o", str(tmp_path / "out.o")]  # fmt: skip
+           "-I", str(CSRC / "net"), "-c", str(CSRC / "net" / source),
+           "-o", str(tmp_path / "out.o")]  # fmt: skip
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

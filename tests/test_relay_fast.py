@@ -20,11 +20,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rinions import _native
-from rinions import protocol as p
 from rinions.formats import HDR_OFF_PORT, Command
 from rinions.frame import PoseFrame
-from rinions.relay_config import RelayConfig
-from rinions.relay_state import Group, Stats
+from rinions.net import codec as p
+from rinions.net.relay.config import RelayConfig
+from rinions.net.relay.state import Group, Stats
 
 pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 

@@ -9,7 +9,7 @@ import pytest
 from test_relay import Client, group_of
 
 from rinions import _native, relay
-from rinions import protocol as p
+from rinions.net import codec as p
 
 pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 

@@ -8,10 +8,10 @@ import re
 import numpy as np
 import pytest
 
-from rinions import protocol as p
 from rinions.formats import Command, Reply
-from rinions.relay_config import AllowList, RelayConfig, ip_to_int
-from rinions.relay_state import Group, RelayCore, new_relay_key
+from rinions.net import codec as p
+from rinions.net.relay.config import AllowList, RelayConfig, ip_to_int
+from rinions.net.relay.state import Group, RelayCore, new_relay_key
 
 A = ip_to_int("10.0.0.1")
 B = ip_to_int("10.0.0.2")

@@ -18,7 +18,7 @@ from rinions import formats
 from rinions.errors import ShmArgumentError, ShmBusy, ShmChannelsFull, ShmError
 from rinions.formats import Flag
 from rinions.frame import PoseFrame
-from rinions.shm import SegmentSet, ViewerReader
+from rinions.shm.segments import SegmentSet, ViewerReader
 
 posix_only = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
 UUID = formats.DEFAULT_UUID
@@ -104,7 +104,7 @@ def test_another_process_reads_what_we_write(shm_prefix: str) -> None:
         shm.set_local_uuid(UUID)
         code = textwrap.dedent(
             f"""
-            from rinions.shm import ViewerReader
+            from rinions.shm.segments import ViewerReader
             with ViewerReader({shm_prefix!r}) as r:
                 pose = r.read({UUID.upper()!r})
                 print(pose.channel, *pose.positions[0], *pose.rotations[4])
@@ -232,7 +232,7 @@ def test_stale_segments_of_a_crashed_writer_are_reopened(shm_prefix: str) -> Non
     code = textwrap.dedent(
         f"""
         import os
-        from rinions.shm import SegmentSet
+        from rinions.shm.segments import SegmentSet
         from rinions.frame import PoseFrame
         s = SegmentSet({shm_prefix!r})
         f = PoseFrame(); f.flags[:] = 2

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rinions.errors import ShmBusy
-from rinions.shm import SegmentSet
+from rinions.shm.segments import SegmentSet
 
 READS = 200_000
 
@@ -19,7 +19,7 @@ WRITER = """
 import sys, time
 import numpy as np
 from rinions.frame import PoseFrame
-from rinions.shm import SegmentSet
+from rinions.shm.segments import SegmentSet
 shm = SegmentSet(sys.argv[1])
 frame = PoseFrame()
 frame.flags[:] = 3

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from rinions import quat
 from rinions.formats import JOINT, SEGMENT_NAMES
-from rinions.skeleton import SL_SKELETON, forward_kinematics
+from rinions.motion import quat
+from rinions.motion.skeleton import SL_SKELETON, forward_kinematics
 
 
 def test_names_follow_shm_numbering_and_parents_precede_children() -> None:

@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rinions import motions, quat
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, Flag
 from rinions.frame import PoseFrame, SensorFrame
-from rinions.jointsets import get_joint_set
-from rinions.limits import DEFAULT_LIMITS
-from rinions.skeleton import forward_kinematics
-from rinions.solver import Solver
+from rinions.motion import ground_truth as motions
+from rinions.motion import quat
+from rinions.motion.jointsets import get_joint_set
+from rinions.motion.limits import DEFAULT_LIMITS
+from rinions.motion.skeleton import forward_kinematics
+from rinions.motion.solver import Solver
 
 NITE = get_joint_set("nite2")
 
@@ -213,7 +214,7 @@ def test_other_joint_sets_solve_and_flag(name: str) -> None:
 
 
 def _kernel_built() -> bool:
-    from rinions.solver import _native_kernel
+    from rinions.motion.solver import _native_kernel
 
     return _native_kernel() is not None
 

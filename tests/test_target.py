@@ -7,8 +7,9 @@ import argparse
 import numpy as np
 import pytest
 
-from rinions import bvh, skeleton, target
+from rinions.files import bvh, target
 from rinions.formats import JOINT, VIEWER_JOINTS
+from rinions.motion import skeleton
 
 
 @pytest.fixture

@@ -1,8 +1,8 @@
 """Generate the bundled demo motion ``rinions/data/demo_motion.bvh`` from our own code.
 
-The demo is a sequence of Rinions' procedural clips (``rinions.motions``): a wave, idle
+The demo is a sequence of Rinions' procedural clips (``rinions.motion.ground_truth``): a wave, idle
 breathing, walking in place and a turn, each played for a whole number of its periods so
-that the seams and the loop are smooth enough. It is written with ``rinions.bvh`` (SL joint
+that the seams and the loop are smooth enough. It is written with ``rinions.files.bvh`` (SL joint
 names, reference frame 0, within SL's upload limits). Run from the repository root::
 
     python tools/make_demo_motion.py
@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rinions import bvh, motions, quat
+from rinions.files import bvh
+from rinions.motion import ground_truth as motions
+from rinions.motion import quat
 
 FPS = 30.0
 #: (clip, seconds): each a whole number of the clip's period.

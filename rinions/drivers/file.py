@@ -1,9 +1,9 @@
 """Motion files as input: BVH of any skeleton, positions files, and the bundled demo.
 
 The type is read from the file itself: ``HIERARCHY`` starts a BVH (rotations: frames carry
-a finished :class:`PoseFrame` retargeted onto the SL avatar, :mod:`rinions.bvh`), a JSON
+a finished :class:`PoseFrame` retargeted onto the SL avatar, :mod:`rinions.files.bvh`), a JSON
 header starts a positions file and ``NI_JOINTS_TEXT_FILE`` an original JText recording
-(joint positions for the solver, :mod:`rinions.positions_file`). Everything is decoded
+(joint positions for the solver, :mod:`rinions.files.positions`). Everything is decoded
 once at :meth:`FileDriver.open` (vectorised over all frames); playback then only indexes.
 Options follow the original's file player (spec 6.7): loop, speed, start/end, mirror,
 plus real-time pacing.
@@ -54,7 +54,7 @@ def detect_type(path: str) -> str:
 
 
 def _mirror_permutation() -> np.ndarray:
-    from rinions.jointsets import mirror_name
+    from rinions.motion.jointsets import mirror_name
 
     return np.array([JOINT[mirror_name(n)] for n in SEGMENT_NAMES], dtype=np.intp)
 
@@ -117,7 +117,7 @@ class FileDriver(Driver):
         self._opened = True
 
     def _open_bvh(self, path: str) -> np.ndarray:
-        from rinions import bvh, bvh_names
+        from rinions.files import bvh, bvh_names
 
         name_map = self.config.get("name_map")
         user_map = bvh_names.read_map_file(name_map) if name_map else None
@@ -147,7 +147,7 @@ class FileDriver(Driver):
         return np.arange(len(rotations)) * motion.frame_time
 
     def _open_positions(self, path: str) -> np.ndarray:
-        from rinions.positions_file import read_jtext, read_positions
+        from rinions.files.positions import read_jtext, read_positions
 
         recording = (read_jtext if self.type == "jtext" else read_positions)(path)
         if self.config.get("mirror"):
@@ -186,7 +186,7 @@ class FileDriver(Driver):
 
 def demo_motion_path() -> str:
     """The bundled demo motion (made by ``tools/make_demo_motion.py``)."""
-    return str(resources.files("rinions") / "data" / DEMO_MOTION)
+    return str(resources.files("rinions.files") / "data" / DEMO_MOTION)
 
 
 class DemoDriver(FileDriver):

@@ -128,7 +128,7 @@ class OpenNI2Driver(Driver):
         self._size = 0
 
     def open(self) -> None:
-        from rinions.jointsets import get_joint_set
+        from rinions.motion.jointsets import get_joint_set
 
         names = get_joint_set(JOINT_SET).names
         self._rows, self._size = slot_map(names, NITE_JOINTS), len(names)

@@ -1,7 +1,7 @@
 """Procedural motion as sensor input: the whole solver pipeline runs with nothing attached.
 
-One loop of a clip from :func:`rinions.motions.procedural_motion` (idle breathing, waving,
-walking in place, crouching, turning) is computed once, vectorised: forward kinematics on
+One loop of a clip from :func:`rinions.motion.ground_truth.procedural_motion` (idle breathing,
+waving, walking in place, crouching, turning) is computed once, vectorised: forward kinematics on
 the SL skeleton, then :meth:`JointSet.from_sl` into the chosen joint set's own coordinates
 and units, as if a sensor 2.5 m in front of the avatar had measured it. Frames are then
 read-only views into that loop (no per-frame computation or allocation).
@@ -39,7 +39,7 @@ class SyntheticDriver(Driver):
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        from rinions import motions
+        from rinions.motion import ground_truth as motions
 
         self.motion = str(self.config.get("motion", "idle"))
         if self.motion not in motions.MOTION_KINDS:
@@ -58,8 +58,9 @@ class SyntheticDriver(Driver):
         self._loop: tuple[np.ndarray, ...] | None = None
 
     def open(self) -> None:
-        from rinions import motions, skeleton
-        from rinions.jointsets import get_joint_set
+        from rinions.motion import ground_truth as motions
+        from rinions.motion import skeleton
+        from rinions.motion.jointsets import get_joint_set
 
         try:
             joint_set = get_joint_set(self.joint_set_name)

@@ -10,8 +10,8 @@ import numpy as np
 
 from rinions.drivers.base import SYNTHETIC, Driver
 from rinions.frame import SensorFrame
-from rinions.jointsets import get_joint_set
-from rinions.skeleton import SL_SKELETON
+from rinions.motion.jointsets import get_joint_set
+from rinions.motion.skeleton import SL_SKELETON
 
 
 class ExampleDriver(Driver):

@@ -21,9 +21,9 @@ from typing import TextIO
 
 import numpy as np
 
-from rinions import protocol
 from rinions.errors import ProtocolError
 from rinions.formats import JOINT_COUNT, Command, Flag
+from rinions.net import codec as protocol
 
 log = logging.getLogger("rinions.relay.datalog")
 

@@ -5,9 +5,9 @@ waits on the network: frames over the ``fps`` cap are dropped, the datagram is e
 into a reusable buffer and handed to a non-blocking socket. A receive thread owns the
 client-port socket (spec 5.1): it accepts only datagrams from the group's relay address
 carrying our relay key (5.8), writes remote frames into their channels
-(:mod:`rinions.client_channels`), sends ALIVE right after joining and every ``keepalive``
+(:mod:`rinions.net.client.channels`), sends ALIVE right after joining and every ``keepalive``
 seconds with the original's rate request (5.6), and logs in again with backoff when the
-relay goes silent or removes us (:mod:`rinions.client_session`). The session the sender
+relay goes silent or removes us (:mod:`rinions.net.client.session`). The session the sender
 uses is one immutable object swapped atomically, so no lock is taken per frame.
 
 Differences from the original, on purpose: keep-alive every 20 s instead of 3 minutes;
@@ -29,12 +29,6 @@ from collections import Counter
 
 import numpy as np
 
-from rinions import client_native, protocol
-from rinions.client_channels import ChannelStore, FrameObserver, RemoteChannels
-from rinions.client_config import ClientConfig
-from rinions.client_pacing import Backoff, FrameRateCap
-from rinions.client_session import Session, join
-from rinions.client_stats import ClientStats, RateMeter, rate_request
 from rinions.errors import ProtocolError, RelayError
 from rinions.formats import (
     HDR_OFF_COM,
@@ -52,7 +46,14 @@ from rinions.formats import (
     Flag,
 )
 from rinions.frame import PoseFrame
-from rinions.minute_clock import minute_clock, minute_elapsed
+from rinions.net import codec as protocol
+from rinions.net.client import channels_native as client_native
+from rinions.net.client.channels import ChannelStore, FrameObserver, RemoteChannels
+from rinions.net.client.config import ClientConfig
+from rinions.net.client.pacing import Backoff, FrameRateCap
+from rinions.net.client.session import Session, join
+from rinions.net.client.stats import ClientStats, RateMeter, rate_request
+from rinions.net.minute_clock import minute_clock, minute_elapsed
 
 log = logging.getLogger(__name__)
 
@@ -92,12 +93,12 @@ def _block_with_timeout(sock: socket.socket, seconds: float) -> None:
 class NetworkClient:
     """One membership of a relay group, for the lifetime of ``start()`` .. ``stop()``.
 
-    ``shm`` is the writable :class:`rinions.shm.SegmentSet` the viewer reads; the client
+    ``shm`` is the writable :class:`rinions.shm.segments.SegmentSet` the viewer reads; the client
     owns its network slots and channels 1..21 (and, in ``"net"`` output mode, clears
     local slot 0 while joined). ``on_frame`` is called in the receive thread after each
     remote frame is published (tests and the end-to-end benchmark use it). ``engine``
     chooses the receive path; by default the C one when the core is built and ``shm`` is
-    a real :class:`rinions.shm.SegmentSet`.
+    a real :class:`rinions.shm.segments.SegmentSet`.
     """
 
     def __init__(

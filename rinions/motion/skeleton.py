@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rinions import quat
 from rinions.formats import JOINT, JOINT_COUNT, SEGMENT_NAMES
+from rinions.motion import quat
 
 #: (joint, parent, offset from the parent in metres)
 _BONES: tuple[tuple[str, str | None, tuple[float, float, float]], ...] = (

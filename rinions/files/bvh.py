@@ -28,11 +28,12 @@ from typing import IO, Any
 
 import numpy as np
 
-from rinions import bvh_names, quat
 from rinions.errors import MotionFileError
+from rinions.files import bvh_names
 from rinions.formats import JOINT, JOINT_COUNT, Flag
 from rinions.frame import PoseFrame
-from rinions.skeleton import SL_SKELETON, Skeleton
+from rinions.motion import quat
+from rinions.motion.skeleton import SL_SKELETON, Skeleton
 
 log = logging.getLogger(__name__)
 

@@ -15,9 +15,9 @@ from collections.abc import Callable
 import numpy as np
 
 from rinions.formats import JOINT, JOINT_COUNT
-from rinions.limits import DEFAULT_LIMITS, ORDER_GROUPS, JointLimits
-from rinions.quat import from_euler
-from rinions.skeleton import SL_SKELETON
+from rinions.motion.limits import DEFAULT_LIMITS, ORDER_GROUPS, JointLimits
+from rinions.motion.quat import from_euler
+from rinions.motion.skeleton import SL_SKELETON
 
 #: Seconds after which each clip repeats exactly.
 PERIODS: dict[str, float] = {

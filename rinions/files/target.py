@@ -17,9 +17,9 @@ import sys
 
 import numpy as np
 
-from rinions import quat
-from rinions.bvh import INCH, MAX_ANIM_DURATION, write_bvh
+from rinions.files.bvh import INCH, MAX_ANIM_DURATION, write_bvh
 from rinions.formats import JOINT, JOINT_COUNT
+from rinions.motion import quat
 
 A_POSE_DEGREES = 37.0  #: shoulders lowered about the forward axis (spec 8.1)
 WIGGLE_DEGREES = 1.0  #: mean key rotation, enough for the importer to keep the curve

@@ -25,9 +25,10 @@ import math
 
 import numpy as np
 
-from rinions import _native, quat
+from rinions import _native
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, JOINT_COUNT
+from rinions.motion import quat
 
 MAX_WINDOW = 15  #: the original clamps windows to 1..15 (its ring holds 20)
 

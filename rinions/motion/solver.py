@@ -41,13 +41,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rinions import quat
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, JOINT_COUNT, Flag
 from rinions.frame import PoseFrame, SensorFrame
-from rinions.jointsets import JointSet, get_joint_set
-from rinions.limits import DEFAULT_LIMITS, JointLimits
-from rinions.skeleton import SL_SKELETON
+from rinions.motion import quat
+from rinions.motion.jointsets import JointSet, get_joint_set
+from rinions.motion.limits import DEFAULT_LIMITS, JointLimits
+from rinions.motion.skeleton import SL_SKELETON
 
 #: The child that continues each limb or the spine (the bone a joint's rotation aims).
 PRIMARY_CHILD: dict[str, str] = {
@@ -564,7 +564,7 @@ class Solver:
 
     joint_set: a name or ``JointSet``. frame: "parent" (default, what the viewer composes)
     or "root" (the original's ~Qp·S·Qp). mirror: spec 3.2 (default on). filters: position
-    and rotation filters (``rinions.filters``), None for the default chain, () for none.
+    and rotation filters (``rinions.motion.filters``), None for the default chain, () for none.
     limits: ``JointLimits``, None for the built-in table, False for no limits.
     confidence: threshold (default per SDK); hold_time: seconds a lost joint is held.
     engine: "auto" (the C kernel when built, else numpy), "numpy" or "c"; same results.
@@ -589,7 +589,7 @@ class Solver:
         self.frame = frame
         self.mirror = bool(mirror)
         if filters is None:
-            from rinions.filters import build_filters
+            from rinions.motion.filters import build_filters
 
             filters = build_filters()
         self.position_filters = [f for f in filters if getattr(f, "kind", "") == "position"]

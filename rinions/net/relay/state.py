@@ -26,7 +26,6 @@ from typing import Protocol
 
 import numpy as np
 
-from rinions import protocol
 from rinions.formats import (
     HDR_OFF_KEY,
     HDR_OFF_PORT,
@@ -38,7 +37,8 @@ from rinions.formats import (
     Command,
     Reply,
 )
-from rinions.relay_config import RelayConfig
+from rinions.net import codec as protocol
+from rinions.net.relay.config import RelayConfig
 
 log = logging.getLogger("rinions.relay")
 

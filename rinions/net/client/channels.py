@@ -26,8 +26,8 @@ import numpy as np
 from rinions.errors import ShmArgumentError, ShmChannelsFull
 from rinions.formats import UUID_LENGTH
 from rinions.frame import PoseFrame
-from rinions.minute_clock import minute_delta
-from rinions.protocol import DecodedJoints
+from rinions.net.codec import DecodedJoints
+from rinions.net.minute_clock import minute_delta
 
 #: Called after a remote frame was published: (uuid, channel, msec, frame). ``frame`` is a
 #: scratch buffer holding only this datagram's joints (flags 0 elsewhere); copy to keep.
@@ -39,7 +39,7 @@ DEFAULT_RETRY_FULL_AFTER = 1.0
 
 
 class ChannelStore(Protocol):
-    """The part of :class:`rinions.shm.SegmentSet` the client uses."""
+    """The part of :class:`rinions.shm.segments.SegmentSet` the client uses."""
 
     def publish(self, channel: int, frame: PoseFrame) -> int: ...
     def allocate_channel(self, uuid: str, first_frame: PoseFrame | None = None) -> int: ...

@@ -5,7 +5,7 @@ received datagram is paid 20 times over in wake-up order, and it was most of the
 end-to-end delay. Here the receive thread waits in ``rn_rx_poll`` without the GIL; a
 TRANSFER (nearly all traffic) is checked (relay address, key), decoded, ordered by the
 minute clock and published into shared memory in C. Other commands come back to the
-client as bytes. The rules are those of :mod:`rinions.client_channels`, which stays the
+client as bytes. The rules are those of :mod:`rinions.net.client.channels`, which stays the
 reference and the fallback; tests check that both leave the same shared memory.
 """
 
@@ -19,17 +19,17 @@ from typing import Any
 import numpy as np
 
 from rinions import _native
-from rinions.client_channels import (
+from rinions.errors import ShmError
+from rinions.formats import JOINT_COUNT, UUID_LENGTH
+from rinions.frame import PoseFrame
+from rinions.net.client.channels import (
     DEFAULT_RESYNC_AFTER,
     DEFAULT_RESYNC_MS,
     DEFAULT_RETRY_FULL_AFTER,
     FrameObserver,
 )
-from rinions.errors import ShmError
-from rinions.formats import JOINT_COUNT, UUID_LENGTH
-from rinions.frame import PoseFrame
-from rinions.protocol import DecodedJoints
-from rinions.shm import SegmentSet
+from rinions.net.codec import DecodedJoints
+from rinions.shm.segments import SegmentSet
 
 #: rn_rx_counters fields that are drops, by the client's drop reason names
 DROP_COUNTERS = {

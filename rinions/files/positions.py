@@ -2,7 +2,7 @@
 
 Any tool (a MediaPipe script, another tracker, our own recorder) can feed the solver by
 writing this simple text format; ``docs/positions-file.md`` is its reference. Line 1 is a
-header object naming the joint set (``rinions.jointsets``: its joint names, coordinates
+header object naming the joint set (``rinions.motion.jointsets``: its joint names, coordinates
 and units); every further line is one frame::
 
     {"format": "rinions-positions", "version": 1, "joint_set": "nite2"}
@@ -62,7 +62,7 @@ def _number(value: Any) -> bool:
 
 def _header(path: str, text: str) -> tuple[str, list[int], int]:
     """(joint set name, joint-set row of each listed joint, joint set size)."""
-    from rinions.jointsets import get_joint_set
+    from rinions.motion.jointsets import get_joint_set
 
     try:
         head = json.loads(text)
@@ -164,8 +164,8 @@ def read_jtext(path: str | os.PathLike[str]) -> PositionsRecording:
     joint lines with a space (``NAME px py pz ...``, common joint names, spec 4.1);
     unknown joint names and other lines are ignored, as the original does.
     """
-    from rinions.bvh_names import COMMON_TO_SL
-    from rinions.jointsets import get_joint_set
+    from rinions.files.bvh_names import COMMON_TO_SL
+    from rinions.motion.jointsets import get_joint_set
 
     path = os.fspath(path)
     try:
@@ -220,7 +220,7 @@ class PositionsWriter:
     """Record SensorFrames (positions only) into a positions file, one flushed line each."""
 
     def __init__(self, path: str | os.PathLike[str], joint_set: str) -> None:
-        from rinions.jointsets import get_joint_set
+        from rinions.motion.jointsets import get_joint_set
 
         self.joint_set = get_joint_set(joint_set)
         self.path = os.fspath(path)

@@ -15,9 +15,9 @@ import threading
 import time
 from dataclasses import dataclass
 
-from rinions import protocol
 from rinions.errors import ProtocolError, RelayRefused, RelayUnreachable
 from rinions.formats import HEADER_SIZE, KEY_LENGTH, Command, Reply
+from rinions.net import codec as protocol
 
 log = logging.getLogger(__name__)
 

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rinions import _native, quat
+from rinions import _native
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, JOINT_COUNT
+from rinions.motion import quat
 
 #: The original's limit names -> SHM joint names.
 LIMIT_JOINTS: dict[str, str] = {

@@ -23,10 +23,10 @@ from types import MappingProxyType
 
 import numpy as np
 
-from rinions import quat
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, JOINT_COUNT, SEGMENT_NAMES
-from rinions.skeleton import SL_SKELETON
+from rinions.motion import quat
+from rinions.motion.skeleton import SL_SKELETON
 
 NITE_TO_SL = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # (-Z, X, Y)
 KINECT_TO_SL = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # (-z, -x, y)
