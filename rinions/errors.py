@@ -7,6 +7,10 @@ class RinionsError(Exception):
     """Base class of every error Rinions raises on purpose."""
 
 
+class NativeUnavailable(RinionsError):
+    """The C core, or the part of it a concern asked for, is not built; says how to build it."""
+
+
 class ConfigError(RinionsError, ValueError):
     """A configuration value (file, environment or command line) is wrong; names the key."""
 

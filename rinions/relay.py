@@ -161,7 +161,7 @@ class NativeDataPort:
     microseconds of Python per datagram are serialised."""
 
     def __init__(self, server: RelayServer, sock: socket.socket, port: int) -> None:
-        ffi, lib = _native.require()
+        ffi, lib = _native.require("relay")
         self._ffi, self._lib = ffi, lib
         self.server = server
         self.sock = sock

@@ -44,7 +44,7 @@ def default_prefix() -> str:
 
 def _raise_for(code: int, what: str, os_error: int = 0) -> None:
     """Turn an RJ_* code into the matching exception."""
-    _, lib = _native.require()
+    _, lib = _native.require("shm")
     text = _native.ffi.string(lib.rj_strerror(code)).decode()
     message = f"{what}: {text}"
     if code == lib.RJ_ESYS and os_error:
@@ -90,7 +90,7 @@ class SegmentSet:
         keep: bool = False,
         clear: bool = True,
     ) -> None:
-        ffi, lib = _native.require()
+        ffi, lib = _native.require("shm")
         self._ffi, self._lib = ffi, lib
         self.prefix = default_prefix() if prefix is None else prefix
         self.writable = writable

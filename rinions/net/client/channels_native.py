@@ -69,7 +69,7 @@ class NativeRemoteChannels:
         resync_after: float = DEFAULT_RESYNC_AFTER,
         retry_full_after: float = DEFAULT_RETRY_FULL_AFTER,
     ) -> None:
-        ffi, lib = _native.require()
+        ffi, lib = _native.require("client")
         self._ffi, self._lib = ffi, lib
         self._store = store
         self._drops = drops
