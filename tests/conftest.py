@@ -80,3 +80,23 @@ def client_engine(request: pytest.FixtureRequest) -> str:
     with pytest.MonkeyPatch.context() as patch:  # a client then picks the Python path
         patch.setattr(client_native, "available", lambda store: False)
         yield "python"
+
+
+#: Skips that are facts of the platform, not of a broken or missing build; their reason starts so.
+PLATFORM_SKIP = "platform:"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  # noqa: ANN201
+    """In CI (``CI=true``) a skip hides breakage (a C core that did not build, a missing mingw or
+    wine, missing spec data): it fails instead, unless its reason starts with ``platform:``."""
+    outcome = yield
+    report = outcome.get_result()
+    if not (os.environ.get("CI") and report.skipped) or hasattr(report, "wasxfail"):
+        return
+    longrepr = report.longrepr
+    reason = str(longrepr[-1]) if isinstance(longrepr, tuple) else str(longrepr)
+    if reason.removeprefix("Skipped: ").startswith(PLATFORM_SKIP):
+        return
+    report.outcome = "failed"
+    report.longrepr = f"skipped in CI, which must run every test: {reason}"

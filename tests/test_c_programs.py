@@ -48,7 +48,7 @@ def build(compiler: str, source: Path, out: Path, extra: list[str]) -> Path:
     return out
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="POSIX build")
+@pytest.mark.skipif(sys.platform == "win32", reason="platform: POSIX build")
 def test_example_reader_prints_the_channel_like_the_viewer(tmp_path: Path, shm_prefix: str) -> None:
     exe = build(
         need(CC, "a C compiler"),
@@ -76,7 +76,7 @@ def test_example_reader_prints_the_channel_like_the_viewer(tmp_path: Path, shm_p
     assert "flags=0x0102" in head and "rot=(0.000000 0.000000 0.600000 0.800000)" in head
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="POSIX build")
+@pytest.mark.skipif(sys.platform == "win32", reason="platform: POSIX build")
 def test_c_writer_and_reader_processes(tmp_path: Path, shm_prefix: str) -> None:
     exe = build(
         need(CC, "a C compiler"),

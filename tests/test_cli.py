@@ -123,7 +123,9 @@ def test_drivers_command_lists_builtins(capsys):
     assert all("available" in d for d in infos.values())
 
 
-@pytest.mark.skipif(importlib.util.find_spec("openni") is not None, reason="OpenNI installed")
+@pytest.mark.skipif(
+    importlib.util.find_spec("openni") is not None, reason="platform: the real OpenNI is installed"
+)
 def test_openni2_without_openni_is_one_clear_line():
     result = rinions("--driver", "openni2", "--seconds", "1")
     assert result.returncode != 0

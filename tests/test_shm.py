@@ -8,6 +8,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import time
 from multiprocessing import shared_memory
 from pathlib import Path
 
@@ -20,7 +21,9 @@ from rinions.formats import Flag
 from rinions.frame import PoseFrame
 from rinions.shm.segments import SegmentSet, ViewerReader
 
-posix_only = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs POSIX /dev/shm")
+posix_only = pytest.mark.skipif(
+    not Path("/dev/shm").is_dir(), reason="platform: needs POSIX /dev/shm"
+)
 UUID = formats.DEFAULT_UUID
 
 
@@ -319,12 +322,19 @@ def test_a_new_channel_holds_its_first_frame_before_the_index_names_it(shm_prefi
 
         thread = threading.Thread(target=watch)
         thread.start()
+        # Under load the watcher may get no time slice during a fixed number of rounds (that
+        # made this test flaky): the writer goes on until the watcher has found the UUID often.
+        deadline = time.monotonic() + 20.0
+        rounds = 0
         try:
-            for _ in range(3000):
+            while rounds < 3000 or (len(found_hits) < 200 and time.monotonic() < deadline):
                 channel = shm.allocate_channel(uuid, frame)
                 assert shm.allocate_channel(uuid, frame) == channel  # existing: same channel
                 releases[0] += 1
                 shm.release_uuid(uuid)
+                rounds += 1
+                if rounds % 500 == 0:
+                    time.sleep(0.001)  # hand the GIL over even where C calls keep it
         finally:
             stop.set()
             thread.join()

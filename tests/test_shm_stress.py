@@ -72,7 +72,9 @@ def test_no_torn_frames_under_a_flat_out_writer(shm_prefix: str) -> None:
         writer.wait(timeout=30)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /dev/shm directly")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="platform: reads /dev/shm directly"
+)
 def test_unprotected_reads_do_tear(shm_prefix: str) -> None:
     """Control experiment: without the seqlock the same race is visible (the test can fail)."""
     writer = subprocess.Popen(
