@@ -27,7 +27,7 @@ from pykinect2.PyKinectRuntime import KinectBody  # noqa: E402
 from rinions.drivers import kinect, openni2  # noqa: E402
 from rinions.drivers.file import DemoDriver, FileDriver, demo_motion_path  # noqa: E402
 from rinions.drivers.synthetic import SyntheticDriver  # noqa: E402
-from rinions.files import bvh  # noqa: E402
+from rinions.files import bvh, bvh_writer  # noqa: E402
 
 
 def best(fn, repeat: int, number: int) -> float:
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "rec.bvh"
         t0 = time.perf_counter()
-        with bvh.BvhRecorder(path, fps=30) as recorder:
+        with bvh_writer.BvhRecorder(path, fps=30) as recorder:
             for p in poses:
                 recorder.add(p)
         dt = time.perf_counter() - t0

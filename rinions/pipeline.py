@@ -375,7 +375,7 @@ def run(effective: Effective) -> int:
                 client = _network_client(cfg, shm)
                 client.start()  # joins before capture starts; sending never blocks later
             if cfg.record:
-                from rinions.files.bvh import BvhRecorder
+                from rinions.files.bvh_writer import BvhRecorder
 
                 recorder = BvhRecorder(cfg.record, cfg.fps or 30.0)
             outputs = Outputs(shm, client, recorder, local=cfg.writes_shm)

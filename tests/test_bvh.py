@@ -10,12 +10,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rinions.errors import MotionFileError
-from rinions.files import bvh, bvh_names
+from rinions.files import bvh, bvh_names, bvh_writer
 from rinions.formats import JOINT, JOINT_COUNT
 from rinions.frame import PoseFrame
 from rinions.motion import quat, skeleton
 
-WRITTEN = [JOINT[n] for n in bvh.WRITE_JOINTS]
+WRITTEN = [JOINT[n] for n in bvh_writer.WRITE_JOINTS]
 
 
 def random_motion(seed: int, frames: int = 12, spread: float = 1.2):
@@ -115,7 +115,7 @@ MOTIONBUILDER = {
 
 @pytest.mark.parametrize(
     "scheme, names",
-    [("sl", {}), ("sl", {n: f"avatar_{n}" for n in bvh.WRITE_JOINTS}),
+    [("sl", {}), ("sl", {n: f"avatar_{n}" for n in bvh_writer.WRITE_JOINTS}),
      ("qavimator", QAVIMATOR), ("common", COMMON), ("cmu", CMU),
      ("cmu", {k: f"mixamorig:{v}" for k, v in CMU.items()}),
      ("motionbuilder", MOTIONBUILDER)],
@@ -123,7 +123,7 @@ MOTIONBUILDER = {
 def test_every_naming_scheme_plays_the_same_motion(tmp_path, scheme, names):
     rot, root = random_motion(1)
     path = tmp_path / "sl.bvh"
-    bvh.write_bvh(path, rot, root)
+    bvh_writer.write_bvh(path, rot, root)
     renamed = tmp_path / f"{scheme}.bvh"
     renamed.write_text(rename(path.read_text(), names))
     data = bvh.read_bvh(renamed)
@@ -137,7 +137,7 @@ def test_every_naming_scheme_plays_the_same_motion(tmp_path, scheme, names):
 def test_user_map_names_a_foreign_skeleton(tmp_path, spec_data):
     rot, root = random_motion(2)
     path = tmp_path / "sl.bvh"
-    bvh.write_bvh(path, rot, root)
+    bvh_writer.write_bvh(path, rot, root)
     odd = {"mPelvis": "Hips", "mTorso": "Chest", "mChest": "Chest4", "mElbowLeft": "LeftElbow"}
     renamed = tmp_path / "odd.bvh"
     renamed.write_text(rename(path.read_text(), {**odd, "mNeck": "Nackenwirbel"}))
@@ -227,7 +227,7 @@ def test_foreign_rest_pose_is_retargeted(tmp_path):
 def test_round_trip_write_read(tmp_path_factory, seed, spread):
     rot, root = random_motion(seed, frames=5, spread=spread)
     path = tmp_path_factory.mktemp("rt") / "rt.bvh"
-    bvh.write_bvh(path, rot, root, fps=25)
+    bvh_writer.write_bvh(path, rot, root, fps=25)
     motion = bvh.read_sl_motion(path)
     assert motion.frame_count == 6 and motion.frame_time == pytest.approx(0.04)
     np.testing.assert_allclose(motion.rotations[0], quat.identity(JOINT_COUNT), atol=1e-9)
@@ -238,24 +238,24 @@ def test_round_trip_write_read(tmp_path_factory, seed, spread):
 def test_written_file_is_uploadable(tmp_path):
     rot, root = random_motion(3, frames=4)
     path = tmp_path / "up.bvh"
-    bvh.write_bvh(path, rot, root, fps=30)
+    bvh_writer.write_bvh(path, rot, root, fps=30)
     data = bvh.read_bvh(path)
-    assert data.names == bvh.WRITE_JOINTS and len(data.names) <= bvh.MAX_JOINTS
+    assert data.names == bvh_writer.WRITE_JOINTS and len(data.names) <= bvh.MAX_JOINTS
     assert data.frame_count == 5  # reference frame + 4
     assert data.channels[0][:3] == ("Xposition", "Yposition", "Zposition")
     np.testing.assert_allclose(data.offsets[0], 0.0)
     hip_height = data.motion[0, 1] * bvh.INCH
     assert hip_height == pytest.approx(skeleton.SL_SKELETON.offsets[0, 2])
     np.testing.assert_allclose(data.motion[0, 3:], 0.0)  # reference frame: rest pose
-    assert bvh.max_frames(30) == 1799
+    assert bvh_writer.max_frames(30) == 1799
     with pytest.raises(MotionFileError, match="60 s"):
-        bvh.write_bvh(path, *random_motion(4, frames=1800, spread=0.1), fps=30)
+        bvh_writer.write_bvh(path, *random_motion(4, frames=1800, spread=0.1), fps=30)
 
 
 def test_pelvis_clamped_to_sl_limit(tmp_path):
     rot, _ = random_motion(5, frames=2)
     path = tmp_path / "far.bvh"
-    bvh.write_bvh(path, rot, np.array([[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]))
+    bvh_writer.write_bvh(path, rot, np.array([[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]))
     motion = bvh.read_sl_motion(path)
     assert np.linalg.norm(motion.root_positions[2]) == pytest.approx(bvh.MAX_PELVIS_OFFSET)
 
@@ -272,7 +272,7 @@ def pose(rot, root, t):
 def test_recorder_file_is_valid_after_every_frame(tmp_path):
     rot, root = random_motion(6, frames=6)
     path = tmp_path / "rec.bvh"
-    recorder = bvh.BvhRecorder(path, fps=30)
+    recorder = bvh_writer.BvhRecorder(path, fps=30)
     assert bvh.read_bvh(path).frame_count == 1  # reference frame only
     for i in range(6):
         recorder.add(pose(rot[i], root[i], 0.0))  # no timestamps: one frame per add
@@ -286,7 +286,7 @@ def test_recorder_file_is_valid_after_every_frame(tmp_path):
 def test_recorder_survives_ctrl_c(tmp_path):
     rot, root = random_motion(7, frames=4)
     path = tmp_path / "int.bvh"
-    with pytest.raises(KeyboardInterrupt), bvh.BvhRecorder(path, fps=30) as recorder:
+    with pytest.raises(KeyboardInterrupt), bvh_writer.BvhRecorder(path, fps=30) as recorder:
         for i in range(4):
             recorder.add(pose(rot[i], root[i], i / 30))
         raise KeyboardInterrupt
@@ -299,7 +299,7 @@ def test_recorder_resamples_onto_its_frame_rate(tmp_path):
     angles[:, JOINT["mElbowLeft"], 2] = np.radians(90.0) * t
     rot = quat.from_euler(angles, "xyz")
     path = tmp_path / "rs.bvh"
-    with bvh.BvhRecorder(path, fps=30) as recorder:
+    with bvh_writer.BvhRecorder(path, fps=30) as recorder:
         for i in range(61):
             recorder.add(pose(rot[i], np.zeros(3), t[i]))
     motion = bvh.read_sl_motion(path)
@@ -311,7 +311,7 @@ def test_recorder_resamples_onto_its_frame_rate(tmp_path):
 def test_recorder_splits_at_the_upload_limit(tmp_path):
     rot, root = random_motion(8, frames=130, spread=0.3)
     path = tmp_path / "long.bvh"
-    with bvh.BvhRecorder(path, fps=1) as recorder:
+    with bvh_writer.BvhRecorder(path, fps=1) as recorder:
         for i in range(130):
             recorder.add(pose(rot[i], root[i] * 0, float(i)))
     assert [p.rsplit("/", 1)[-1] for p in recorder.paths] == [
@@ -331,7 +331,7 @@ def test_recorded_demo_motion_plays_back_within_half_a_degree(tmp_path):
     with DemoDriver(pace=False, loop=False) as demo:
         originals = [f.pose for f in itertools.islice(demo.frames(), 300)]
     path = tmp_path / "demo_rec.bvh"
-    with bvh.BvhRecorder(path, fps=30) as recorder:
+    with bvh_writer.BvhRecorder(path, fps=30) as recorder:
         for p in originals:
             recorder.add(p)
     with FileDriver(path=path, pace=False) as player:

@@ -13,7 +13,7 @@ from rinions.drivers import base
 from rinions.drivers.file import DemoDriver, FileDriver, detect_type
 from rinions.drivers.synthetic import SENSOR_VIEW_OFFSET, SyntheticDriver
 from rinions.errors import DriverError, MotionFileError
-from rinions.files import bvh
+from rinions.files import bvh, bvh_writer
 from rinions.formats import JOINT, JOINT_COUNT, Flag
 from rinions.motion import quat, skeleton
 from rinions.motion.jointsets import get_joint_set
@@ -42,7 +42,7 @@ def clip(tmp_path):
     root = np.zeros((10, 3))
     root[:, 0] = 0.1 * np.arange(10)
     path = tmp_path / "clip.bvh"
-    bvh.write_bvh(path, quat.from_euler(angles, "xyz"), root, fps=10)
+    bvh_writer.write_bvh(path, quat.from_euler(angles, "xyz"), root, fps=10)
     return path
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rinions.files import bvh
+from rinions.files import bvh_writer
 from rinions.motion import ground_truth as motions
 from rinions.motion import quat
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("output", nargs="?", default=str(OUTPUT))
     args = parser.parse_args(argv)
     rotations, displacement = demo_motion()
-    bvh.write_bvh(args.output, rotations, displacement, FPS)
+    bvh_writer.write_bvh(args.output, rotations, displacement, FPS)
     seconds = len(rotations) / FPS
     print(f"wrote {args.output}: {len(rotations)} frames, {seconds:.1f} s at {FPS:g} fps")
     return 0

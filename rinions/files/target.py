@@ -17,7 +17,8 @@ import sys
 
 import numpy as np
 
-from rinions.files.bvh import INCH, MAX_ANIM_DURATION, write_bvh
+from rinions.files.bvh import INCH, MAX_ANIM_DURATION
+from rinions.files.bvh_writer import write_bvh
 from rinions.formats import JOINT, JOINT_COUNT
 from rinions.motion import quat
 
