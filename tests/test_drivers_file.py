@@ -149,7 +149,7 @@ def test_demo_driver_loops_the_bundled_motion():
     assert DemoDriver.availability() == (True, "")
     with DemoDriver(pace=False) as d:
         frames = list(itertools.islice(d.frames(), 1300))
-    period = d._period
+    period = d.period
     assert 10.0 <= period <= bvh.MAX_ANIM_DURATION
     n = round(period * 30)
     assert frames[n].timestamp == pytest.approx(period)

@@ -66,10 +66,12 @@ class RecordingOutputs(pipeline.Outputs):
     def __init__(self) -> None:
         super().__init__(shm=None, local=False)
         self.published: list[float] = []
+        self.poses: list[PoseFrame] = []  #: the frame objects handed over
         self.lost_calls = 0
 
     def emit(self, pose, stage_s, clock):
         self.published.append(pose.timestamp)
+        self.poses.append(pose)
 
     def lost(self):
         self.lost_calls += 1
@@ -95,19 +97,32 @@ def test_every_tracked_frame_is_solved_and_emitted():
     assert set(pipe.stage_times()) == set(pipeline.STAGES)
 
 
+def made_solvers(driver_options):
+    """A pipeline whose solver factory keeps what it made: (pipeline, outputs, made)."""
+    made: list[tuple[str, AngleSolver]] = []
+
+    def factory(joint_set):
+        made.append((joint_set, AngleSolver(joint_set)))
+        return made[-1][1]
+
+    driver = ScriptedDriver(**driver_options)
+    outputs = RecordingOutputs()
+    return pipeline.Pipeline(driver, factory, outputs), outputs, made
+
+
 def test_solver_reset_when_the_user_comes_back():
-    pipe, _ = make({"frames": 12, "lost": [5, 6]})
+    pipe, _, made = made_solvers({"frames": 12, "lost": [5, 6]})
     pipe.run()
-    assert pipe._solvers["test"].resets == [5]  # after 5 solved frames, before frame 7
+    assert made[0][1].resets == [5]  # after 5 solved frames, before frame 7
 
 
 def test_one_solver_per_joint_set_and_pose_buffer_reused():
-    pipe, _ = make({"frames": 5})
+    pipe, outputs, made = made_solvers({"frames": 5})
     pipe.run()
-    assert list(pipe._solvers) == ["test"] and pipe._solvers["test"].calls == 5
-    pose = pipe._pose
+    assert [name for name, _ in made] == ["test"] and made[0][1].calls == 5
     pipe.run()
-    assert pipe._pose is pose
+    assert len(made) == 1  # the second run keeps the solver
+    assert len({id(pose) for pose in outputs.poses}) == 1  # every frame in the one buffer
 
 
 def test_fps_cap_drops_frames_not_queues():

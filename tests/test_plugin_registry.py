@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
-from importlib import metadata
 from pathlib import Path
 
 import pytest
@@ -71,15 +70,25 @@ class _Exploding(Driver):
         pass
 
 
-def test_broken_plugins_are_reported_not_fatal(monkeypatch, caplog):
-    real = registry._entry_points
-    extra = [
-        metadata.EntryPoint("broken", "rinions_no_such_plugin:Driver", registry.GROUP),
-        metadata.EntryPoint("notadriver", "json:dumps", registry.GROUP),
-        metadata.EntryPoint("exploding", f"{__name__}:_Exploding", registry.GROUP),
-        metadata.EntryPoint("file", "json:loads", registry.GROUP),  # a taken name
-    ]
-    monkeypatch.setattr(registry, "_entry_points", lambda: real() + extra)
+def installed_plugins(site: Path, entries: dict[str, str]) -> None:
+    """A distribution's metadata on ``site`` with these entry points (as pip would leave it)."""
+    info = site / "rinions_broken_plugins-1.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: rinions-broken-plugins\n"
+                                   "Version: 1.0\n")  # fmt: skip
+    lines = "".join(f"{name} = {value}\n" for name, value in entries.items())
+    (info / "entry_points.txt").write_text(f"[{registry.GROUP}]\n{lines}")
+
+
+def test_broken_plugins_are_reported_not_fatal(tmp_path, monkeypatch, caplog):
+    installed_plugins(tmp_path, {
+        "broken": "rinions_no_such_plugin:Driver",
+        "notadriver": "json:dumps",
+        "exploding": f"{__name__}:_Exploding",
+        "file": "json:loads",  # a taken name
+    })  # fmt: skip
+    monkeypatch.syspath_prepend(str(tmp_path))
+    registry.refresh()
     found = registry.list_drivers()
     by_name = {}
     for info in found:

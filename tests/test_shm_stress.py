@@ -54,8 +54,7 @@ def test_no_torn_frames_under_a_flat_out_writer(shm_prefix: str) -> None:
                 except ShmBusy:
                     busy += 1
                     continue
-                positions = reader._r_pos  # the reader's own buffers: no copy per read
-                rotations = reader._r_rot
+                _, positions, rotations = reader.read_buffers  # no copy per read
                 n = positions[0, 0]
                 if not ((positions == n).all() and (rotations == n).all()):
                     torn += 1

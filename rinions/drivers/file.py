@@ -96,6 +96,11 @@ class FileDriver(Driver):
         self._period = 0.0
         self._make_frame: Any = None
 
+    @property
+    def period(self) -> float:
+        """Seconds one pass of the opened file lasts (a looping run repeats at this period)."""
+        return self._period
+
     def _path(self) -> str:
         return os.fspath(require_option(self, "path"))
 

@@ -9,7 +9,6 @@ world rotation times the swing that takes the SL rest bone onto the file's rest 
 (from the OFFSETs), and SL local rotations follow from those world rotations, so unmapped
 in-between joints (``LowerBack``, ``Neck1`` ...) fold into the next mapped one. Files whose
 OFFSETs are all zero (SL's importer ignores them) are read as in the SL rest pose.
-
 """
 
 from __future__ import annotations

@@ -242,8 +242,18 @@ class SegmentSet:
         bits = ((missing >> _JOINT_BITS) & 1).astype(bool)
         return ChannelSnapshot(frame, self._r_numbers.copy(), bits)
 
+    @property
+    def read_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The (flags, positions, rotations) arrays :meth:`read_into_buffers` fills (read-only
+        views, overwritten by the next read): a reader at frame rate allocates nothing."""
+        views = (self._r_flags.view(), self._r_pos.view(), self._r_rot.view())
+        for view in views:
+            view.flags.writeable = False
+        return views
+
     def read_into_buffers(self, channel: int) -> int:
-        """Read into the set's own buffers (no allocation); returns the missing-segment bits."""
+        """Read into the set's own buffers (no allocation; see :attr:`read_buffers`); returns the
+        missing-segment bits."""
         rc = self._lib.rj_read_channel_arrays(self._handle, channel, *self._r_ptrs, self._r_missing)
         self._check(rc, f"read channel {channel}")
         return int(self._r_missing[0])
