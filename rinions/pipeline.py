@@ -28,7 +28,7 @@ from typing import IO, Any, Callable
 import numpy as np
 
 from rinions.config import Effective, RunConfig
-from rinions.drivers.base import Driver
+from rinions.drivers.base import FILE, Driver
 from rinions.errors import DriverError
 from rinions.frame import PoseFrame, SensorFrame
 from rinions.net.client.pacing import FrameRateCap
@@ -75,9 +75,11 @@ def driver_options(cls: type[Driver], cfg: RunConfig) -> dict[str, Any]:
     """``--driver-option`` values plus ``--input`` as the driver's file option.
 
     The file option is called ``path`` by the built-in file driver; ``input`` is accepted
-    for plugins that name it so.
+    for plugins that name it so. A live run loops a file unless ``loop=false`` is given.
     """
     options = dict(cfg.driver_options)
+    if cls.kind == FILE and "loop" in cls.options:
+        options.setdefault("loop", True)
     if cfg.input is not None:
         key = next((k for k in FILE_OPTIONS if k in cls.options), None)
         if key is None:
@@ -360,7 +362,7 @@ def run(effective: Effective) -> int:
     from rinions.shm.segments import SegmentSet
 
     cfg = effective.config
-    cls = choose_driver(cfg.driver)
+    cls = choose_driver("file" if cfg.driver == "auto" and cfg.input else cfg.driver)
     driver = cls(**driver_options(cls, cfg))
     if cfg.relay and cfg.effective_output == "shm":
         notice("--output shm: not joining the relay (use --output both to do both)")

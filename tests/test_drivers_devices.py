@@ -126,6 +126,8 @@ def test_openni2_options_reach_the_sdk(fake_openni, tmp_path, monkeypatch):
     from rinions.drivers.openni2 import OpenNI2Driver
 
     monkeypatch.setenv("NITE2_REDIST", str(tmp_path / "nite"))
+    (tmp_path / "oni").mkdir()
+    (tmp_path / "take.oni").write_bytes(b"")
     fake_openni.reset([{}])
     driver = OpenNI2Driver(
         openni2_redist=str(tmp_path / "oni"), smoothing=0.4, mirror=False,

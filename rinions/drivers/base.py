@@ -11,13 +11,19 @@ from __future__ import annotations
 
 import abc
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
+from rinions.drivers.options import Option, OptionSpec, parse_options
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
+
+__all__ = [
+    "DEVICE", "FILE", "KINDS", "SYNTHETIC", "Driver", "Option", "UserChooser", "joint_tokens",
+    "require_option", "slot_map", "untracked_frame",
+]  # fmt: skip
 
 DEVICE = "device"
 FILE = "file"
@@ -29,30 +35,31 @@ class Driver(abc.ABC):
     """Base class of an input driver.
 
     Subclasses set ``name`` and ``kind`` and implement :meth:`open`, :meth:`frames` and
-    :meth:`close`. Options come as keyword arguments; unknown options raise
-    :class:`~rinions.errors.DriverError` so a typo on the command line is not silently
-    ignored (drivers list theirs in ``options``).
+    :meth:`close`. Options come as keyword arguments and are declared in ``options``
+    (:class:`~rinions.drivers.options.Option`: help, default, parser): an unknown option or a bad
+    value raises :class:`~rinions.errors.DriverError` naming it, so a typo on the command line
+    is not silently ignored, and ``self.config`` holds the parsed values with the defaults.
     """
 
     name: ClassVar[str] = ""
     kind: ClassVar[str] = DEVICE
-    #: option name -> one-line help; documents and validates ``__init__(**options)``.
-    options: ClassVar[dict[str, str]] = {}
+    #: option name -> :class:`Option` (or one-line help); documents and validates the options.
+    options: ClassVar[dict[str, OptionSpec]] = {}
 
     def __init__(self, **options: Any) -> None:
-        unknown = sorted(set(options) - set(self.options))
-        if unknown:
-            known = ", ".join(sorted(self.options)) or "none"
-            raise DriverError(
-                f"driver {self.name!r}: unknown option(s) {', '.join(unknown)} (known: {known})"
-            )
-        self.config: dict[str, Any] = dict(options)
+        self.config: dict[str, Any] = parse_options(self.name, self.options, options)
         self._opened = False
 
     @classmethod
     def availability(cls) -> tuple[bool, str]:
         """(can run here, why not). Must be cheap and must not open any device."""
         return True, ""
+
+    @classmethod
+    def check(cls, options: Mapping[str, Any]) -> tuple[bool, str]:
+        """(can run here with these options, why not): :meth:`availability` unless a driver's
+        options change the answer (an SDK folder given as an option, for example)."""
+        return cls.availability()
 
     @abc.abstractmethod
     def open(self) -> None:

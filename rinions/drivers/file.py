@@ -21,7 +21,16 @@ from typing import Any
 import numpy as np
 
 from rinions.drivers.base import FILE, SYNTHETIC, Driver, require_option
+from rinions.drivers.options import (
+    Option,
+    boolean,
+    choice,
+    existing_file,
+    non_negative_number,
+    positive_number,
+)
 from rinions.errors import DriverError, MotionFileError
+from rinions.files.bvh_names import SCHEMES as BVH_SCHEMES
 from rinions.formats import JOINT, SEGMENT_NAMES
 from rinions.frame import PoseFrame, SensorFrame
 
@@ -65,32 +74,39 @@ class FileDriver(Driver):
     name = "file"
     kind = FILE
     options = {
-        "path": "the motion file (BVH, positions file or the original's JText)",
-        "loop": "start again at the end (default off)",
-        "speed": "time scale, 2 = twice as fast (default 1)",
-        "start": "first second of the file to play (default 0)",
-        "end": "second of the file where playback stops or loops (default: its end)",
-        "mirror": "play rotation files mirrored: left <-> right (default off)",
-        "name_map": "BVH joint-name map file in bvh_joint_name.txt syntax",
-        "scheme": "BVH naming scheme: sl, qavimator, common, cmu, motionbuilder (default: auto)",
-        "ignore_unknown": "skip BVH joints no map knows instead of failing (default off)",
-        "scale": "metres per BVH unit for the hip translation (default 0.0254, inches)",
-        "keep_reference": "also play BVH frame 0, which SL treats as reference (default off)",
-        "pace": "real-time pacing by the frame times (default on)",
-    }
+        "path": Option("the motion file (BVH, positions file or the original's JText)",
+                       parse=existing_file),
+        "loop": Option("start again at the end (rinions run loops unless loop=false; played "
+                       "once, the file's end is reported)", False, boolean),
+        "speed": Option("time scale, 2 = twice as fast", 1.0, positive_number),
+        "start": Option("first second of the file to play", 0.0, non_negative_number),
+        "end": Option("second of the file where playback stops or loops (default: its end)",
+                      parse=positive_number),
+        "mirror": Option("play rotation files mirrored: left <-> right", False, boolean),
+        "name_map": Option("BVH joint-name map file in bvh_joint_name.txt syntax",
+                           parse=existing_file),
+        "scheme": Option("BVH naming scheme (default: detected from the names)",
+                         parse=choice(*BVH_SCHEMES)),
+        "ignore_unknown": Option("skip BVH joints no map knows instead of failing", False,
+                                 boolean),
+        "scale": Option("metres per BVH unit for the hip translation (0.0254: inches)", 0.0254,
+                        positive_number),
+        "keep_reference": Option("also play BVH frame 0, which SL treats as reference", False,
+                                 boolean),
+        "pace": Option("real-time pacing by the frame times", True, boolean),
+    }  # fmt: skip
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        self.speed = float(self.config.get("speed", 1.0))
-        if not self.speed > 0:
-            raise DriverError(f"speed must be positive, not {self.speed}")
-        self.loop = bool(self.config.get("loop", False))
-        self.pace = bool(self.config.get("pace", True))
-        self.start = float(self.config.get("start") or 0.0)
-        end = self.config.get("end")
-        self.end = None if end is None else float(end)
-        if self.start < 0 or (self.end is not None and self.end <= self.start):
-            raise DriverError(f"start/end must satisfy 0 <= start < end, got {self.start}/{end}")
+        self.speed = float(self.config["speed"])
+        self.loop = bool(self.config["loop"])
+        self.pace = bool(self.config["pace"])
+        self.start = float(self.config["start"])
+        self.end: float | None = self.config.get("end")
+        if self.end is not None and self.end <= self.start:
+            raise DriverError(
+                f"driver 'file': option end={self.end:g} must be after start={self.start:g}"
+            )
         self.type = ""
         self._times = np.zeros(0)
         self._period = 0.0
@@ -115,7 +131,12 @@ class FileDriver(Driver):
         )
         self._index = np.flatnonzero(keep)
         if self._index.size == 0:
-            raise DriverError(f"{path}: no frames between {self.start} s and {self.end} s")
+            until = "its end" if self.end is None else f"{self.end:g} s"
+            raise DriverError(
+                f"{path}: no frames between {self.start:g} s and {until} "
+                f"(the file lasts {float(times[-1]) if times.size else 0.0:g} s): "
+                "lower the option start (or end)"
+            )
         self._times = (times[self._index] - times[self._index[0]]) / self.speed
         step = np.median(np.diff(self._times)) if self._index.size > 1 else 1.0 / 30.0
         self._period = float(self._times[-1] + step)
@@ -126,18 +147,16 @@ class FileDriver(Driver):
 
         name_map = self.config.get("name_map")
         user_map = bvh_names.read_map_file(name_map) if name_map else None
-        scale = self.config.get("scale")
         motion = bvh.read_sl_motion(
             path, scheme=self.config.get("scheme"), user_map=user_map,
-            ignore_unknown=bool(self.config.get("ignore_unknown", False)),
-            scale=bvh.INCH if scale is None else float(scale),
+            ignore_unknown=self.config["ignore_unknown"], scale=self.config["scale"],
         )  # fmt: skip
         rotations, root = motion.rotations, motion.root_positions
-        if bool(self.config.get("mirror", False)):
+        if self.config["mirror"]:
             perm = _mirror_permutation()
             rotations = rotations[:, perm] * np.array([-1.0, 1.0, -1.0, 1.0])
             root = root * np.array([1.0, -1.0, 1.0])
-        first = 0 if (motion.frame_count == 1 or self.config.get("keep_reference")) else 1
+        first = 0 if (motion.frame_count == 1 or self.config["keep_reference"]) else 1
         rotations, root = rotations[first:], root[first:]
         flags = motion.flags()
         pelvis = JOINT["mPelvis"]
@@ -182,6 +201,8 @@ class FileDriver(Driver):
                 if not self._opened:
                     return
             if not self.loop:
+                log.warning("%s: played once to its end (%.1f s of motion); the driver option "
+                            "loop=true repeats it", self._path(), self._period)  # fmt: skip
                 return
             cycle += 1
 
@@ -200,10 +221,7 @@ class DemoDriver(FileDriver):
     name = "demo"
     kind = SYNTHETIC
     options = {k: v for k, v in FileDriver.options.items() if k != "path"}
-
-    def __init__(self, **options: Any) -> None:
-        options.setdefault("loop", True)
-        super().__init__(**options)
+    options["loop"] = Option("start again at the end", True, boolean)
 
     @classmethod
     def availability(cls) -> tuple[bool, str]:

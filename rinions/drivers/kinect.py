@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from rinions.drivers.base import DEVICE, Driver, UserChooser, untracked_frame
+from rinions.drivers.options import Option, choice, user_choice
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
 
@@ -70,9 +71,10 @@ class KinectDriver(Driver):
     name = "kinect"
     kind = DEVICE
     options = {
-        "version": "'auto' (default: v2, else v1), '2' or '1'",
-        "user": "'nearest' (default) or the Kinect tracking id that drives the avatar",
-    }
+        "version": Option("'auto' (v2, else v1), '2' or '1'", "auto", choice("auto", "1", "2")),
+        "user": Option("'nearest' or the Kinect tracking id that drives the avatar", "nearest",
+                       user_choice),
+    }  # fmt: skip
 
     @classmethod
     def availability(cls) -> tuple[bool, str]:
@@ -86,11 +88,8 @@ class KinectDriver(Driver):
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        version = str(self.config.get("version", "auto"))
-        if version not in ("auto", "1", "2"):
-            raise DriverError(f"kinect version must be 'auto', '1' or '2', not {version!r}")
-        self.version = version
-        self._chooser = UserChooser(self.config.get("user", "nearest"))
+        self.version = str(self.config["version"])
+        self._chooser = UserChooser(self.config["user"])
         self._runtime: Any = None
         self._v2: Any = None
         self._nui: Any = None

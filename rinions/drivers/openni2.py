@@ -16,12 +16,20 @@ import importlib
 import importlib.util
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
 
 from rinions.drivers.base import DEVICE, Driver, UserChooser, slot_map, untracked_frame
+from rinions.drivers.options import (
+    Option,
+    boolean,
+    existing_file,
+    existing_folder,
+    number_in,
+    user_choice,
+)
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
 
@@ -74,6 +82,11 @@ def _folders(option: str | None, env: str, module: Any) -> list[str]:
     return list(getattr(module, "_default_dll_directories", []))
 
 
+def _one_line(exc: BaseException) -> str:
+    """The bindings' multi-line error texts as one line."""
+    return " ".join(str(exc).split())
+
+
 def _library_missing(module: Any, folders: list[str]) -> str:
     """Empty if the module's native library file is in one of the folders, else why not."""
     dll = getattr(module, "_dll_name", "")
@@ -88,16 +101,27 @@ class OpenNI2Driver(Driver):
     name = "openni2"
     kind = DEVICE
     options = {
-        "openni2_redist": "folder holding the OpenNI2 library (default $OPENNI2_REDIST)",
-        "nite2_redist": "folder holding the NiTE2 library (default $NITE2_REDIST)",
-        "path": "play this .oni recording instead of a live device (rinions run --input)",
-        "user": "'nearest' (default) or the NiTE user id that drives the avatar",
-        "smoothing": "NiTE skeleton smoothing factor 0..1 (default 0, the original's)",
-        "mirror": "the SDK's global mirror switch (default on, as the original)",
-    }
+        "openni2_redist": Option("folder holding the OpenNI2 library (default $OPENNI2_REDIST)",
+                                 parse=existing_folder),
+        "nite2_redist": Option("folder holding the NiTE2 library (default $NITE2_REDIST)",
+                               parse=existing_folder),
+        "path": Option("play this .oni recording instead of a live device (rinions run --input)",
+                       parse=existing_file),
+        "user": Option("'nearest' or the NiTE user id that drives the avatar", "nearest",
+                       parse=user_choice),
+        "smoothing": Option("NiTE skeleton smoothing factor 0..1 (0 is the original's)", 0.0,
+                            number_in(0.0, 1.0)),
+        "mirror": Option("the SDK's global mirror switch (on, as the original)", True, boolean),
+    }  # fmt: skip
 
     @classmethod
     def availability(cls) -> tuple[bool, str]:
+        return cls.check({})
+
+    @classmethod
+    def check(cls, options: Mapping[str, Any]) -> tuple[bool, str]:
+        """The bindings importable and both native libraries found, in the folders the options
+        name, else in $OPENNI2_REDIST / $NITE2_REDIST, else where the bindings look."""
         if importlib.util.find_spec("openni") is None:
             return False, PACKAGE_HINT
         try:
@@ -105,9 +129,10 @@ class OpenNI2Driver(Driver):
         except DriverError as exc:
             return False, str(exc)
         missing = [
-            _library_missing(openni2, _folders(None, "OPENNI2_REDIST", openni2)),
-            _library_missing(nite2, _folders(None, "NITE2_REDIST", nite2)),
-        ]
+            _library_missing(openni2, _folders(options.get("openni2_redist"), "OPENNI2_REDIST",
+                                               openni2)),
+            _library_missing(nite2, _folders(options.get("nite2_redist"), "NITE2_REDIST", nite2)),
+        ]  # fmt: skip
         missing = [m for m in missing if m]
         if missing:
             return False, f"{'; '.join(missing)}: {INSTALL_HINT}"
@@ -115,10 +140,8 @@ class OpenNI2Driver(Driver):
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        self._chooser = UserChooser(self.config.get("user", "nearest"))
-        self.smoothing = float(self.config.get("smoothing") or 0.0)
-        if not 0.0 <= self.smoothing <= 1.0:
-            raise DriverError(f"smoothing must be within 0..1, not {self.smoothing}")
+        self._chooser = UserChooser(self.config["user"])
+        self.smoothing = float(self.config["smoothing"])
         self._openni2: Any = None
         self._nite2: Any = None
         self._device: Any = None
@@ -139,8 +162,8 @@ class OpenNI2Driver(Driver):
             openni2.initialize(
                 _folders(self.config.get("openni2_redist"), "OPENNI2_REDIST", openni2)
             )
-        except init_error as exc:
-            raise DriverError(f"OpenNI2 could not be loaded ({exc}): {INSTALL_HINT}") from exc
+        except init_error as exc:  # its text already says "OpenNI2 could not be loaded: ..."
+            raise DriverError(f"{_one_line(exc)}: {INSTALL_HINT}") from exc
         recording = self.config.get("path")
         try:
             if recording:
@@ -151,15 +174,15 @@ class OpenNI2Driver(Driver):
             self.close()
             what = f"the recording {recording}" if recording else "a depth sensor"
             raise DriverError(f"OpenNI2 could not open {what}: {exc}") from exc
-        self._set_mirroring(bool(self.config.get("mirror", True)))
+        self._set_mirroring(self.config["mirror"])
         try:
             nite2.initialize(_folders(self.config.get("nite2_redist"), "NITE2_REDIST", nite2))
             self._tracker = nite2.UserTracker(self._device)
         except Exception as exc:
             self.close()
             raise DriverError(
-                f"NiTE2 could not start ({exc}): {INSTALL_HINT}; NiTE2 also needs its "
-                "NiTE2 data folder next to the library"
+                f"NiTE2 could not start ({_one_line(exc)}): {INSTALL_HINT}; NiTE2 also needs "
+                "its NiTE2 data folder next to the library"
             ) from exc
         self._tracker.set_skeleton_smoothing_factor(self.smoothing)
         self._opened = True

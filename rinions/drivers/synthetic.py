@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from rinions.drivers.base import SYNTHETIC, Driver
+from rinions.drivers.options import Option, boolean, positive_number
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
 
@@ -29,32 +30,30 @@ class SyntheticDriver(Driver):
     name = "synthetic"
     kind = SYNTHETIC
     options = {
-        "motion": "idle (default), waving, walking, crouching or turning",
-        "joint_set": "joint set of the produced positions (default nite2)",
-        "fps": "frames per second (default 30)",
-        "seconds": "stop after this many seconds (default: never)",
-        "pace": "real-time pacing (default on; off for tests and benchmarks)",
-        "mirror": "produce input for a solver in mirror mode (default on)",
-    }
+        "motion": Option("idle, waving, walking, crouching or turning", "idle"),
+        "joint_set": Option("joint set of the produced positions", "nite2"),
+        "fps": Option("frames per second", 30.0, positive_number),
+        "seconds": Option("stop after this many seconds (default: never)",
+                          parse=positive_number),
+        "pace": Option("real-time pacing (off for tests and benchmarks)", True, boolean),
+        "mirror": Option("produce input for a solver in mirror mode", True, boolean),
+    }  # fmt: skip
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
         from rinions.motion import ground_truth as motions
 
-        self.motion = str(self.config.get("motion", "idle"))
+        self.motion = str(self.config["motion"])
         if self.motion not in motions.MOTION_KINDS:
             raise DriverError(
-                f"unknown synthetic motion {self.motion!r}; choose one of "
+                f"driver 'synthetic': option motion={self.motion!r} is unknown; choose one of "
                 f"{', '.join(motions.MOTION_KINDS)}"
             )
-        self.joint_set_name = str(self.config.get("joint_set", "nite2"))
-        self.fps = float(self.config.get("fps", 30.0))
-        if not self.fps > 0:
-            raise DriverError(f"fps must be positive, not {self.fps}")
-        seconds = self.config.get("seconds")
-        self.seconds = None if seconds is None else float(seconds)
-        self.pace = bool(self.config.get("pace", True))
-        self.mirror = bool(self.config.get("mirror", True))
+        self.joint_set_name = str(self.config["joint_set"])
+        self.fps = float(self.config["fps"])
+        self.seconds: float | None = self.config.get("seconds")
+        self.pace = bool(self.config["pace"])
+        self.mirror = bool(self.config["mirror"])
         self._loop: tuple[np.ndarray, ...] | None = None
 
     def open(self) -> None:
