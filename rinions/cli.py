@@ -121,15 +121,29 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
     from rinions.drivers import registry
 
     infos = registry.list_drivers()
+    if args.name:
+        infos = [info for info in infos if info.name == args.name]
+        if not infos:
+            known = ", ".join(info.name for info in registry.list_drivers())
+            raise ConfigError(f"no driver named {args.name!r} (drivers here: {known})")
     if args.json:
         print(json.dumps([info.__dict__ for info in infos], indent=2))
         return 0
+    verbose = args.verbose or bool(args.name)
     for info in infos:
         state = "ready" if info.available else "cannot run"
         why = info.error or info.reason
         kind = f" {info.kind}" if info.kind else ""
         line = f"{info.name:<12} {info.origin:<8}{kind:<10} {state}"
         print(line + (f": {why}" if why else ""))
+        if verbose:
+            for key, default, meaning in info.options:
+                print(f"    {key + '=' + default:<22} {meaning}")
+            if not info.options:
+                print("    (no options)")
+    if verbose:
+        print("Set an option with --driver-option KEY=VALUE (repeatable) or in the config file's "
+              "driver_options table.")  # fmt: skip
     return 0
 
 
@@ -210,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="List the input drivers found (built-in and installed plugins) and "
         "whether each can run on this machine, with the reason when not.",
     )
+    drivers.add_argument("name", nargs="?", help="show only this driver, with its options")
+    drivers.add_argument("-v", "--verbose", action="store_true",
+                         help="also list every driver's options (KEY=default  meaning)")
     drivers.add_argument("--json", action="store_true", help="JSON output")
     drivers.set_defaults(handler=_cmd_drivers)
 

@@ -181,6 +181,8 @@ def _relay(value: Any) -> str:
 
 def _existing_file(value: Any) -> str:
     text = _text(value).strip()
+    if Path(text).expanduser().is_dir():
+        raise ValueError(f"{text} is a folder: give a motion file in it")
     if not Path(text).expanduser().is_file():
         raise ValueError(f"no such file: {text}")
     return str(Path(text).expanduser())

@@ -47,6 +47,10 @@ class DriverError(RinionsError):
     """An input driver cannot open or run; the message says what to install or fix."""
 
 
+class DriverOptionError(DriverError, ConfigError):
+    """A driver option is unknown or its value is wrong (a usage error: exit status 2)."""
+
+
 class MotionFileError(RinionsError, ValueError):
     """A motion file is malformed; the message names the file and line."""
 

@@ -29,7 +29,7 @@ from rinions.drivers.options import (
     non_negative_number,
     positive_number,
 )
-from rinions.errors import DriverError, MotionFileError
+from rinions.errors import DriverError, DriverOptionError, MotionFileError
 from rinions.files.bvh_names import SCHEMES as BVH_SCHEMES
 from rinions.formats import JOINT, SEGMENT_NAMES
 from rinions.frame import PoseFrame, SensorFrame
@@ -104,7 +104,7 @@ class FileDriver(Driver):
         self.start = float(self.config["start"])
         self.end: float | None = self.config.get("end")
         if self.end is not None and self.end <= self.start:
-            raise DriverError(
+            raise DriverOptionError(
                 f"driver 'file': option end={self.end:g} must be after start={self.start:g}"
             )
         self.type = ""

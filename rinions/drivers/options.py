@@ -1,10 +1,10 @@
 """Typed driver options: what ``--driver-option KEY=VALUE`` accepts, its default, its meaning.
 
 A driver declares ``options = {"speed": Option("time scale", 1.0, positive_number), ...}``; the
-base class parses what the user gave (a bad value is one :class:`DriverError` line naming the
-option and what it takes) and fills in the defaults, so ``self.config[key]`` is always of the
-declared type. A plain string instead of an :class:`Option` (older plugins) is help text for an
-option taken as given, default None.
+base class parses what the user gave (a bad value is one
+:class:`~rinions.errors.DriverOptionError` line naming the option and what it takes) and fills in
+the defaults, so ``self.config[key]`` is always of the declared type. A plain string instead of
+an :class:`Option` (older plugins) is help text for an option taken as given, default None.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable, Union
 
-from rinions.errors import DriverError
+from rinions.errors import DriverOptionError
 
 Parse = Callable[[Any], Any]  #: raises ValueError whose text says what the option takes
 
@@ -140,12 +140,12 @@ def spec(entry: OptionSpec) -> Option:
 def parse_options(
     driver: str, declared: Mapping[str, OptionSpec], given: Mapping[str, Any]
 ) -> dict[str, Any]:
-    """The given options parsed, with the declared defaults filled in; DriverError naming the
-    option for an unknown one or a bad value."""
+    """The given options parsed, with the declared defaults filled in; DriverOptionError naming
+    the option for an unknown one or a bad value."""
     unknown = sorted(set(given) - set(declared))
     if unknown:
         known = ", ".join(sorted(declared)) or "none"
-        raise DriverError(
+        raise DriverOptionError(
             f"driver {driver!r}: unknown option(s) {', '.join(unknown)} (known: {known}; "
             f"see 'rinions drivers {driver}')"
         )
@@ -159,7 +159,7 @@ def parse_options(
         try:
             out[key] = option.parse(given[key])
         except ValueError as exc:
-            raise DriverError(
+            raise DriverOptionError(
                 f"driver {driver!r}: option {key}={given[key]!r} {exc} "
                 f"(default {option.default_text()}; see 'rinions drivers {driver}')"
             ) from None

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from importlib import metadata
 
 from rinions.drivers.base import DEVICE, Driver
+from rinions.drivers.options import spec
 from rinions.errors import DriverError
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,8 @@ class DriverInfo:
     error: str = ""  #: load failure of a broken plugin (then available is False)
     target: str = ""  #: "module:Class" of the entry point
     kind: str = ""
+    #: (option, default as typed, meaning) of every option the driver declares
+    options: tuple[tuple[str, str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -137,8 +140,14 @@ def list_drivers() -> list[DriverInfo]:
             )
             continue
         ok, reason = _availability(entry.cls)
+        options = tuple(
+            (key, option.default_text(), option.help)
+            for key, option in ((k, spec(v)) for k, v in entry.cls.options.items())
+        )
         infos.append(
-            DriverInfo(entry.name, entry.origin, ok, reason, "", entry.target, entry.cls.kind)
+            DriverInfo(
+                entry.name, entry.origin, ok, reason, "", entry.target, entry.cls.kind, options
+            )
         )
     return infos
 

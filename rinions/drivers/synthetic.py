@@ -17,7 +17,7 @@ import numpy as np
 
 from rinions.drivers.base import SYNTHETIC, Driver
 from rinions.drivers.options import Option, boolean, positive_number
-from rinions.errors import DriverError
+from rinions.errors import DriverError, DriverOptionError
 from rinions.frame import SensorFrame
 
 #: Where the simulated sensor sees the avatar: SL-frame shift of every joint (metres).
@@ -45,7 +45,7 @@ class SyntheticDriver(Driver):
 
         self.motion = str(self.config["motion"])
         if self.motion not in motions.MOTION_KINDS:
-            raise DriverError(
+            raise DriverOptionError(
                 f"driver 'synthetic': option motion={self.motion!r} is unknown; choose one of "
                 f"{', '.join(motions.MOTION_KINDS)}"
             )

@@ -1,0 +1,109 @@
+"""Every message a user can act on: each bad input is one line on stderr naming the setting and
+what to do, exit status 2 for usage errors and 1 for runtime ones, and never a traceback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import uuid as uuidlib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+USAGE, RUNTIME = 2, 1
+
+
+def rinions(*args: str, cwd: Path = ROOT, timeout: float = 60) -> subprocess.CompletedProcess:
+    """``python -m rinions`` as a user runs it: private SHM prefix, no user config file."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RINIONS_")}
+    env.update(PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(ROOT / "build" / "no-config"),
+               RINIONS_SHM_PREFIX=f"terr{uuidlib.uuid4().hex[:8]}_")  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "rinions", *args],
+        capture_output=True, text=True, env=env, timeout=timeout, cwd=cwd,
+    )  # fmt: skip
+
+
+def one_line_error(result: subprocess.CompletedProcess, status: int, *words: str) -> str:
+    """The single stderr line of a failed command, checked for status, traceback and words."""
+    assert "Traceback" not in result.stderr + result.stdout, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == status, (result.returncode, result.stderr)
+    assert len(lines) == 1, result.stderr
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("option", "words"),
+    [
+        ("speed=abc", ("speed=", "number")),
+        ("speed=0", ("speed=", "above 0")),
+        ("scale=x", ("scale=", "number")),
+        ("end=x", ("end=", "number")),
+        ("start=-1", ("start=", "0 or more")),
+        ("scheme=bogus", ("scheme=", "one of")),
+        ("loop=maybe", ("loop=", "true or false")),
+        ("bogus=1", ("bogus", "unknown option", "rinions drivers file")),
+    ],
+)
+def test_bad_file_driver_options_are_one_line(option: str, words: tuple[str, ...]) -> None:
+    demo = ROOT / "rinions" / "files" / "data" / "demo_motion.bvh"
+    result = rinions("--driver", "file", "--input", str(demo), "--driver-option", option,
+                     "--seconds", "1", "-q")  # fmt: skip
+    one_line_error(result, USAGE, *words)
+
+
+def test_start_past_the_end_says_what_to_lower() -> None:
+    demo = ROOT / "rinions" / "files" / "data" / "demo_motion.bvh"
+    result = rinions("--input", str(demo), "--driver-option", "start=100", "--seconds", "1", "-q")
+    line = one_line_error(result, RUNTIME, "100 s and its end", "lasts", "start")
+    assert "None" not in line
+
+
+def test_a_folder_as_input_is_named_a_folder(tmp_path: Path) -> None:
+    result = rinions("--driver", "file", "--input", str(tmp_path), "--seconds", "1", "-q")
+    line = one_line_error(result, USAGE)
+    assert "folder" in line and "no such file" not in line.lower()
+
+
+def test_synthetic_and_openni2_option_values(tmp_path: Path) -> None:
+    result = rinions("--driver", "synthetic", "--driver-option", "motion=flying", "--seconds", "1")
+    one_line_error(result, USAGE, "motion=", "waving")
+    result = rinions("--driver", "synthetic", "--driver-option", "fps=fast", "--seconds", "1")
+    one_line_error(result, USAGE, "fps=", "number")
+
+
+def test_input_without_driver_picks_the_file_driver() -> None:
+    demo = ROOT / "rinions" / "files" / "data" / "demo_motion.bvh"
+    result = rinions("--input", str(demo), "--seconds", "0.5", "-q", "--output", "shm")
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_a_file_played_once_says_so(tmp_path: Path) -> None:
+    demo = ROOT / "rinions" / "files" / "data" / "demo_motion.bvh"
+    result = rinions("--input", str(demo), "--driver-option", "loop=false",
+                     "--driver-option", "pace=false", "-q")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "played once to its end" in result.stderr and "loop=true" in result.stderr
+
+
+def test_drivers_lists_every_option_with_default_and_meaning() -> None:
+    result = rinions("drivers", "--verbose")
+    assert result.returncode == 0, result.stderr
+    from rinions.drivers import registry
+    from rinions.drivers.options import spec
+
+    for name in ("file", "synthetic", "openni2", "kinect", "demo"):
+        cls = registry.load_driver(name)
+        for key, entry in cls.options.items():
+            option = spec(entry)
+            assert f"{key}={option.default_text()}" in result.stdout, (name, key)
+            assert option.help in result.stdout
+    one = rinions("drivers", "file")
+    assert "speed=1.0" in one.stdout and "synthetic" not in one.stdout
+    one_line_error(rinions("drivers", "nosuch"), USAGE, "nosuch", "file")
