@@ -46,13 +46,13 @@ first steps:
 
 #: Help sections of ``rinions run`` (every RunConfig key belongs to one).
 RUN_SECTIONS: dict[str, tuple[str, ...]] = {
-    "input": ("driver", "input", "driver_options", "mirror"),
+    "input": ("driver", "input", "driver_option", "mirror"),
     "avatar and group": ("uuid", "relay", "group", "user_name", "output", "send_positions"),
     "motion processing": ("filter", "window", "min_cutoff", "beta", "rotation_smoothing",
                           "bone_lengths", "confidence", "hold", "canceller", "limits",
-                          "rotation_frame", "fps"),
-    "running": ("record", "seconds", "quiet", "json_status", "shm_prefix", "client_port",
-                "keepalive", "max_kbps"),
+                          "frame", "fps"),
+    "running": ("record", "record_names", "seconds", "quiet", "json_status", "shm_prefix",
+                "client_port", "keepalive", "max_kbps"),
 }  # fmt: skip
 
 
@@ -83,7 +83,7 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
                 kwargs["action"] = argparse.BooleanOptionalAction
             else:
                 kwargs["metavar"] = meta["metavar"] or key.upper()
-                if key == "driver_options":
+                if key == "driver_option":
                     kwargs["action"] = "append"
             flags = [_flag(key)]
             if key == "quiet":
@@ -143,7 +143,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
                 print("    (no options)")
     if verbose:
         print("Set an option with --driver-option KEY=VALUE (repeatable) or in the config file's "
-              "driver_options table.")  # fmt: skip
+              "driver_option table.")  # fmt: skip
     return 0
 
 
@@ -284,6 +284,11 @@ def _with_default_command(argv: list[str]) -> list[str]:
     first = argv[0]
     if first in SUBCOMMANDS or first in ("-h", "--help", "--version"):
         return argv
+    if first == "--config" and len(argv) > 2 and argv[2] in SUBCOMMANDS:
+        # "rinions --config FILE config show": the file belongs to the command after it
+        command, rest = argv[2], argv[3:]
+        head = [command, rest.pop(0)] if command == "config" and rest else [command]
+        return [*head, *rest, *argv[:2]]
     return ["run", *argv]
 
 

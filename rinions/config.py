@@ -14,6 +14,7 @@ when it exists.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import re
 import sys
@@ -26,6 +27,8 @@ import platformdirs
 
 from rinions import formats
 from rinions.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -269,9 +272,9 @@ class RunConfig:
     input: str | None = _option(None, _optional(_existing_file),
                                 "motion file for the file driver (.bvh or positions file)",
                                 metavar="PATH")
-    driver_options: dict = _option({}, _driver_options,
-                                   "extra driver option KEY=VALUE (repeatable)",
-                                   metavar="KEY=VALUE", flag="--driver-option")
+    driver_option: dict = _option({}, _driver_options,
+                                  "driver option KEY=VALUE (repeatable; see 'rinions drivers "
+                                  "NAME')", metavar="KEY=VALUE")
     uuid: str = _option(formats.DEFAULT_UUID, parse_uuid,
                         "UUID of your uploaded target animation (36 characters)")
     relay: str | None = _option(None, _optional(_relay),
@@ -313,15 +316,19 @@ class RunConfig:
     limits: str = _option("default", _limits,
                           "joint rotation limits: default, off or a joint_restriction.txt file",
                           metavar="default|off|FILE")
-    rotation_frame: str = _option("parent", _choice(("parent", "root")),
-                                  "rotations relative to the parent joint (viewer) or the "
-                                  "root (the original's exact form)", flag="--frame",
-                                  metavar="parent|root")
-    record: str | None = _option(None, _optional(_bvh_output), "record the motion to a BVH file",
-                                 metavar="OUT.bvh")
+    frame: str = _option("parent", _choice(("parent", "root")),
+                         "rotations relative to the parent joint (viewer) or the root (the "
+                         "original's exact form)", metavar="parent|root")
+    record: str | None = _option(None, _optional(_bvh_output), "record the motion to a BVH file "
+                                 "(split into 60 s parts; only joints that move after the first "
+                                 "frame are kept by the uploader)", metavar="OUT.bvh")
+    record_names: str = _option("sl", _choice(("sl", "qavimator")),
+                                "joint names of --record files: sl (mPelvis..., current viewers) "
+                                "or qavimator (root 'hip', for the importers of 2012-13 viewers)",
+                                metavar="sl|qavimator")
     seconds: float | None = _option(None, _optional(_ranged(float, 0.0, 1e9)),
                                     "stop after this many seconds", metavar="N")
-    quiet: bool = _option(False, parse_bool, "no status line, only errors", flag="--quiet")
+    quiet: bool = _option(False, parse_bool, "no status line, only errors")
     json_status: str | None = _option(None, _optional(_output_file),
                                       "append the status figures as JSON lines to FILE",
                                       metavar="FILE")
@@ -357,6 +364,8 @@ class RunConfig:
 
 
 KEYS: tuple[str, ...] = tuple(f.name for f in fields(RunConfig))
+#: Keys of earlier versions -> today's (every key is now its option's name); read with a warning.
+RENAMED_KEYS: dict[str, str] = {"rotation_frame": "frame", "driver_options": "driver_option"}
 BOOLEAN_KEYS = frozenset(f.name for f in fields(RunConfig) if f.type in ("bool", bool))
 
 
@@ -389,14 +398,30 @@ def _read_toml(path: Path) -> dict[str, Any]:
     run = data.pop("run", {})
     if not isinstance(run, dict):
         raise ConfigError(f"config file {path}: [run] must be a table")
-    merged = {k: v for k, v in data.items() if not isinstance(v, dict) or k == "driver_options"}
+    merged = {k: v for k, v in data.items() if not isinstance(v, dict) or k in _TABLE_KEYS}
     merged.update(run)
+    merged = _renamed(merged, f"config file {path}", lambda key: key)
     unknown = sorted(set(merged) - set(KEYS))
     if unknown:
         raise ConfigError(
             f"config file {path}: unknown key {unknown[0]!r} (known keys: {', '.join(KEYS)})"
         )
     return merged
+
+
+_TABLE_KEYS = frozenset({"driver_option", "driver_options"})
+
+
+def _renamed(layer: Mapping[str, Any], where: str, spell: Callable[[str], str]) -> dict[str, Any]:
+    """``layer`` with the keys of earlier versions under today's names, each with a warning."""
+    out = dict(layer)
+    for old, new in RENAMED_KEYS.items():
+        if old in out:
+            log.warning("%s: %s is now called %s; the old name is read for one more release",
+                        where, spell(old), spell(new))
+            value = out.pop(old)
+            out.setdefault(new, value)
+    return out
 
 
 def _config_file(explicit: str | os.PathLike | None, environ: Mapping[str, str]) -> Path | None:
@@ -440,7 +465,9 @@ def load(
     layers: list[tuple[str, Mapping[str, Any]]] = []
     if path is not None:
         layers.append((f"config file {path}", _read_toml(path)))
-    env_layer = {k: environ[env_name(k)] for k in KEYS if env_name(k) in environ}
+    env_keys = (*KEYS, *RENAMED_KEYS)
+    env_layer = {k: environ[env_name(k)] for k in env_keys if env_name(k) in environ}
+    env_layer = _renamed(env_layer, "environment", env_name)
     layers.append(("environment", env_layer))
     layers.append((COMMAND_LINE, {k: v for k, v in (cli or {}).items() if k in values}))
     for origin, layer in layers:
@@ -459,7 +486,7 @@ def _check_combination(config: RunConfig, sources: Mapping[str, str]) -> None:
             f"bad value for 'output' from {sources['output']}: {config.output!r} needs a "
             "relay (set 'relay', e.g. --relay HOST[:PORT])"
         )
-    if config.driver == "file" and not config.input and "path" not in config.driver_options:
+    if config.driver == "file" and not config.input and "path" not in config.driver_option:
         raise ConfigError("the file driver needs 'input' (--input PATH)")
 
 

@@ -77,7 +77,7 @@ def driver_options(cls: type[Driver], cfg: RunConfig) -> dict[str, Any]:
     The file option is called ``path`` by the built-in file driver; ``input`` is accepted
     for plugins that name it so. A live run loops a file unless ``loop=false`` is given.
     """
-    options = dict(cfg.driver_options)
+    options = dict(cfg.driver_option)
     if cls.kind == FILE and "loop" in cls.options:
         options.setdefault("loop", True)
     if cfg.input is not None:
@@ -107,7 +107,7 @@ def make_solver(cfg: RunConfig, joint_set: str) -> Any:
     )
     return Solver(
         joint_set,
-        frame=cfg.rotation_frame,
+        frame=cfg.frame,
         mirror=cfg.mirror,
         filters=filters,
         limits=joint_limits(cfg.limits),
@@ -362,10 +362,11 @@ def run(effective: Effective) -> int:
     from rinions.shm.segments import SegmentSet
 
     cfg = effective.config
-    cls = choose_driver("file" if cfg.driver == "auto" and cfg.input else cfg.driver)
+    say = (lambda text: None) if cfg.quiet else notice  # -q: errors only
+    cls = choose_driver("file" if cfg.driver == "auto" and cfg.input else cfg.driver, say=say)
     driver = cls(**driver_options(cls, cfg))
     if cfg.relay and cfg.effective_output == "shm":
-        notice("--output shm: not joining the relay (use --output both to do both)")
+        say("--output shm: not joining the relay (use --output both to do both)")
     board = StatusBoard.for_options(quiet=cfg.quiet, json_path=cfg.json_status)
     shm = client = recorder = None
     with stop_on_sigterm():
@@ -379,7 +380,7 @@ def run(effective: Effective) -> int:
             if cfg.record:
                 from rinions.files.bvh_writer import BvhRecorder
 
-                recorder = BvhRecorder(cfg.record, cfg.fps or 30.0)
+                recorder = BvhRecorder(cfg.record, cfg.fps or 30.0, names=cfg.record_names)
             outputs = Outputs(shm, client, recorder, local=cfg.writes_shm)
             pipeline = Pipeline(
                 driver,
@@ -408,11 +409,21 @@ def _network_client(cfg: RunConfig, shm: Any) -> Any:
     return NetworkClient(client_config(cfg), shm)
 
 
+def recording_summary(recorder: Any) -> str:
+    """Where ``--record`` saved what: frames, seconds and the files of a split recording."""
+    frames, fps, paths = recorder.frames_written, recorder.fps, recorder.paths
+    what = f"recorded {frames} frames ({frames / fps:.1f} s at {fps:g} fps)"
+    if len(paths) == 1:
+        return f"{what} to {paths[0]}"
+    return (f"{what}, split at SL's 60 s upload limit into {len(paths)} files: "
+            f"{', '.join(paths)}")  # fmt: skip
+
+
 def _shutdown(driver: Driver, shm: Any, client: Any, recorder: Any, board: StatusBoard) -> None:
     """Undo everything in reverse order; one failing step must not skip the others."""
     steps: list[Callable[[], Any]] = []
     if recorder is not None:
-        steps.append(recorder.close)
+        steps += [recorder.close, lambda: notice(recording_summary(recorder))]
     if client is not None:
         steps.append(client.stop)
     steps.append(driver.close)

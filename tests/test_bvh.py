@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,8 +92,8 @@ QAVIMATOR = {
     "mHead": "head", "mCollarLeft": "lCollar", "mShoulderLeft": "lShldr",
     "mElbowLeft": "lForeArm", "mWristLeft": "lHand", "mCollarRight": "rCollar",
     "mShoulderRight": "rShldr", "mElbowRight": "rForeArm", "mWristRight": "rHand",
-    "mHipLeft": "lThigh", "mKneeLeft": "lShin", "mFootLeft": "lFoot",
-    "mHipRight": "rThigh", "mKneeRight": "rShin", "mFootRight": "rFoot",
+    "mHipLeft": "lThigh", "mKneeLeft": "lShin", "mAnkleLeft": "lFoot",
+    "mHipRight": "rThigh", "mKneeRight": "rShin", "mAnkleRight": "rFoot",
 }  # fmt: skip
 COMMON = {sl: common for common, sl in bvh_names.COMMON_TO_SL.items()}
 CMU = {
@@ -442,3 +443,58 @@ def test_mangled_files_raise_only_motion_file_errors(data):
         bvh.retarget(data_, ignore_unknown=True)
     except MotionFileError as exc:
         assert str(exc).startswith("mangled.bvh")
+
+
+#: How the viewer's importer names its joints for QAvimator files (the names it maps onto SL
+#: joints; "lFoot" is the ankle there).
+IMPORTER_QAVIMATOR = {
+    "hip": "mPelvis", "abdomen": "mTorso", "chest": "mChest", "neck": "mNeck", "head": "mHead",
+    "lCollar": "mCollarLeft", "lShldr": "mShoulderLeft", "lForeArm": "mElbowLeft",
+    "lHand": "mWristLeft", "rCollar": "mCollarRight", "rShldr": "mShoulderRight",
+    "rForeArm": "mElbowRight", "rHand": "mWristRight", "lThigh": "mHipLeft", "lShin": "mKneeLeft",
+    "lFoot": "mAnkleLeft", "rThigh": "mHipRight", "rShin": "mKneeRight", "rFoot": "mAnkleRight",
+}  # fmt: skip
+
+
+def test_qavimator_names_give_each_sl_joint_one_curve(tmp_path):
+    path = tmp_path / "q.bvh"
+    bvh_writer.write_bvh(path, *random_motion(3), names="qavimator")
+    data = bvh.read_bvh(path)
+    as_imported = [IMPORTER_QAVIMATOR.get(n, n) for n in data.names]
+    assert len(as_imported) == len(set(as_imported)), "two curves for one joint"
+    assert {"mAnkleLeft", "mFootLeft", "mAnkleRight", "mFootRight"} <= set(as_imported)
+    assert data.names[0] == "hip"
+    parent = {n: data.names[p] for n, p in zip(data.names, data.parents) if p >= 0}
+    assert parent["lFoot"] == "lShin" and parent["mFootLeft"] == "lFoot"
+
+
+def stated_length(path) -> tuple[float, float]:
+    """A file's length as importers compute it: frames x frame time and (frames - 1) x frame
+    time, from the numbers the file states (not from the fps it was written at)."""
+    text = path.read_text()
+    frames = int(re.search(r"^Frames:\s*(\d+)", text, re.M).group(1))
+    frame_time = float(re.search(r"^Frame Time:\s*([\d.]+)", text, re.M).group(1))
+    return frames * frame_time, (frames - 1) * frame_time
+
+
+@pytest.mark.parametrize("fps", [24, 25, 29.97, 30, 45, 60, 90, 120])
+def test_longest_uploadable_file_fits_as_importers_compute(tmp_path, fps):
+    path = tmp_path / "max.bvh"
+    frames = bvh_writer.max_frames(fps)
+    bvh_writer.write_bvh(path, *random_motion(9, frames=frames, spread=0.1), fps=fps)
+    both_ways = stated_length(path)
+    assert max(both_ways) <= bvh.MAX_ANIM_DURATION, both_ways
+    with pytest.raises(MotionFileError, match="at most"):
+        bvh_writer.write_bvh(path, *random_motion(9, frames=frames + 1, spread=0.1), fps=fps)
+
+
+@pytest.mark.parametrize("fps", [24, 60])
+def test_recorder_parts_fit_as_importers_compute(tmp_path, fps):
+    path = tmp_path / "rec.bvh"
+    rot, root = random_motion(5, frames=2, spread=0.1)
+    with bvh_writer.BvhRecorder(path, fps=fps) as recorder:
+        for i in range(int(fps * 61)):
+            recorder.add(pose(rot[i % 2], root[i % 2] * 0, i / fps))
+    assert len(recorder.paths) == 2
+    for part in recorder.paths:
+        assert max(stated_length(Path(part))) <= bvh.MAX_ANIM_DURATION

@@ -127,18 +127,18 @@ def test_net_output_needs_relay():
 
 
 def test_driver_options_from_every_source(toml_file):
-    path = toml_file('[driver_options]\nloop = true\nspeed = 2\n')
-    assert load(file=path).config.driver_options == {"loop": True, "speed": 2}
-    assert load(env={"RINIONS_DRIVER_OPTIONS": "a=1,b=x,c=off,d=2.5"}).config.driver_options == {
+    path = toml_file('[driver_option]\nloop = true\nspeed = 2\n')
+    assert load(file=path).config.driver_option == {"loop": True, "speed": 2}
+    assert load(env={"RINIONS_DRIVER_OPTION": "a=1,b=x,c=off,d=2.5"}).config.driver_option == {
         "a": 1, "b": "x", "c": False, "d": 2.5
     }
-    assert load({"driver_options": ["k=v"]}).config.driver_options == {"k": "v"}
-    with pytest.raises(ConfigError, match="'driver_options'"):
-        load({"driver_options": ["novalue"]})
+    assert load({"driver_option": ["k=v"]}).config.driver_option == {"k": "v"}
+    with pytest.raises(ConfigError, match="'driver_option'"):
+        load({"driver_option": ["novalue"]})
 
 
 def test_render_is_valid_toml_that_loads_back(toml_file):
-    eff = load({"fps": "12", "relay": "[::1]:9000", "driver_options": ["x=1"]},
+    eff = load({"fps": "12", "relay": "[::1]:9000", "driver_option": ["x=1"]},
                env={"RINIONS_UUID": UUID_B.upper()})
     text = config.render(eff)
     assert "fps = 12.0  # command line" in text
@@ -170,3 +170,26 @@ def test_relay_round_trip(port, host):
 
 def test_default_uuid_is_valid():
     assert config.parse_uuid(DEFAULT_UUID) == DEFAULT_UUID
+
+
+def test_every_key_is_its_options_name():
+    from rinions import cli
+
+    for key in config.KEYS:
+        assert cli._flag(key) == "--" + key.replace("_", "-")
+    assert config.load({"frame": "root"}).config.frame == "root"
+
+
+@pytest.mark.parametrize(("old", "new", "value", "parsed"), [
+    ("rotation_frame", "frame", "root", "root"),
+    ("driver_options", "driver_option", "speed=2", {"speed": 2}),
+])  # fmt: skip
+def test_old_key_names_still_read_with_a_warning(toml_file, caplog, old, new, value, parsed):
+    quoted = f'"{value}"' if old != "driver_options" else "{ speed = 2 }"
+    eff = load(file=toml_file(f"{old} = {quoted}\n"))
+    assert getattr(eff.config, new) == parsed
+    assert f"{old} is now called {new}" in caplog.text
+    caplog.clear()
+    eff = load(env={config.env_name(old): value})
+    assert getattr(eff.config, new) == parsed
+    assert f"RINIONS_{old.upper()} is now called RINIONS_{new.upper()}" in caplog.text

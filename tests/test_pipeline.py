@@ -276,10 +276,24 @@ def test_json_status_lines(monkeypatch, prefix, tmp_path):
     assert last["channels_in_use"] == 1
 
 
-def test_record_resamples_and_is_finished(monkeypatch, prefix, tmp_path):
+def test_record_resamples_and_is_finished(monkeypatch, prefix, tmp_path, capsys):
     from rinions.files import bvh
     path = tmp_path / "take.bvh"
     # scripted frames are 1 s apart: the recorder must see distinct frames to resample
     run_with(monkeypatch, prefix, {"frames": 4}, {"record": str(path)})
     data = bvh.read_bvh(path)
     assert data.frame_count == 1 + 3 * 30 + 1  # reference frame + 3 s at 30 fps (both ends)
+    said = capsys.readouterr().err
+    assert f"recorded 91 frames (3.0 s at 30 fps) to {path}" in said
+
+
+def test_a_split_recording_names_its_files(tmp_path):
+    from rinions.files.bvh_writer import BvhRecorder
+    from rinions.frame import PoseFrame
+
+    with BvhRecorder(tmp_path / "long.bvh", fps=1) as recorder:
+        for i in range(70):
+            recorder.add(PoseFrame(timestamp=float(i)))
+    summary = pipeline.recording_summary(recorder)
+    assert summary.startswith("recorded 70 frames (70.0 s at 1 fps), split")
+    assert str(tmp_path / "long.bvh") in summary and str(tmp_path / "long_02.bvh") in summary

@@ -73,4 +73,4 @@ def test_cli_entry_points(tmp_path, capsys):
     bad = parser.parse_args([str(tmp_path / "no" / "dir.bvh")])
     assert target.run(bad) == 1
     assert "target-bvh" in capsys.readouterr().err
-    assert target.run(parser.parse_args([str(out), "--seconds", "61"])) == 1
+    assert target.run(parser.parse_args([str(out), "--seconds", "61"])) == 2  # a usage error

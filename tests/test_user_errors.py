@@ -107,3 +107,48 @@ def test_drivers_lists_every_option_with_default_and_meaning() -> None:
     one = rinions("drivers", "file")
     assert "speed=1.0" in one.stdout and "synthetic" not in one.stdout
     one_line_error(rinions("drivers", "nosuch"), USAGE, "nosuch", "file")
+
+
+@pytest.mark.parametrize(("args", "status", "words"), [
+    (("--seconds", "61"), USAGE, ("--seconds 61", "60 s upload limit", "or less")),
+    (("--seconds", "60", "--fps", "60"), USAGE, ("--seconds 60", "59.97")),
+    (("--fps", "500"), USAGE, ("--fps 500", "1 to 120")),
+])  # fmt: skip
+def test_target_bvh_usage_errors(tmp_path: Path, args, status, words) -> None:
+    result = rinions("target-bvh", str(tmp_path / "t.bvh"), *args)
+    line = one_line_error(result, status, *words)
+    assert "BvhRecorder" not in line
+
+
+def test_target_bvh_names_the_setting_that_takes_the_uuid(tmp_path: Path) -> None:
+    result = rinions("target-bvh", str(tmp_path / "t.bvh"))
+    assert result.returncode == 0, result.stderr
+    assert "--uuid" in result.stdout and 'uuid = "' in result.stdout
+    assert "animation_uuid" not in result.stdout
+    missing = rinions("target-bvh", str(tmp_path / "no" / "t.bvh"))
+    one_line_error(missing, RUNTIME, "does not exist", str(tmp_path / "no"))
+
+
+def test_run_help_names_every_config_key_as_its_option() -> None:
+    from rinions import config
+
+    text = rinions("run", "--help").stdout
+    for key in config.KEYS:
+        assert "--" + key.replace("_", "-") in text, key
+    assert config.load({"frame": "root"}).config.frame == "root"
+
+
+def test_quiet_prints_no_notice() -> None:
+    result = rinions("-q", "--seconds", "0.3")
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip() == ""
+    loud = rinions("--seconds", "0.3")
+    assert "demo motion" in loud.stderr
+
+
+def test_config_file_given_before_the_command(tmp_path: Path) -> None:
+    cfg = tmp_path / "r.toml"
+    cfg.write_text('group = "FROM_FILE"\n')
+    result = rinions("--config", str(cfg), "config", "show")
+    assert result.returncode == 0, result.stderr
+    assert 'group = "FROM_FILE"' in result.stdout

@@ -42,9 +42,11 @@ _QAVIMATOR_NAMES = {
     "mCollarLeft": "lCollar", "mShoulderLeft": "lShldr", "mElbowLeft": "lForeArm",
     "mWristLeft": "lHand", "mCollarRight": "rCollar", "mShoulderRight": "rShldr",
     "mElbowRight": "rForeArm", "mWristRight": "rHand", "mHipLeft": "lThigh",
-    "mKneeLeft": "lShin", "mFootLeft": "lFoot", "mHipRight": "rThigh", "mKneeRight": "rShin",
-    "mFootRight": "rFoot",
+    "mKneeLeft": "lShin", "mAnkleLeft": "lFoot", "mHipRight": "rThigh", "mKneeRight": "rShin",
+    "mAnkleRight": "rFoot",
 }  # fmt: skip
+# QAvimator's "lFoot" is the ankle (importers map it onto mAnkleLeft); the foot joint below it
+# keeps its SL name, which current importers know and old ones skip.
 _END_SITES = {
     "mSkull": (0.0, 0.0, 0.05), "mEyeLeft": (0.05, 0.0, 0.0), "mEyeRight": (0.05, 0.0, 0.0),
     "mWristLeft": tuple(SL_SKELETON.offsets[JOINT["mFingertipLeft"]]),
@@ -55,12 +57,29 @@ _END_SITES = {
 _ROT_CHANNELS = "Yrotation Xrotation Zrotation"
 _ROOT_CHANNELS = "Xposition Yposition Zposition " + _ROT_CHANNELS
 _SL_EULER = "xyz"
+FRAME_TIME_DECIMALS = 8  #: how precisely the files state their frame time
 assert len(_WRITE_JOINTS) <= MAX_JOINTS
+
+
+def frame_time(fps: float) -> float:
+    """The ``Frame Time`` as the file states it (8 decimals): importers compute the length
+    from this rounded value, not from the exact 1/fps."""
+    return round(1.0 / fps, FRAME_TIME_DECIMALS)
+
+
+def fits_upload(rows: int, fps: float) -> bool:
+    """Whether ``rows`` MOTION lines (frame 0 included) stay within SL's upload limit, both as
+    importers that take frames x frame time and as those that take (frames - 1) x frame time
+    compute it (the first is the stricter)."""
+    return rows * frame_time(fps) <= MAX_ANIM_DURATION
 
 
 def max_frames(fps: float) -> int:
     """Most motion frames one uploadable file holds at this rate (besides frame 0)."""
-    return int(np.floor(MAX_ANIM_DURATION * fps + 1e-9)) - 1
+    rows = int(np.floor(MAX_ANIM_DURATION / frame_time(fps) + 1e-9))
+    while not fits_upload(rows, fps):
+        rows -= 1
+    return rows - 1
 
 
 def _bvh_units(v_sl_metres: np.ndarray) -> np.ndarray:
@@ -142,15 +161,16 @@ def write_bvh(
     if reference_frame:
         rows = np.concatenate((_reference_row(), rows))
     _check_fps(fps)
-    if len(rows) / fps > MAX_ANIM_DURATION + 1e-9:
+    if not fits_upload(len(rows), fps):
         raise MotionFileError(
             os.fspath(path), None,
             f"{len(rows)} frames at {fps:g} fps exceed SL's {MAX_ANIM_DURATION:g} s upload "
-            "limit (the reference frame counts); use BvhRecorder, which splits",
+            f"limit (the reference frame counts): at most {max_frames(fps) + 1} frames; "
+            "'rinions run --record' splits longer motion into uploadable parts",
         )  # fmt: skip
     with open(path, "w", encoding="ascii", newline="\n") as f:
         f.write(hierarchy_text(names))
-        f.write(f"MOTION\nFrames: {len(rows)}\nFrame Time: {1.0 / fps:.8f}\n")
+        f.write(f"MOTION\nFrames: {len(rows)}\nFrame Time: {frame_time(fps):.8f}\n")
         f.write(_format_rows(rows))
 
 
@@ -200,7 +220,7 @@ class BvhRecorder:
         f = open(path, "w", encoding="ascii", newline="\n")  # noqa: SIM115 (kept open)
         f.write(hierarchy_text(self.names) + "MOTION\nFrames: ")
         self._count_at = f.tell()
-        f.write(" " * self._COUNT_WIDTH + f"\nFrame Time: {1.0 / self.fps:.8f}\n")
+        f.write(" " * self._COUNT_WIDTH + f"\nFrame Time: {frame_time(self.fps):.8f}\n")
         f.write(_format_rows(_reference_row()))
         self._file, self._in_file = f, 0
         self.paths.append(path)

@@ -6,7 +6,7 @@ target gives **every** SL joint a small rotation that keeps changing, and the pe
 changing translation (for body movement). Without live data the avatar shows the
 animation itself: an A-pose (arms lowered 37 degrees, like the original's
 ``FullJoints_APose.bvh``) or a T-pose. Upload it looped; its asset UUID is the
-``animation_uuid`` setting.
+``uuid`` setting (``rinions --uuid UUID`` or ``uuid = "..."`` in the config file).
 """
 
 from __future__ import annotations
@@ -85,17 +85,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _usage_problem(args: argparse.Namespace) -> str:
+    """What is wrong with the command line's numbers (empty when nothing is)."""
+    from rinions.files.bvh_writer import fits_upload, frame_time, max_frames
+
+    if not 1.0 <= args.fps <= 120.0:
+        return f"--fps {args.fps:g}: give a frame rate from 1 to 120"
+    frames = int(round(args.seconds * args.fps))
+    if frames < 2:
+        return f"--seconds {args.seconds:g}: the loop needs at least 2 frames at {args.fps:g} fps"
+    if not fits_upload(frames + 1, args.fps):
+        longest = max_frames(args.fps) * frame_time(args.fps)
+        return (f"--seconds {args.seconds:g}: the loop and its reference frame must fit SL's "
+                f"{MAX_ANIM_DURATION:g} s upload limit: use --seconds {longest:.2f} or less")
+    return ""
+
+
 def run(args: argparse.Namespace) -> int:
     """``rinions target-bvh``: write the file, say where; 1 on failure."""
     from rinions.errors import RinionsError
 
+    usage = _usage_problem(args)
+    if usage:
+        print(f"rinions target-bvh: error: {usage}", file=sys.stderr)
+        return 2
     try:
         write_target_bvh(
             args.output, fps=args.fps, seconds=args.seconds, pose=args.pose, names=args.names
         )
-    except (OSError, ValueError, RinionsError) as exc:
-        print(f"rinions target-bvh: {exc}", file=sys.stderr)
+    except OSError as exc:
+        folder = os.path.dirname(os.path.abspath(args.output))
+        why = f"the folder {folder} does not exist" if not os.path.isdir(folder) else exc.strerror
+        print(f"rinions target-bvh: error: cannot write {args.output}: {why}", file=sys.stderr)
         return 1
-    print(f"wrote {args.output}: upload it as a looping animation and put its UUID into "
-          "the animation_uuid setting")
+    except (ValueError, RinionsError) as exc:
+        print(f"rinions target-bvh: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.output}: upload it as a looping animation, copy its asset UUID and "
+          "give it to rinions: 'rinions --uuid UUID' or uuid = \"UUID\" in the config file")
     return 0
