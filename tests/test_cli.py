@@ -136,9 +136,10 @@ def test_openni2_without_openni_is_one_clear_line():
 
 
 def test_auto_falls_back_to_demo_with_notice():
-    result = rinions("--driver", "auto", "--seconds", "0.5", "--quiet")
+    result = rinions("--driver", "auto", "--seconds", "0.5")
     assert result.returncode == 0, result.stderr
-    notices = [line for line in result.stderr.splitlines() if "demo" in line]
+    lines = result.stderr.splitlines()
+    notices = [line for line in lines if line.startswith("rinions:") and "demo" in line]
     assert len(notices) == 1 and "no depth sensor" in notices[0]
 
 
