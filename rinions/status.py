@@ -15,6 +15,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import IO, Protocol
 
+LINE_WIDTH = 79  #: an 80-column terminal, less the cursor's column
+
 
 @dataclass
 class Status:
@@ -40,26 +42,29 @@ class Status:
     def as_dict(self) -> dict:
         return asdict(self)
 
-    def line(self) -> str:
-        """The figures as one short plain-text line."""
+    def line(self, width: int = LINE_WIDTH) -> str:
+        """The figures as one plain-text line of at most ``width`` characters: when they do
+        not all fit, the least telling ones are left out (solve time first, drops last)."""
         user = "-" if not self.tracking else ("yes" if self.user is None else str(self.user))
-        parts = [
-            f"{self.driver}",
-            f"user {user}",
-            f"in {self.input_fps:5.1f} fps",
-            f"solve {self.solve_ms:.3f} ms",
-            f"out {self.output_fps:5.1f} fps",
+        parts: list[tuple[int, str]] = [  # (rank: lower is kept longer, text), display order
+            (0, self.driver[:14]),
+            (6, f"user {user}"),
+            (1, f"in {self.input_fps:.1f} out {self.output_fps:.1f} fps"),
+            (7, f"solve {self.solve_ms:.2f} ms"),
         ]
         if self.net_state:
+            parts.append((2, f"{self.net_state} up {self.net_out_kbps:.0f} "
+                             f"down {self.net_in_kbps:.0f} kbit/s"))  # fmt: skip
             rtt = "-" if self.rtt_ms is None else f"{self.rtt_ms:.1f} ms"
-            parts.append(
-                f"net {self.net_state} up {self.net_out_kbps:.1f} / down "
-                f"{self.net_in_kbps:.1f} kbit/s rtt {rtt}"
-            )
-        parts.append(f"channels {self.channels_in_use}")
-        dropped = sum(self.drops.values())
-        parts.append(f"drops {dropped}")
-        return " | ".join(parts)
+            parts.append((5, f"rtt {rtt}"))
+        parts.append((4, f"ch {self.channels_in_use}"))
+        parts.append((3, f"drops {sum(self.drops.values())}"))
+        for rank in range(8, 0, -1):
+            text = " | ".join(p for _, p in parts)
+            if len(text) <= width:
+                return text
+            parts = [part for part in parts if part[0] < rank]
+        return " | ".join(p for _, p in parts)[:width]
 
 
 class StatusSink(Protocol):

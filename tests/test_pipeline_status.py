@@ -5,6 +5,9 @@ from __future__ import annotations
 import io
 import json
 
+from hypothesis import given
+from hypothesis.strategies import floats, integers, none, sampled_from, text
+
 from rinions import status as st
 
 
@@ -21,11 +24,34 @@ def sample() -> st.Status:
     )  # fmt: skip
 
 
-def test_line_has_every_figure():
-    line = sample().line()
-    for text in ("synthetic", "user 1", "in  30.0 fps", "solve 0.050 ms", "out  29.9 fps",
-                 "up 90.0", "down 180.0", "rtt 2.0 ms", "channels 3", "drops 3"):
+def test_line_has_every_figure_when_wide_enough():
+    line = sample().line(width=200)
+    for text in ("synthetic", "user 1", "in 30.0 out 29.9 fps", "solve 0.05 ms",
+                 "up 90 down 180 kbit/s", "rtt 2.0 ms", "ch 3", "drops 3"):
         assert text in line
+
+
+def test_line_fits_80_columns_with_and_without_a_relay():
+    with_relay = sample()
+    assert len(with_relay.line()) < 80
+    for text in ("synthetic", "in 30.0 out 29.9 fps", "joined up 90 down 180", "drops 3"):
+        assert text in with_relay.line()
+    alone = st.Status(driver="demo", tracking=True, input_fps=30.0, output_fps=30.0,
+                      solve_ms=0.06, channels_in_use=1)  # fmt: skip
+    assert len(alone.line()) < 80 and "solve 0.06 ms" in alone.line()
+
+
+@given(
+    driver=text(min_size=1, max_size=40), fps=floats(0, 1e4), kbps=floats(0, 1e7),
+    drops=integers(0, 10**12), state=sampled_from(["", "joined", "rejoining", "unreachable"]),
+    rtt=none() | floats(0, 1e5),
+)  # fmt: skip
+def test_any_figures_fit_80_columns(driver, fps, kbps, drops, state, rtt):
+    status = st.Status(driver=driver, tracking=True, user=123456, input_fps=fps,
+                       output_fps=fps, solve_ms=fps, net_state=state, net_out_kbps=kbps,
+                       net_in_kbps=kbps, rtt_ms=rtt, channels_in_use=21,
+                       drops={"x": drops})  # fmt: skip
+    assert len(status.line()) < 80
 
 
 def test_no_user_and_no_network():
