@@ -196,12 +196,20 @@ def snapshot_dict(prefix: str | None, views: list[ChannelView]) -> dict:
     }
 
 
+#: Shown under the table when an age is "-": what it means and what it does not.
+AGE_NOTE = ("age -: no change seen since the monitor started watching. Shared memory carries "
+            "no time stamp, so a writer that repeats the same pose (a still pose at 30 fps) "
+            "looks the same as one that stopped.")
+
+
 def format_text(views: list[ChannelView]) -> str:
     """Plain-text table of the channels in use."""
     if not views:
         return "no channel in use (nothing is writing to this shared memory)"
     lines = []
+    unchanged = False
     for v in views:
+        unchanged = unchanged or v.age_s is None
         age = "-" if v.age_s is None else f"{v.age_s:.2f}s"
         seen = "" if v.viewer_visible else " (not visible to the viewer)"
         roll, pitch, yaw = v.head_roll_pitch_yaw
@@ -213,6 +221,8 @@ def format_text(views: list[ChannelView]) -> str:
             f"arms L {a['mShoulderLeft']:.0f}/{a['mElbowLeft']:.0f} "
             f"R {a['mShoulderRight']:.0f}/{a['mElbowRight']:.0f} deg"
         )
+    if unchanged:
+        lines.append(AGE_NOTE)
     return "\n".join(lines)
 
 

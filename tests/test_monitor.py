@@ -50,6 +50,17 @@ def test_channel_in_use_shows_uuid_joints_root_and_angles(writer):
     assert view.age_s is None  # no change observed yet
 
 
+def test_an_unchanged_channel_explains_its_age_on_screen(writer):
+    writer.set_local_uuid(UUID_A)
+    writer.publish(0, pose())
+    mon = monitor.Monitor(writer.prefix)
+    text = monitor.format_text(mon.sample())
+    assert "age -" in text and "still pose" in text and "no time stamp" in text
+    writer.publish(0, pose(40.0))
+    moving = monitor.format_text(mon.sample())
+    assert "age 0." in moving and "still pose" not in moving
+
+
 def test_only_written_joints_are_live(writer):
     frame = PoseFrame()
     frame.flags[JOINT["mHead"]] = Flag.ROTATION
