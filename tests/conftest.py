@@ -49,7 +49,8 @@ def shm_prefix() -> str:
 @pytest.fixture
 def spec_data() -> Path:
     if not SPEC_DATA.is_dir():
-        pytest.skip(f"spec data folder not found at {SPEC_DATA}")
+        pytest.skip(f"spec data folder not found at {SPEC_DATA}: put shared/spec/data next to "
+                    "the checkout or point RINIONS_SPEC_DATA at it")
     return SPEC_DATA
 
 

@@ -6,7 +6,7 @@ import io
 import json
 
 from hypothesis import given
-from hypothesis.strategies import floats, integers, none, sampled_from, text
+from hypothesis import strategies as hs
 
 from rinions import status as st
 
@@ -42,9 +42,9 @@ def test_line_fits_80_columns_with_and_without_a_relay():
 
 
 @given(
-    driver=text(min_size=1, max_size=40), fps=floats(0, 1e4), kbps=floats(0, 1e7),
-    drops=integers(0, 10**12), state=sampled_from(["", "joined", "rejoining", "unreachable"]),
-    rtt=none() | floats(0, 1e5),
+    driver=hs.text(min_size=1, max_size=40), fps=hs.floats(0, 1e4), kbps=hs.floats(0, 1e7),
+    drops=hs.integers(0, 10**12), state=hs.sampled_from(["", "joined", "rejoining", "unreachable"]),
+    rtt=hs.none() | hs.floats(0, 1e5),
 )  # fmt: skip
 def test_any_figures_fit_80_columns(driver, fps, kbps, drops, state, rtt):
     status = st.Status(driver=driver, tracking=True, user=123456, input_fps=fps,
