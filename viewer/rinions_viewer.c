@@ -158,12 +158,14 @@ static int replaced(const rv_map *mp) {
 }
 #endif
 
+/* One system call when all is mapped: a writer that exits cleanly unlinks every segment,
+ * so a replaced index means a new set; then map whatever is missing. */
 static void refresh(rv_source *s, double now) {
     int m;
-    for (m = 0; m < RV_MAPS; m++) {
-        if (s->map[m].base != NULL && replaced(&s->map[m])) unmap(&s->map[m]);
+    if (s->map[RV_JOINT_COUNT].base != NULL && replaced(&s->map[RV_JOINT_COUNT]))
+        for (m = 0; m < RV_MAPS; m++) unmap(&s->map[m]);
+    for (m = 0; m < RV_MAPS; m++)
         if (s->map[m].base == NULL) try_map(s, &s->map[m], m);
-    }
     s->next_refresh = now + RV_REFRESH_SECONDS;
     s->refreshed = 1;
 }
