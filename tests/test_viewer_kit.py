@@ -179,6 +179,33 @@ def test_kit_compiles_as_c99_and_cpp17(tmp_path: Path) -> None:
 
 
 @POSIX
+def test_kit_calls_no_allocator_lock_or_sleep(tmp_path: Path) -> None:
+    """Render-loop safety at link level: the only heap call is rv_source_open's calloc."""
+    gxx = need(shutil.which("g++"), "a C++ compiler (g++)")
+    nm = need(shutil.which("nm"), "nm (binutils)")
+    obj = tmp_path / "kit.o"
+    compile_(
+        [
+            gxx,
+            "-x",
+            "c++",
+            "-std=c++17",
+            *STRICT,
+            "-c",
+            str(KIT / "rinions_viewer.c"),
+            "-o",
+            str(obj),
+        ]
+    )
+    out = subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True, check=True).stdout
+    used = {line.split()[-1] for line in out.splitlines() if line.strip()}
+    forbidden = ("malloc", "realloc", "_Zn", "mutex", "sleep", "futex", "sem_", "print", "puts",
+                 "write", "flock", "poll", "select", "wait", "yield")  # fmt: skip
+    assert not {sym for sym in used if any(word in sym for word in forbidden)}, used
+    assert "calloc" in used and "shm_open" in used
+
+
+@POSIX
 def test_joint_table_is_the_viewers_19(linux_build: dict[str, Path], shm_prefix: str) -> None:
     harness = Lines([str(linux_build["harness"]), new_uuid()], env_for(shm_prefix))
     try:
@@ -324,12 +351,14 @@ def test_never_a_torn_frame_under_a_writer_flat_out(
 ) -> None:
     uuid = new_uuid()
     writer = Lines([str(linux_build["writer"]), shm_prefix, uuid], env_for(shm_prefix))
-    harness = Lines([str(linux_build["harness"]), uuid, str(STALE)], env_for(shm_prefix))
+    # a long stale time: a writer preempted on a busy machine is not a dead one here
+    harness = Lines([str(linux_build["harness"]), uuid, "5"], env_for(shm_prefix))
     try:
         stats = torn_check(writer, harness, 1.5)
     finally:
         harness.close()
         writer.close()
+    print(f"\nflat-out writer: {stats}")
     assert stats["torn"] == 0, stats
     assert stats["live"] > 0 and stats["distinct"] >= 2, stats
     assert stats["off"] == 0 and stats["stale"] == 0, stats
