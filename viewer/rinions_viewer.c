@@ -275,9 +275,14 @@ static int find_channel(const rv_source *s, const rv_motion *motion) {
     for (ch = 0; ch < channels; ch++) {
         uint64_t w[RJ_INDEX_RECORD_SIZE / 8];
         const char *text = (const char *)w;
-        load_words(w, idx->base + (size_t)ch * RJ_INDEX_RECORD_SIZE, RJ_INDEX_RECORD_SIZE / 8);
-        if (text[0] == '\0') continue; /* empty slot */
-        for (i = 0; i < RJ_UUID_LENGTH; i++)
+        const unsigned char *slot = idx->base + (size_t)ch * RJ_INDEX_RECORD_SIZE;
+        load_words(w, slot, 1); /* most slots are empty or differ in the first 8 characters */
+        if (text[0] == '\0') continue;
+        for (i = 0; i < 8; i++)
+            if (lower(text[i]) != motion->uuid[i]) break;
+        if (i < 8) continue;
+        load_words(w + 1, slot + 8, RJ_INDEX_RECORD_SIZE / 8 - 1);
+        for (i = 8; i < RJ_UUID_LENGTH; i++)
             if (lower(text[i]) != motion->uuid[i]) break;
         if (i == RJ_UUID_LENGTH) return ch;
     }
