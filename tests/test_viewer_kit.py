@@ -48,9 +48,12 @@ def need(tool: str | None, what: str) -> str:
     pytest.skip(f"{what} not installed")
 
 
-def compile_(cmd: list[str]) -> None:
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
-    assert result.returncode == 0, " ".join(cmd) + "\n" + result.stderr
+def compile_(*cmds: list[str]) -> None:
+    """Run the compiler commands side by side; each must succeed."""
+    procs = [subprocess.Popen(c, stderr=subprocess.PIPE, text=True) for c in cmds]
+    for cmd, proc in zip(cmds, procs):
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, " ".join(cmd) + "\n" + err
 
 
 class Lines:
@@ -112,10 +115,12 @@ def linux_build(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     cc = need(shutil.which("cc") or shutil.which("gcc"), "a C compiler")
     out = tmp_path_factory.mktemp("viewer_linux")
     harness, writer = out / "keyframe_harness", out / "frame_writer"
-    compile_([gxx, "-std=c++17", *STRICT, str(HERE / "keyframe_harness.cpp"),
-              str(KIT / "rinions_viewer.c"), "-o", str(harness), "-lrt"])  # fmt: skip
-    compile_([cc, "-std=c99", *STRICT, "-D_GNU_SOURCE", str(HERE / "frame_writer.c"),
-              str(CSRC / "shm_joint.c"), "-o", str(writer), "-lrt"])  # fmt: skip
+    compile_(
+        [gxx, "-std=c++17", *STRICT, str(HERE / "keyframe_harness.cpp"),
+         str(KIT / "rinions_viewer.c"), "-o", str(harness), "-lrt"],
+        [cc, "-std=c99", *STRICT, "-D_GNU_SOURCE", str(HERE / "frame_writer.c"),
+         str(CSRC / "shm_joint.c"), "-o", str(writer), "-lrt"],
+    )  # fmt: skip
     return {"harness": harness, "writer": writer}
 
 
@@ -371,12 +376,17 @@ def test_windows_mapping_path_under_wine(tmp_path: Path) -> None:
     gxx = need(shutil.which("x86_64-w64-mingw32-g++"), "mingw-w64 C++ (g++-mingw-w64-x86-64)")
     wine = need(shutil.which("wine64") or shutil.which("wine"), "wine (wine64)")
     harness_exe, writer_exe = tmp_path / "harness.exe", tmp_path / "writer.exe"
-    compile_([gxx, "-std=c++17", *STRICT, "-static", str(HERE / "keyframe_harness.cpp"),
-              str(KIT / "rinions_viewer.c"), "-o", str(harness_exe)])  # fmt: skip
-    compile_([gcc, "-std=c99", *STRICT, str(HERE / "frame_writer.c"), str(CSRC / "shm_joint.c"),
-              "-o", str(writer_exe)])  # fmt: skip
     prefix, uuid = f"rvw{os.getpid()}_", new_uuid()
     env = dict(env_for(prefix), WINEDEBUG="-all", WINEPREFIX=str(tmp_path / "wineprefix"))
+    boot = subprocess.Popen([wine, "wineboot", "--init"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip  # the new prefix, meanwhile
+    compile_(
+        [gxx, "-std=c++17", *STRICT, "-static", str(HERE / "keyframe_harness.cpp"),
+         str(KIT / "rinions_viewer.c"), "-o", str(harness_exe)],
+        [gcc, "-std=c99", *STRICT, str(HERE / "frame_writer.c"), str(CSRC / "shm_joint.c"),
+         "-o", str(writer_exe)],
+    )  # fmt: skip
+    boot.wait(timeout=300)
     writer = Lines([wine, str(writer_exe), prefix, uuid], env, timeout=180)
     harness = Lines([wine, str(harness_exe), uuid, str(STALE)], env, timeout=120)
     try:
