@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import json
 import math
+import mmap
 import os
 import queue
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -24,7 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from rinions.formats import JOINT, VIEWER_JOINTS, Flag
+from rinions.formats import JOINT, REC_OFF_SEQ, VIEWER_JOINTS, Flag
 from rinions.shm import ViewerReader
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -338,6 +340,36 @@ def test_uuid_removed_or_other_uuid_means_keyframes(
     finally:
         for proc in (other, harness, writer):
             proc.close()
+
+
+@POSIX
+def test_writer_dead_mid_frame_keeps_the_last_frame_then_keyframes(
+    linux_build: dict[str, Path], shm_prefix: str
+) -> None:
+    """A counter left odd (a writer killed inside a frame): busy, then stale."""
+    if not Path("/dev/shm").is_dir():
+        pytest.skip("needs the segments as files in /dev/shm")
+    uuid = new_uuid()
+    writer = Lines([str(linux_build["writer"]), shm_prefix, uuid], env_for(shm_prefix))
+    harness = Lines([str(linux_build["harness"]), uuid, str(STALE)], env_for(shm_prefix))
+    try:
+        assert writer.ask("publish") == "1"
+        assert frame_number(harness.json("frame")) == 1
+        with open(f"/dev/shm/{shm_prefix}mPelvis", "r+b") as f, mmap.mmap(f.fileno(), 0) as shm:
+            (seq,) = struct.unpack_from("<I", shm, REC_OFF_SEQ)  # channel 0
+            assert seq % 2 == 0 and seq > 0
+            struct.pack_into("<I", shm, REC_OFF_SEQ, seq + 1)  # "mid-frame", forever
+            frame = harness.json("frame")
+            assert frame["state"] == 2 and frame_number(frame) == 1  # the last frame kept
+            frame = wait_for(
+                lambda: (f := harness.json("frame"))["state"] == 3 and f, 10, "stale detection"
+            )
+            assert all_keyframes(frame)
+            struct.pack_into("<I", shm, REC_OFF_SEQ, seq + 2)  # a writer again
+        assert frame_number(harness.json("frame")) == 1
+    finally:
+        harness.close()
+        writer.close()
 
 
 def torn_check(writer: Lines, harness: Lines, seconds: float) -> dict[str, int]:
