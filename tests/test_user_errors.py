@@ -152,3 +152,13 @@ def test_config_file_given_before_the_command(tmp_path: Path) -> None:
     result = rinions("--config", str(cfg), "config", "show")
     assert result.returncode == 0, result.stderr
     assert 'group = "FROM_FILE"' in result.stdout
+
+
+def test_the_guide_lists_every_built_in_driver_option() -> None:
+    from rinions.drivers import registry
+
+    guide = (ROOT / "docs" / "guide.md").read_text()
+    table = guide[guide.index("## Driver options") :]
+    for name in ("file", "synthetic", "openni2", "kinect", "demo"):
+        for key in registry.load_driver(name).options:
+            assert f"`{key}`" in table, (name, key)
