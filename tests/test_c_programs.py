@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tool_support import need
 
 from rinions.formats import DEFAULT_UUID, VIEWER_JOINT_NUMBERS, Flag
 from rinions.frame import PoseFrame
@@ -17,15 +18,6 @@ from rinions.shm.segments import SegmentSet
 ROOT = Path(__file__).resolve().parents[1]
 CSRC = ROOT / "csrc"
 CC = shutil.which("cc") or shutil.which("gcc")
-
-
-def need(tool: str | None, what: str) -> str:
-    """The tool's path; a skip on a developer machine, a failure in CI (it must be there)."""
-    if tool:
-        return tool
-    if os.environ.get("CI"):
-        pytest.fail(f"{what} is missing in CI: .ci/run must install it")
-    pytest.skip(f"{what} not installed")
 
 
 def build(compiler: str, source: Path, out: Path, extra: list[str]) -> Path:

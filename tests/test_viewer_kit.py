@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from tool_support import need
 
 from rinions.formats import JOINT, REC_OFF_SEQ, VIEWER_JOINTS, Flag
 from rinions.shm import ViewerReader
@@ -39,15 +40,6 @@ ANIMATED = {
     "mKneeLeft", "mAnkleLeft", "mHipRight", "mKneeRight", "mSkull", "mFootLeft",
 }  # fmt: skip
 POSIX = pytest.mark.skipif(sys.platform == "win32", reason="POSIX build")
-
-
-def need(tool: str | None, what: str) -> str:
-    """The tool's path; a skip on a developer machine, a failure in CI (it must be there)."""
-    if tool:
-        return tool
-    if os.environ.get("CI"):
-        pytest.fail(f"{what} is missing in CI: .ci/run must install it")
-    pytest.skip(f"{what} not installed")
 
 
 def compile_(*cmds: list[str]) -> None:

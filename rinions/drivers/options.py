@@ -15,9 +15,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable, Union
 
+from rinions.config import parse_bool
 from rinions.errors import DriverOptionError
 
-Parse = Callable[[Any], Any]  #: raises ValueError whose text says what the option takes
+Parse = Callable[[Any], Any]  #: raises ValueError whose text says what the option expects
 
 
 def as_given(value: Any) -> Any:
@@ -43,45 +44,34 @@ class Option:
 
 OptionSpec = Union[Option, str]
 
-_TRUE = frozenset({"1", "true", "on", "yes"})
-_FALSE = frozenset({"0", "false", "off", "no"})
-
-
-def boolean(value: Any) -> bool:
-    """true/false, on/off, yes/no, 1/0; anything else is an error (``loop=maybe`` is not on)."""
-    if isinstance(value, bool):
-        return value
-    text = str(value).strip().lower()
-    if text in _TRUE:
-        return True
-    if text in _FALSE:
-        return False
-    raise ValueError("takes true or false")
+#: true/false, on/off, yes/no, 1/0; anything else is an error (``loop=maybe`` is not on). The
+#: run options' own parser, so both spell booleans alike.
+boolean = parse_bool
 
 
 def _finite(value: Any) -> float:
     if isinstance(value, bool):
-        raise ValueError("takes a number")
+        raise ValueError("expected a number")
     try:
         number = float(value)
     except (TypeError, ValueError):
-        raise ValueError("takes a number") from None
+        raise ValueError("expected a number") from None
     if not math.isfinite(number):
-        raise ValueError("takes a finite number")
+        raise ValueError("expected a finite number")
     return number
 
 
 def positive_number(value: Any) -> float:
     number = _finite(value)
     if number <= 0:
-        raise ValueError("takes a number above 0")
+        raise ValueError("expected a number above 0")
     return number
 
 
 def non_negative_number(value: Any) -> float:
     number = _finite(value)
     if number < 0:
-        raise ValueError("takes a number of 0 or more")
+        raise ValueError("expected a number of 0 or more")
     return number
 
 
@@ -89,7 +79,7 @@ def number_in(low: float, high: float) -> Parse:
     def parse(value: Any) -> float:
         number = _finite(value)
         if not low <= number <= high:
-            raise ValueError(f"takes a number from {low:g} to {high:g}")
+            raise ValueError(f"expected a number from {low:g} to {high:g}")
         return number
 
     return parse
@@ -99,7 +89,7 @@ def choice(*choices: str) -> Parse:
     def parse(value: Any) -> str:
         text = str(value).strip().lower()
         if text not in choices:
-            raise ValueError(f"takes one of {', '.join(choices)}")
+            raise ValueError(f"expected one of {', '.join(choices)}")
         return text
 
     return parse
@@ -113,22 +103,22 @@ def user_choice(value: Any) -> str | int:
     try:
         return int(text)
     except ValueError:
-        raise ValueError("takes 'nearest' or a user id (a whole number)") from None
+        raise ValueError("expected 'nearest' or a user id (a whole number)") from None
 
 
 def existing_file(value: Any) -> str:
     path = os.fspath(value)
     if os.path.isdir(path):
-        raise ValueError(f"takes a file, and {path} is a folder")
+        raise ValueError(f"expected a file, and {path} is a folder")
     if not os.path.exists(path):
-        raise ValueError(f"takes an existing file, and there is no {path}")
+        raise ValueError(f"expected an existing file, and there is no {path}")
     return path
 
 
 def existing_folder(value: Any) -> str:
     path = os.fspath(value)
     if not os.path.isdir(path):
-        raise ValueError(f"takes an existing folder, and there is no folder {path}")
+        raise ValueError(f"expected an existing folder, and there is no folder {path}")
     return path
 
 
@@ -160,7 +150,7 @@ def parse_options(
             out[key] = option.parse(given[key])
         except ValueError as exc:
             raise DriverOptionError(
-                f"driver {driver!r}: option {key}={given[key]!r} {exc} "
+                f"driver {driver!r}: option {key}={given[key]!r}: {exc} "
                 f"(default {option.default_text()}; see 'rinions drivers {driver}')"
             ) from None
     return out
