@@ -42,6 +42,8 @@ _compile_args: list[str] = []
 _macros: list[tuple[str, str | None]] = []
 if sys.platform == "win32":
     _macros.append(("WIN32_LEAN_AND_MEAN", None))
+    if sys.version_info < (3, 13):  # time.monotonic was GetTickCount64 before 3.13 (net/_wire.h)
+        _macros.append(("RN_WIRE_CLOCK_TICKCOUNT", None))
 else:
     _compile_args += ["-std=c99", "-O2", "-Wall", "-Wextra"]
     if sys.platform.startswith("linux"):

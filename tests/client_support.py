@@ -19,6 +19,23 @@ from rinions.shm.segments import SegmentSet
 
 KEY = b"K3yK3yK3yK3yK3y0"
 _uuids = itertools.count(1)
+_engine = ["auto"]  #: the engine of the clients made here (tests/conftest.py client_engine)
+
+
+@contextmanager
+def engine_for_clients(engine: str) -> Iterator[None]:
+    """Clients made by :func:`running_client` / :func:`new_client` use ``engine`` inside."""
+    previous, _engine[0] = _engine[0], engine
+    try:
+        yield
+    finally:
+        _engine[0] = previous
+
+
+def new_client(config: ClientConfig, shm, **kwargs) -> NetworkClient:
+    """A NetworkClient with the engine of the running test (see engine_for_clients)."""
+    kwargs.setdefault("engine", _engine[0])
+    return NetworkClient(config, shm, **kwargs)
 
 
 def make_uuid(n: int | None = None) -> str:
@@ -77,7 +94,7 @@ def quick_config(port: int, **changes) -> ClientConfig:
 def running_client(config: ClientConfig, prefix: str, **kwargs) -> Iterator[tuple]:
     """A started client with its own SHM set; stopped and closed afterwards."""
     shm = SegmentSet(prefix)
-    client = NetworkClient(config, shm, **kwargs)
+    client = new_client(config, shm, **kwargs)
     try:
         client.start()
         yield client, shm
@@ -142,7 +159,9 @@ __all__ = [
     "JOINT_COUNT",
     "KEY",
     "FakeRelay",
+    "engine_for_clients",
     "make_uuid",
+    "new_client",
     "pose",
     "quick_config",
     "running_client",

@@ -17,6 +17,9 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rinions"))
 
 _counter = itertools.count()
 
+#: In CI a C core that is not built is a failure, not a skip (rinions._native.available).
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
 def _spec_data() -> Path:
     """The read-only test data: $RINIONS_SPEC_DATA, else shared/spec/data next to the
     repository or next to any folder above it (the first that exists)."""
@@ -53,33 +56,38 @@ def spec_data() -> Path:
     return SPEC_DATA
 
 
-@pytest.fixture(scope="module", params=("c", "python"))
-def codec_engine(request: pytest.FixtureRequest) -> str:
-    """Run a module's tests once with the C wire codec and once with the Python fallback."""
-    from rinions.net import codec as protocol
+def require_c(feature: str) -> None:
+    """Skip a C-engine test where the core is not built; in CI (CI=true) fail instead."""
+    from rinions import _native
 
-    assert request.param in protocol.ENGINES
-    if request.param == "c" and protocol._wire is None:
-        pytest.skip("C codec not built (python csrc/build_ffi.py)")
-    previous = protocol.set_engine(request.param)
-    yield request.param
-    protocol.set_engine(previous)
+    if _native.available(feature):
+        return
+    message = f"C core without {feature} (python csrc/build_ffi.py)"
+    if IN_CI:
+        pytest.fail(f"{message}: CI must build and test the C engines")
+    pytest.skip(message)
+
+
+@pytest.fixture(scope="module", params=("c", "python"))
+def codec(request: pytest.FixtureRequest):
+    """The wire codec of each engine: a module's tests run once with C, once with Python."""
+    from rinions.net import codec as wire_codec
+
+    if request.param == "c":
+        require_c("codec")
+    return wire_codec.for_engine(request.param)
 
 
 @pytest.fixture(scope="module", params=("c", "python"))
 def client_engine(request: pytest.FixtureRequest) -> str:
-    """Run a module's client tests once with the C receive path and once with Python's."""
-    from rinions import _native
-    from rinions.net.client import channels_native as client_native
+    """Run a module's client tests once with the C receive path and once with Python's:
+    the clients that tests/client_support.py makes get this engine."""
+    import client_support
 
     if request.param == "c":
-        if _native.lib is None:
-            pytest.skip("C core not built (python csrc/build_ffi.py)")
-        yield "c"
-        return
-    with pytest.MonkeyPatch.context() as patch:  # a client then picks the Python path
-        patch.setattr(client_native, "available", lambda store: False)
-        yield "python"
+        require_c("client")
+    with client_support.engine_for_clients(request.param):
+        yield request.param
 
 
 #: Skips that are facts of the platform, not of a broken or missing build; their reason starts so.

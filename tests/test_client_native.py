@@ -9,17 +9,20 @@ from collections import Counter
 import numpy as np
 import pytest
 from client_support import KEY, make_uuid, pose, transfer
+from conftest import require_c
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rinions import _native
 from rinions.errors import ProtocolError
 from rinions.formats import Command
 from rinions.net import codec as protocol
 from rinions.net.minute_clock import minute_clock
 from rinions.shm.segments import SegmentSet
 
-pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
+
+@pytest.fixture(autouse=True, scope="module")
+def _c_client_built() -> None:
+    require_c("client")
 
 
 @pytest.fixture
@@ -198,13 +201,11 @@ def _expected(datagram: bytes) -> str:
         return "wrong_key"
     if datagram[0] != Command.TRANSFER:
         return "handed"
-    previous = protocol.set_engine("python")
+    reference = protocol.for_engine("python")
     try:
-        joints = protocol.decode_joints(datagram, int.from_bytes(datagram[60:62], "big"))
+        joints = reference.decode_joints(datagram, int.from_bytes(datagram[60:62], "big"))
     except ProtocolError as exc:
         return f"malformed:{exc.reason}"
-    finally:
-        protocol.set_engine(previous)
     return "empty" if len(joints) == 0 else "written"
 
 

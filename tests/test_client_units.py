@@ -7,11 +7,10 @@ from collections import Counter
 import numpy as np
 import pytest
 from client_support import make_uuid, pose, transfer
-from conftest import unique_prefix
+from conftest import require_c, unique_prefix
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rinions import _native
 from rinions.errors import ConfigError, ProtocolError
 from rinions.formats import MINUTE_CLOCK_MODULO
 from rinions.net import codec as protocol
@@ -148,8 +147,7 @@ def shm(shm_prefix):
 #: the channel rules in Python (the reference) and in C (csrc/net_rx.c): same results
 CHANNEL_ENGINES = [
     pytest.param(RemoteChannels, id="python"),
-    pytest.param(NativeRemoteChannels, id="c",
-                 marks=pytest.mark.skipif(_native.lib is None, reason="C core not built")),
+    pytest.param(NativeRemoteChannels, id="c"),
 ]  # fmt: skip
 by_engine = pytest.mark.parametrize("make", CHANNEL_ENGINES)
 
@@ -274,10 +272,10 @@ _OPS = st.lists(
 )
 
 
-@pytest.mark.skipif(_native.lib is None, reason="C core not built")
 @settings(max_examples=60, deadline=None)
 @given(_OPS)
 def test_c_channel_rules_leave_the_same_shared_memory_as_the_python_reference(ops):
+    require_c("client")
     uuids = [make_uuid(9000 + i) for i in range(4)]
     with SegmentSet(unique_prefix("tpy")) as a, SegmentSet(unique_prefix("tc")) as b:
         for shm in (a, b):  # 19 channels taken by others: 2 left for our 4 senders
@@ -312,23 +310,14 @@ def test_c_channel_rules_leave_the_same_shared_memory_as_the_python_reference(op
             assert np.array_equal(x.rotations, y.rotations)
 
 
-# -- the one codec: C engine and fallback agree on what the client receives ---------------
-
-ENGINES = [
-    pytest.param(name, marks=pytest.mark.skipif(
-        name == "c" and protocol._wire is None, reason="C codec not built"))
-    for name in protocol.ENGINES
-]  # fmt: skip
+# -- the one codec: C engine and the Python reference agree on what the client receives ----
 
 
 def _decode_with(engine: str, data: bytes, num: int):
-    previous = protocol.set_engine(engine)
     try:
-        return protocol.decode_joints(data, num)
+        return protocol.for_engine(engine).decode_joints(data, num)
     except ProtocolError as exc:
         return exc.reason
-    finally:
-        protocol.set_engine(previous)
 
 
 def _same(a, b) -> bool:
@@ -340,8 +329,8 @@ def _same(a, b) -> bool:
     )
 
 
-@pytest.mark.skipif(protocol._wire is None, reason="C codec not built")
 def test_client_datagrams_decode_the_same_with_both_engines():
+    require_c("codec")
     uuid = make_uuid()
     for seed in (0.1, 0.2, 0.3):
         data = transfer(uuid, 10, seed)
@@ -353,7 +342,6 @@ def test_client_datagrams_decode_the_same_with_both_engines():
     assert _same(_decode_with("c", data, 3), _decode_with("python", data, 3))
 
 
-@pytest.mark.skipif(protocol._wire is None, reason="C codec not built")
 @pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the fallback, on NaN
 @settings(max_examples=200, deadline=None)
 @given(st.integers(64, 250), st.integers(0, 255), st.integers(0, 3))
@@ -361,6 +349,7 @@ def test_mutated_client_datagrams_get_the_same_verdict_from_both_engines(
     position, value, num_change
 ):
     """Mutate a client datagram: same values or the same ProtocolError reason."""
+    require_c("codec")
     good = transfer(make_uuid(1), 10, 0.2)
     header = protocol.decode_header(good)
     mutated = bytearray(good)
@@ -371,16 +360,15 @@ def test_mutated_client_datagrams_get_the_same_verdict_from_both_engines(
                  _decode_with("python", bytes(mutated), num))  # fmt: skip
 
 
-@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("engine", ["c", "python"])
 def test_channels_write_the_same_with_either_engine(shm, engine):
-    previous = protocol.set_engine(engine)
-    try:
-        channels = RemoteChannels(shm, Counter())
-        uuid = make_uuid()
-        h, joints = _decoded(uuid, 100, 0.25)
-        assert channels.write(h.uuid, h.msec, joints, now=0.0) == 1
-    finally:
-        protocol.set_engine(previous)
+    if engine == "c":
+        require_c("codec")
+    codec = protocol.for_engine(engine)
+    channels = RemoteChannels(shm, Counter())
+    data = transfer(make_uuid(), 100, 0.25)
+    h = codec.decode_header(data)
+    assert channels.write(h.uuid, h.msec, codec.decode_joints(data, h.num), now=0.0) == 1
     got, want = shm.read_channel(1), pose(0.25)
     assert np.array_equal(got.flags, want.flags)
     np.testing.assert_allclose(got.rotations[want.valid], want.rotations[want.valid], atol=1e-7)

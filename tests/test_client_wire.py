@@ -16,6 +16,7 @@ from client_support import (
     KEY,
     FakeRelay,
     make_uuid,
+    new_client,
     pose,
     quick_config,
     running_client,
@@ -26,7 +27,6 @@ from client_support import (
 from rinions.errors import RelayRefused, RelayUnreachable
 from rinions.formats import HDR_OFF_NUM, HEADER_SIZE, Command, Flag, Reply
 from rinions.net import codec as protocol
-from rinions.net.client.network_client import NetworkClient
 from rinions.net.minute_clock import minute_clock, minute_delta
 from rinions.shm.segments import SegmentSet
 
@@ -45,7 +45,7 @@ def relay():
 
 def _start_expecting(relay, shm_prefix, error, **changes):
     shm = SegmentSet(shm_prefix)
-    client = NetworkClient(quick_config(relay.port, **changes), shm)
+    client = new_client(quick_config(relay.port, **changes), shm)
     try:
         with pytest.raises(error) as info:
             client.start()
@@ -230,7 +230,7 @@ def test_net_mode_clears_local_slot_while_joined(relay, shm_prefix):
     uuid = make_uuid()
     with SegmentSet(shm_prefix) as shm:
         shm.set_local_uuid(uuid)
-        client = NetworkClient(quick_config(relay.port, uuid=uuid, silence_timeout=30.0), shm)
+        client = new_client(quick_config(relay.port, uuid=uuid, silence_timeout=30.0), shm)
         client.start()
         try:
             assert shm.index_uuids()[0] is None

@@ -1,12 +1,19 @@
-"""The C header and rinions/formats.py must state the same numbers, and both the spec's."""
+"""The C headers and rinions/formats.py must state the same numbers, and both the spec's.
+
+The numbers are compared with what the compiled library reports, never read from C source."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
+import time
 from pathlib import Path
+
+from cffi import FFI
 
 from rinions import formats
 from rinions._native import ffi, lib
+from rinions.net import codec_native
 
 CSRC = Path(__file__).resolve().parents[1] / "csrc"
 
@@ -75,24 +82,14 @@ def test_every_header_define_is_declared_for_cffi() -> None:
 
 def test_other_c_cores_use_the_same_numbers() -> None:
     assert lib.RN_SOLVER_JOINTS == formats.JOINT_COUNT
-    assert lib.RN_WIRE_JOINT_COUNT == formats.JOINT_COUNT
-    assert lib.RN_WIRE_HEADER_SIZE == formats.HEADER_SIZE
-    assert lib.RN_WIRE_MAX_RECORD == formats.RESERVED_RECORD_SIZE
-
-
-def test_client_receive_path_uses_the_same_numbers() -> None:
-    """csrc/net_rx.c reads the UDP header by its own offsets: they must be the formats'."""
-    assert lib.RN_RX_KEY_LENGTH == formats.KEY_LENGTH
-    assert lib.RN_RX_UUID_LENGTH == formats.UUID_LENGTH
+    assert lib.RN_WIRE_E_RUNT < 0  # the codec's error codes are its public API
     assert lib.RN_RX_REMOTES == formats.LAST_NETWORK_CHANNEL - formats.FIRST_NETWORK_CHANNEL + 1
     assert lib.RN_RX_SLOT == lib.RN_FANOUT_SLOT  # what the relay forwards fits
-    defines = _private_defines("net_rx.c", "RX_")
-    assert defines == {
-        "RX_OFF_COM": formats.HDR_OFF_COM, "RX_OFF_MSEC": formats.HDR_OFF_MSEC,
-        "RX_OFF_KEY": formats.HDR_OFF_KEY, "RX_OFF_UUID": formats.HDR_OFF_UUID,
-        "RX_OFF_NUM": formats.HDR_OFF_NUM, "RX_TRANSFER": formats.Command.TRANSFER,
-        "RX_MINUTE": formats.MINUTE_CLOCK_MODULO, "RX_BATCH": defines["RX_BATCH"],
-    }  # fmt: skip
+    assert lib.RN_RELAY_KEY_LENGTH == formats.KEY_LENGTH
+    assert lib.RN_RELAY_UUID_LENGTH == formats.UUID_LENGTH
+
+
+def test_client_receive_path_declares_every_define_and_function_for_cffi() -> None:
     header = (CSRC / "net" / "net_rx.h").read_text()
     cdef = (CSRC / "net" / "net_rx.cdef").read_text()
     assert set(re.findall(r"^#define (RN_RX_\w+) ", header, re.M)) == set(
@@ -102,19 +99,58 @@ def test_client_receive_path_uses_the_same_numbers() -> None:
         assert fn + "(" in cdef, fn
 
 
-def test_relay_fast_path_uses_the_same_numbers() -> None:
-    """csrc/relay_path.c reads the UDP header by its own offsets: they must be the formats'."""
-    assert lib.RN_RELAY_KEY_LENGTH == formats.KEY_LENGTH
-    assert lib.RN_RELAY_UUID_LENGTH == formats.UUID_LENGTH
-    assert _private_defines("relay_path.c", "RP_") == {
-        "RP_OFF_COM": formats.HDR_OFF_COM, "RP_OFF_KEY": formats.HDR_OFF_KEY,
-        "RP_OFF_UUID": formats.HDR_OFF_UUID, "RP_OFF_PORT": formats.HDR_OFF_PORT,
-        "RP_HEADER_SIZE": formats.HEADER_SIZE, "RP_TRANSFER": formats.Command.TRANSFER,
-    }  # fmt: skip
+# -- the wire's numbers: rinions/formats.py against what the compiled C reports -------------
 
 
-def _private_defines(source: str, prefix: str) -> dict[str, int]:
-    """A C file's own numeric #defines with ``prefix`` (header offsets it repeats)."""
-    text = (CSRC / "net" / source).read_text()
-    found = re.findall(rf"^#define ({prefix}\w+) (0x[0-9a-fA-F]+|\d+)\b", text, re.M)
-    return {name: int(value, 0) for name, value in found}
+def test_wire_constants_are_the_ones_the_c_library_was_built_with() -> None:
+    """csrc/net/_wire.h (shared by every C unit that reads datagrams) says what formats says."""
+    assert codec_native.check_constants(ffi, lib) == []
+    reported = codec_native.reported(ffi, lib)
+    assert reported["RN_WIRE_OFF_UUID"] == formats.HDR_OFF_UUID == 21
+    assert reported["RN_WIRE_CMD_TRANSFER"] == formats.Command.TRANSFER == 4
+    assert len(reported) == len(codec_native.expected()) == 29
+
+
+def test_the_constant_check_catches_a_library_built_with_other_numbers(tmp_path) -> None:
+    """A throw-away build of the codec with two constants overridden: both are reported."""
+    module = _build_codec(
+        tmp_path, {"RN_WIRE_OFF_KEY": "5", "RN_WIRE_CMD_TRANSFER": "9"}, "_rn_wire_mismatch"
+    )
+    faults = codec_native.check_constants(module.ffi, module.lib)
+    assert faults == [
+        "RN_WIRE_OFF_KEY: formats.py says 4, the C library 5",
+        "RN_WIRE_CMD_TRANSFER: formats.py says 4, the C library 9",
+    ]
+
+
+def test_the_c_clock_is_the_clock_of_time_monotonic() -> None:
+    """Every C unit stamps with _wire.h's clock; Python compares the stamps with its own."""
+    assert ffi.string(lib.rn_wire_clock_name()).decode() == (
+        time.get_clock_info("monotonic").implementation
+    )
+    for _ in range(100):
+        before = time.monotonic_ns()
+        stamp = lib.rn_wire_clock_ns()
+        after = time.monotonic_ns()
+        assert before <= stamp <= after
+
+
+def _build_codec(tmp_path: Path, defines: dict[str, str], name: str):
+    """Compile csrc/net/wire_codec.c alone, with ``defines``, into a module ``name``."""
+    builder = FFI()
+    builder.cdef(
+        "typedef struct rn_wire_constant { const char *name; long value; } rn_wire_constant;"
+        "const rn_wire_constant *rn_wire_constants(void);"
+    )
+    builder.set_source(
+        name,
+        '#include "wire_codec.h"',
+        sources=[str(CSRC / "net" / "wire_codec.c")],
+        include_dirs=[str(CSRC / "net")],
+        define_macros=list(defines.items()),
+    )
+    built = builder.compile(tmpdir=str(tmp_path))
+    spec = importlib.util.spec_from_file_location(name, built)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

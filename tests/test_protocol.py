@@ -11,17 +11,19 @@ import pytest
 from rinions.errors import ProtocolError
 from rinions.formats import HEADER_SIZE, Command, Flag, Reply
 from rinions.frame import PoseFrame
-from rinions.net import codec as p
+from rinions.net import codec as wire
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"
 
 
-#: every test here runs with the C codec and with the Python fallback (tests/conftest.py)
-pytestmark = pytest.mark.usefixtures("codec_engine")
+@pytest.fixture(scope="module")
+def p(codec):
+    """Every test here runs with the C codec and with the Python reference (conftest.py)."""
+    return codec
 
 
-def reason(data, fn=p.decode_packet) -> str:
+def reason(data, fn) -> str:
     with pytest.raises(ProtocolError) as info:
         fn(data)
     return info.value.reason
@@ -30,7 +32,7 @@ def reason(data, fn=p.decode_packet) -> str:
 # -- header -----------------------------------------------------------------------------
 
 
-def test_header_bytes_match_the_offset_table():
+def test_header_bytes_match_the_offset_table(p):
     h = p.Header(Command.TRANSFER, Reply.OK, 0x1234, KEY, UUID, 0x2345, 0x0102, 0x01F8)
     raw = p.encode_header(h)
     assert len(raw) == 64
@@ -44,7 +46,7 @@ def test_header_bytes_match_the_offset_table():
     assert p.decode_header(raw) == h
 
 
-def test_alive_rate_request_is_little_endian():
+def test_alive_rate_request_is_little_endian(p):
     raw = p.alive(KEY, UUID, 8100, 100)
     assert raw[0] == Command.ALIVE
     assert raw[62:64] == struct.pack("<H", 100)
@@ -55,14 +57,14 @@ def test_alive_rate_request_is_little_endian():
 @pytest.mark.parametrize(
     ("raw", "command", "key", "uuid", "port"),
     [
-        (p.login("NSL_TEST_GROUP_LONG_NAME"), Command.LOGIN, b"NSL_TEST_GROUP_L", b"", 0),
-        (p.regist(KEY, UUID), Command.REGIST, KEY, UUID, 0),
-        (p.delete(KEY, UUID, 8100), Command.DELETE, KEY, UUID, 8100),
-        (p.logout(KEY, UUID, 8100), Command.LOGOUT, KEY, UUID, 8100),
-        (p.server_delete(KEY, UUID), Command.DELETE, KEY, UUID, 0),
+        (wire.login("NSL_TEST_GROUP_LONG_NAME"), Command.LOGIN, b"NSL_TEST_GROUP_L", b"", 0),
+        (wire.regist(KEY, UUID), Command.REGIST, KEY, UUID, 0),
+        (wire.delete(KEY, UUID, 8100), Command.DELETE, KEY, UUID, 8100),
+        (wire.logout(KEY, UUID, 8100), Command.LOGOUT, KEY, UUID, 8100),
+        (wire.server_delete(KEY, UUID), Command.DELETE, KEY, UUID, 0),
     ],
 )
-def test_control_messages_follow_field_usage_table(raw, command, key, uuid, port):
+def test_control_messages_follow_field_usage_table(p, raw, command, key, uuid, port):
     h = p.decode_header(raw)
     assert len(raw) == HEADER_SIZE
     assert (h.command, h.reply, h.key, h.uuid, h.port, h.num, h.tsz, h.msec) == (
@@ -70,13 +72,13 @@ def test_control_messages_follow_field_usage_table(raw, command, key, uuid, port
     )  # fmt: skip
 
 
-def test_reply_echoes_header_with_changes():
+def test_reply_echoes_header_with_changes(p):
     req = p.decode_header(p.login("NSL_TEST"))
     out = p.decode_header(p.reply(req, Reply.OK, key=KEY, port=8201))
     assert (out.command, out.reply, out.key, out.port) == (Command.LOGIN, Reply.OK, KEY, 8201)
 
 
-def test_patch_reply_keeps_every_other_byte():
+def test_patch_reply_keeps_every_other_byte(p):
     raw = bytes(range(64))
     out = p.patch_reply(raw + b"tail", Reply.FORBIDDEN)
     assert out == raw[:1] + b"\x03" + raw[2:]
@@ -85,7 +87,7 @@ def test_patch_reply_keeps_every_other_byte():
     assert out[21:58] == raw[21:58] and out[60:] == raw[60:]
 
 
-def test_header_runt_and_bad_fields():
+def test_header_runt_and_bad_fields(p):
     assert reason(b"\x01" * 63, p.decode_header) == "runt"
     with pytest.raises(ProtocolError) as info:
         p.encode_header(p.Header(Command.LOGIN, key=b"x" * 17))
@@ -94,7 +96,7 @@ def test_header_runt_and_bad_fields():
         p.encode_header(p.Header(Command.TRANSFER, port=70000))
 
 
-def test_key_field_without_nul_is_cut_to_16():
+def test_key_field_without_nul_is_cut_to_16(p):
     raw = bytearray(p.regist(KEY, UUID))
     raw[20] = ord("Z")  # the original does not guarantee the NUL
     assert p.decode_header(bytes(raw)).key == KEY
@@ -115,7 +117,7 @@ def paper_frame() -> PoseFrame:
     return f
 
 
-def test_paper_example_is_504_bytes_and_exact():
+def test_paper_example_is_504_bytes_and_exact(p):
     raw = p.encode_transfer(KEY, UUID, 8100, 59999, paper_frame(), reserved=True)
     assert len(raw) == 504
     h = p.decode_header(raw)
@@ -135,7 +137,7 @@ def test_paper_example_is_504_bytes_and_exact():
     assert joints.byte_size == 504 - 64
 
 
-def test_encode_decode_round_trip_and_apply():
+def test_encode_decode_round_trip_and_apply(p):
     f = paper_frame()
     f.flags[5] = Flag.POSITION
     f.positions[5] = (1.5, 2.5, -3.5)
@@ -149,7 +151,7 @@ def test_encode_decode_round_trip_and_apply():
     assert len(raw) == 64 + 32 + 14 * 20 + 16
 
 
-def test_encoder_buffer_is_reused_and_consistent():
+def test_encoder_buffer_is_reused_and_consistent(p):
     enc = p.TransferEncoder()
     a = enc.encode(KEY, UUID, 1, 2, paper_frame(), reserved=True)
     empty = enc.encode(KEY, UUID, 1, 2, PoseFrame())
@@ -158,7 +160,7 @@ def test_encoder_buffer_is_reused_and_consistent():
 
 
 def with_record(mode: int, joint: int, floats=(0.0,) * 7, num: int = 1) -> bytes:
-    h = p.encode_header(p.Header(Command.TRANSFER, key=KEY, uuid=UUID, num=num))
+    h = wire.encode_header(wire.Header(Command.TRANSFER, key=KEY, uuid=UUID, num=num))
     n = 3 * bool(mode & 1) + 4 * bool(mode & 2)
     return h + struct.pack(f"<HH{n}f", mode, joint, *floats[:n])
 
@@ -177,11 +179,11 @@ def with_record(mode: int, joint: int, floats=(0.0,) * 7, num: int = 1) -> bytes
         (with_record(1, 4, (np.inf, 0, 0)), "non_finite"),
     ],
 )
-def test_each_bad_transfer_has_its_reason(data, expected):
-    assert reason(data) == expected
+def test_each_bad_transfer_has_its_reason(p, data, expected):
+    assert reason(data, p.decode_packet) == expected
 
 
-def test_trailing_bytes_after_records_are_allowed():
+def test_trailing_bytes_after_records_are_allowed(p):
     data = with_record(2, 4, (0, 0, 0, 1)) + b"extension"
     assert list(p.decode_joints(data, 1).numbers) == [4]
 
@@ -189,7 +191,7 @@ def test_trailing_bytes_after_records_are_allowed():
 # -- log records ------------------------------------------------------------------------
 
 
-def test_log_records_layout_and_round_trip():
+def test_log_records_layout_and_round_trip(p):
     log = p.LogRecords(b"Rinions_User", 1234, np.array([1, 12]), np.array([0.5, -1.25]))
     raw = p.encode_log_records(log)
     assert raw[:20] == struct.pack("<HH16s", 0x10, 20, b"Rinions_User")
@@ -209,13 +211,15 @@ def test_log_records_layout_and_round_trip():
     assert len(joints) == 15 and none is None
 
 
-def test_log_start_and_bad_log_records():
+def test_log_start_and_bad_log_records(p):
     start = p.encode_header(p.Header(Command.LOG_START, key=KEY, uuid=UUID, num=1))
     name = struct.pack("<HH16s", 0x10, 20, b"bob")
     assert p.decode_packet(start + name)[2].name == b"bob"
     zero = struct.pack("<HH16s", 0x10, 0, b"bob")  # length 0: the original looped forever
-    assert reason(start + zero) == "bad_log_record"
-    assert reason(start + struct.pack("<HH", 0x20, 8) + bytes(4)) == "bad_log_record"
-    assert reason(start + name[:10]) == "record_past_end"
+    assert reason(start + zero, p.decode_packet) == "bad_log_record"
+    assert (
+        reason(start + struct.pack("<HH", 0x20, 8) + bytes(4), p.decode_packet) == "bad_log_record"
+    )
+    assert reason(start + name[:10], p.decode_packet) == "record_past_end"
     tlog = p.encode_header(p.Header(Command.TRANSFER_LOG, key=KEY, uuid=UUID, num=0, tsz=900))
-    assert reason(tlog) == "bad_tsz"
+    assert reason(tlog, p.decode_packet) == "bad_tsz"

@@ -1,7 +1,7 @@
-"""The C codec (csrc/wire_codec.c) against the numpy fallback of rinions.net.codec.
+"""The C codec (rinions.net.codec_native, csrc/net/wire_codec.c) against the Python reference.
 
 Both engines must give identical records, identical encoded bytes and identical
-ProtocolError reasons on random, mutated and hand-made datagrams."""
+ProtocolError reasons on random, mutated and hand-made datagrams, datagram by datagram."""
 
 from __future__ import annotations
 
@@ -9,36 +9,39 @@ import struct
 
 import numpy as np
 import pytest
+from conftest import require_c
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rinions import formats
-from rinions.errors import ProtocolError
+from rinions.errors import ConfigError, ProtocolError
 from rinions.formats import HEADER_SIZE, JOINT_COUNT, Command, Flag
 from rinions.frame import PoseFrame
 from rinions.net import codec as p
+from rinions.net import codec_native
 
 pytestmark = [
-    pytest.mark.skipif(p._wire is None, reason="C codec not built (python csrc/build_ffi.py)"),
     pytest.mark.filterwarnings("ignore:invalid value encountered in cast"),
     pytest.mark.filterwarnings("ignore:overflow encountered in cast"),
 ]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _c_codec_built() -> None:
+    require_c("codec")
+
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"
 
 
-def run(engine: str, fn, *args, **kwargs):
-    """fn(*args) with ``engine``: its result, or the ProtocolError reason."""
-    previous = p.set_engine(engine)
+def run(engine: str, name: str, *args, **kwargs):
+    """The codec function ``name`` of ``engine``: its result, or the ProtocolError reason."""
     try:
-        return fn(*args, **kwargs)
+        return getattr(p.for_engine(engine), name)(*args, **kwargs)
     except ProtocolError as exc:
         assert exc.reason in p.REASONS
         return ("error", exc.reason)
-    finally:
-        p.set_engine(previous)
 
 
 def same_joints(a, b) -> bool:
@@ -62,15 +65,15 @@ def same_log(a, b) -> bool:
 
 def assert_same_decode(data: bytes, num: int | None = None) -> object:
     """Both engines agree on decode_packet (and decode_joints with ``num``)."""
-    c = run("c", p.decode_packet, data)
-    py = run("python", p.decode_packet, data)
+    c = run("c", "decode_packet", data)
+    py = run("python", "decode_packet", data)
     if isinstance(c, tuple) and c[0] == "error" or isinstance(py, tuple) and py[0] == "error":
         assert c == py
     else:
         assert c[0] == py[0] and same_joints(c[1], py[1]) and same_log(c[2], py[2])
     if num is not None and len(data) >= HEADER_SIZE:
-        cj = run("c", p.decode_joints, data, num)
-        pj = run("python", p.decode_joints, data, num)
+        cj = run("c", "decode_joints", data, num)
+        pj = run("python", "decode_joints", data, num)
         if isinstance(cj, tuple) or isinstance(pj, tuple):
             assert cj == pj
         else:
@@ -82,25 +85,19 @@ def assert_same_decode(data: bytes, num: int | None = None) -> object:
 
 
 def test_c_constants_match_the_formats():
-    lib = p._wire
-    assert lib.RN_WIRE_HEADER_SIZE == formats.HEADER_SIZE
-    assert lib.RN_WIRE_JOINT_COUNT == formats.JOINT_COUNT
-    assert lib.RN_WIRE_POSITION == Flag.POSITION and lib.RN_WIRE_ROTATION == Flag.ROTATION
-    assert lib.RN_WIRE_MAX_RECORD == formats.RESERVED_RECORD_SIZE
-    reasons = {reason for reason, _ in p._C_REASONS.values()}
-    assert reasons <= set(p.REASONS)
-    assert {"num_too_large", "record_past_end", "bad_mode", "bad_joint", "non_finite"} <= reasons
+    ffi, lib = codec_native.require()
+    assert codec_native.check_constants(ffi, lib) == []
+    assert codec_native.reported(ffi, lib) == codec_native.expected()
 
 
-def test_set_engine_switches_and_refuses_unknown_names():
-    previous = p.set_engine("python")
-    try:
-        assert p.engine() == "python"
-        assert p.set_engine("c") == "python" and p.engine() == "c"
-        with pytest.raises(ValueError):
-            p.set_engine("fortran")
-    finally:
-        p.set_engine(previous)
+def test_the_engine_is_chosen_at_construction_with_one_vocabulary():
+    assert p.Codec("python").engine == "python" and p.Codec("c").engine == "c"
+    assert p.Codec("auto").engine == "c" == p.default.engine  # the core is built here
+    assert p.for_engine("python") is p.for_engine("python")
+    assert p.for_engine("auto") is p.for_engine("c")
+    with pytest.raises(ConfigError, match="engine must be one of auto, c, python"):
+        p.Codec("fortran")
+    assert p.TransferEncoder(p.for_engine("python")).codec.engine == "python"
 
 
 # -- decoding -------------------------------------------------------------------------------
@@ -146,7 +143,7 @@ def test_hand_made_transfers(records, num, expected):
 @pytest.mark.parametrize("engine", p.ENGINES)
 def test_negative_num_is_a_caller_error(engine):
     with pytest.raises(ValueError):
-        run(engine, p.decode_joints, header(0) + record(3, 0), -1)
+        run(engine, "decode_joints", header(0) + record(3, 0), -1)
 
 
 @pytest.mark.parametrize(
@@ -226,13 +223,14 @@ def test_mutated_datagrams_same_verdict(frame, reserved, command, data):
 @settings(max_examples=300, deadline=None)
 @given(frames(weird=True), st.booleans(), st.integers(0, 59999), st.integers(0, 0xFFFF))
 def test_encoders_write_identical_bytes(frame, reserved, msec, port):
-    c = run("c", p.encode_transfer, KEY, UUID, port, msec, frame, reserved=reserved)
-    py = run("python", p.encode_transfer, KEY, UUID, port, msec, frame, reserved=reserved)
+    c = run("c", "encode_transfer", KEY, UUID, port, msec, frame, reserved=reserved)
+    py = run("python", "encode_transfer", KEY, UUID, port, msec, frame, reserved=reserved)
     assert c == py
-    enc = p.TransferEncoder()  # one encoder switching engines between calls
-    for engine in ("c", "python", "c"):
-        assert bytes(run(engine, enc.encode_into, KEY, UUID, port, msec, frame,
-                         reserved=reserved)) == py  # fmt: skip
+    for engine in ("c", "python"):  # an encoder of each engine, reused, gives the same bytes
+        enc = p.for_engine(engine).encoder()
+        for _ in range(2):
+            got = bytes(enc.encode_into(KEY, UUID, port, msec, frame, reserved=reserved))
+            assert got == py
 
 
 def test_encoder_takes_the_fallback_for_other_array_shapes_and_types():
@@ -242,20 +240,20 @@ def test_encoder_takes_the_fallback_for_other_array_shapes_and_types():
     frame.rotations = frame.rotations.astype(np.float32)
     for flags in (frame.flags, frame.flags.astype(np.int64), frame.flags[::-1].copy()[::-1]):
         frame.flags = flags
-        c = run("c", p.encode_transfer, KEY, UUID, 1, 2, frame)
-        assert c == run("python", p.encode_transfer, KEY, UUID, 1, 2, frame)
+        c = run("c", "encode_transfer", KEY, UUID, 1, 2, frame)
+        assert c == run("python", "encode_transfer", KEY, UUID, 1, 2, frame)
     assert len(c) == HEADER_SIZE + 5 * 32
 
 
 def test_bad_header_fields_raise_bad_field_with_both_engines():
     frame = PoseFrame()
     for engine in p.ENGINES:
-        assert run(engine, p.encode_transfer, KEY, UUID, 70000, 1, frame) == ("error", "bad_field")
-        assert run(engine, p.encode_transfer, KEY * 2, UUID, 1, 1, frame) == ("error", "bad_field")
+        assert run(engine, "encode_transfer", KEY, UUID, 70000, 1, frame) == ("error", "bad_field")
+        assert run(engine, "encode_transfer", KEY * 2, UUID, 1, 1, frame) == ("error", "bad_field")
 
 
 def test_c_functions_refuse_small_buffers_and_bad_arguments():
-    ffi, lib = p._ffi, p._wire
+    ffi, lib = codec_native.require()
     data = header(1) + record(3, 0)
     out = ffi.new("uint16_t[2]")
     dbl = ffi.new("double[8]")

@@ -14,21 +14,23 @@ from hypothesis.extra.numpy import arrays
 from rinions.errors import ProtocolError
 from rinions.formats import HEADER_SIZE, JOINT_COUNT, Command, Flag
 from rinions.frame import PoseFrame
-from rinions.net import codec as p
 
 KEY = b"AbCdEfGhIjKlMnOp"
 UUID = b"f9073e22-6148-ea6f-8906-8378bfe6d44b"
 
 
-#: every test here runs with the C codec and with the Python fallback (tests/conftest.py)
-pytestmark = pytest.mark.usefixtures("codec_engine")
+@pytest.fixture(scope="module")
+def p(codec):
+    """Every test here runs with the C codec and with the Python reference (conftest.py)."""
+    return codec
+
 
 names = st.binary(max_size=16).map(lambda b: b.replace(b"\0", b"a"))
 u16 = st.integers(0, 0xFFFF)
 
 
 @given(st.integers(0, 255), st.integers(0, 255), u16, names, names, u16, u16, u16)
-def test_header_round_trip(com, rep, msec, key, uuid, port, num, tsz):
+def test_header_round_trip(p, com, rep, msec, key, uuid, port, num, tsz):
     h = p.Header(com, rep, msec, key, uuid, port, num, tsz)
     raw = p.encode_header(h)
     assert len(raw) == HEADER_SIZE and p.decode_header(raw) == h
@@ -50,7 +52,7 @@ def frames(draw):
 
 @settings(max_examples=60, deadline=None)
 @given(frames(), st.booleans(), u16)
-def test_frame_round_trip(frame, reserved, msec):
+def test_frame_round_trip(p, frame, reserved, msec):
     raw = p.encode_transfer(KEY, UUID, 8100, msec, frame, reserved=reserved)
     h = p.decode_header(raw)
     assert h.tsz == len(raw) and h.msec == msec
@@ -64,7 +66,7 @@ def test_frame_round_trip(frame, reserved, msec):
     )
 
 
-def decode_all(data: bytes) -> str | None:
+def decode_all(p, data: bytes) -> str | None:
     """Decode like a server loop does; return the rejection reason or None."""
     try:
         h, joints, log = p.decode_packet(data)
@@ -84,32 +86,32 @@ def decode_all(data: bytes) -> str | None:
     u16,
     u16,
 )
-def test_random_payloads_only_raise_protocol_error(command, payload, num, tsz):
+def test_random_payloads_only_raise_protocol_error(p, command, payload, num, tsz):
     head = p.encode_header(p.Header(command, key=KEY, uuid=UUID, num=num % 64, tsz=tsz % 700))
-    decode_all(head + payload)
+    decode_all(p, head + payload)
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=200))
-def test_random_bytes_only_raise_protocol_error(data):
-    decode_all(data)
+def test_random_bytes_only_raise_protocol_error(p, data):
+    decode_all(p, data)
 
 
 @settings(max_examples=300, deadline=None)
 @given(frames(), st.data())
-def test_mutated_datagrams(frame, data):
+def test_mutated_datagrams(p, frame, data):
     raw = bytearray(p.encode_transfer(KEY, UUID, 8100, 1, frame, reserved=True))
     n = data.draw(st.integers(1, 8))
     for _ in range(n):
         i = data.draw(st.integers(0, len(raw) - 1))
         raw[i] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(raw)))
-    decode_all(bytes(raw[:cut]))
+    decode_all(p, bytes(raw[:cut]))
 
 
 @settings(max_examples=100, deadline=None)
 @given(frames(), st.data())
-def test_planted_faults_get_their_reason(frame, data):
+def test_planted_faults_get_their_reason(p, frame, data):
     frame.flags[0] = Flag.ROTATION  # at least one record
     raw = bytearray(p.encode_transfer(KEY, UUID, 8100, 1, frame))
     h = p.decode_header(raw)
@@ -133,6 +135,6 @@ def test_planted_faults_get_their_reason(frame, data):
         fault = "num_too_large"
     if fault == "bad_mode":
         # a changed mode also changes the record size; either fault is detected
-        assert decode_all(bytes(raw)) in ("bad_mode", "record_past_end")
+        assert decode_all(p, bytes(raw)) in ("bad_mode", "record_past_end")
     else:
-        assert decode_all(bytes(raw)) == fault
+        assert decode_all(p, bytes(raw)) == fault

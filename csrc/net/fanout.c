@@ -11,6 +11,8 @@
 
 #include "fanout.h"
 
+#include "_wire.h"
+
 #include <errno.h>
 #include <stdlib.h>
 #include <string.h>
@@ -28,7 +30,6 @@ typedef int rn_socklen;
 #include <poll.h>
 #include <sys/socket.h>
 #include <sys/types.h>
-#include <time.h>
 typedef int rn_socket;
 typedef socklen_t rn_socklen;
 #define RN_LAST_ERROR() errno
@@ -310,13 +311,7 @@ static int rn_wait_readable(intptr_t fd, int timeout_ms)
 
 static double rn_now_us(void)
 {
-#ifdef _WIN32
-    return (double)GetTickCount64() * 1000.0;
-#else
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec / 1e3;
-#endif
+    return (double)rn_wire_now_ns() / 1e3; /* the wire's one clock */
 }
 
 int rn_recv_wait(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t *lens,

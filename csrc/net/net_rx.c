@@ -12,32 +12,23 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "_wire.h"
 #include "fanout.h"
 #include "wire_codec.h"
 
 #ifdef _WIN32
 #include <winsock2.h>
-#include <windows.h>
 #define RX_ECONNRESET WSAECONNRESET /* Windows reports a UDP port unreachable so */
 #else
-#include <time.h>
 #define RX_ECONNRESET ECONNRESET
 #endif
 
-/* Header offsets (RINIONS_SPEC.md Appendix A; rinions/formats.py HDR_OFF_*). */
-#define RX_OFF_COM 0
-#define RX_OFF_MSEC 2
-#define RX_OFF_KEY 4
-#define RX_OFF_UUID 21
-#define RX_OFF_NUM 60
-#define RX_TRANSFER 0x04
-#define RX_MINUTE 60000
 #define RX_BATCH 32
-#define RX_MAX_RECORDS ((RN_RX_SLOT - RN_WIRE_HEADER_SIZE) / 16)
+#define RX_MAX_RECORDS ((RN_RX_SLOT - RN_WIRE_HEADER_SIZE) / (RN_WIRE_RECORD_HEAD + RN_WIRE_POS_BYTES))
 
 typedef struct rx_remote {
-    char key[RN_RX_UUID_LENGTH];  /* the UUID field in lower case */
-    char text[RN_RX_UUID_LENGTH + 1]; /* as first seen, for the index */
+    char key[RN_WIRE_UUID_LENGTH];  /* the UUID field in lower case */
+    char text[RN_WIRE_UUID_LENGTH + 1]; /* as first seen, for the index */
     int key_len;
     int channel; /* 0: slot unused */
     int last_msec;
@@ -45,7 +36,7 @@ typedef struct rx_remote {
 } rx_remote;
 
 typedef struct rx_refused {
-    char key[RN_RX_UUID_LENGTH];
+    char key[RN_WIRE_UUID_LENGTH];
     int key_len; /* 0: slot unused */
     int64_t at_ns;
 } rx_refused;
@@ -56,8 +47,8 @@ struct rn_rx {
     int64_t resync_after_ns, retry_full_after_ns;
     uint32_t relay_ip;
     uint16_t relay_port;
-    unsigned char key[RN_RX_KEY_LENGTH]; /* lower case, NUL padded */
-    char own[RN_RX_UUID_LENGTH];
+    unsigned char key[RN_WIRE_KEY_LENGTH]; /* lower case, NUL padded */
+    char own[RN_WIRE_UUID_LENGTH];
     int own_len;
     int observe;
     rx_remote remotes[RN_RX_REMOTES];
@@ -67,7 +58,7 @@ struct rn_rx {
     double positions[RN_WIRE_JOINT_COUNT * 3];
     double rotations[RN_WIRE_JOINT_COUNT * 4];
     int last_channel, last_msec;
-    char last_uuid[RN_RX_UUID_LENGTH + 1];
+    char last_uuid[RN_WIRE_UUID_LENGTH + 1];
     /* decoded records of one datagram */
     uint16_t numbers[RX_MAX_RECORDS], modes[RX_MAX_RECORDS];
     double rec_pos[RX_MAX_RECORDS * 3], rec_rot[RX_MAX_RECORDS * 4];
@@ -80,57 +71,10 @@ struct rn_rx {
     rn_rx_counters c;
 };
 
-int64_t rn_rx_now_ns(void)
-{
-#ifdef _WIN32
-    return (int64_t)GetTickCount64() * 1000000;
-#else
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
-#endif
-}
-
-/* Milliseconds within the wall-clock minute (rinions/minute_clock.py). */
-static int rx_minute_clock(void)
-{
-#ifdef _WIN32
-    FILETIME ft;
-    ULARGE_INTEGER t;
-    GetSystemTimeAsFileTime(&ft);
-    t.LowPart = ft.dwLowDateTime;
-    t.HighPart = ft.dwHighDateTime;
-    return (int)((t.QuadPart / 10000) % RX_MINUTE); /* 1601 and 1970 are whole minutes apart */
-#else
-    struct timespec ts;
-    clock_gettime(CLOCK_REALTIME, &ts);
-    return (int)(((int64_t)ts.tv_sec * 1000 + ts.tv_nsec / 1000000) % RX_MINUTE);
-#endif
-}
-
-/* Signed shortest distance later - earlier on the minute circle (minute_delta). */
-static int rx_minute_delta(int later, int earlier)
-{
-    int d = (later - earlier + RX_MINUTE / 2) % RX_MINUTE;
-    if (d < 0)
-        d += RX_MINUTE;
-    return d - RX_MINUTE / 2;
-}
-
-static char rx_lower(char ch)
-{
-    return (ch >= 'A' && ch <= 'Z') ? (char)(ch - 'A' + 'a') : ch;
-}
-
-/* The UUID field cut at its first NUL, lower-cased into key; returns its length. */
+/* The UUID field cut at its first NUL and at len, folded into key (NUL padded); its length. */
 static int rx_key(const char *uuid, size_t len, char *key)
 {
-    int n = 0;
-    while ((size_t)n < len && n < RN_RX_UUID_LENGTH && uuid[n] != '\0') {
-        key[n] = rx_lower(uuid[n]);
-        n++;
-    }
-    return n;
+    return rn_wire_uuid_key(uuid, len, key);
 }
 
 static rx_remote *rx_find(const rn_rx *rx, const char *key, int len)
@@ -176,7 +120,7 @@ static void rx_remember_refused(rn_rx *rx, const char *key, int len, int64_t now
 static int rx_valid_text(const char *uuid, int len)
 {
     int i;
-    if (len != RN_RX_UUID_LENGTH)
+    if (len != RN_WIRE_UUID_LENGTH)
         return 0;
     for (i = 0; i < len; i++)
         if ((unsigned char)uuid[i] < 0x20 || (unsigned char)uuid[i] > 0x7e)
@@ -186,7 +130,7 @@ static int rx_valid_text(const char *uuid, int len)
 
 static int rx_is_newer(const rn_rx *rx, const rx_remote *r, int msec, int64_t now)
 {
-    int step = rx_minute_delta(msec, r->last_msec);
+    int step = rn_wire_minute_delta(msec, r->last_msec);
     if (step > 0)
         return 1;
     return step < -rx->resync_ms || now - r->last_accepted_ns > rx->resync_after_ns;
@@ -197,7 +141,7 @@ static rx_remote *rx_allocate(rn_rx *rx, const char *key, int len, const char *u
                               int64_t now, int *code)
 {
     rx_refused *refused = rx_find_refused(rx, key, len);
-    char text[RN_RX_UUID_LENGTH + 1];
+    char text[RN_WIRE_UUID_LENGTH + 1];
     rx_remote *slot = NULL;
     int i, ch;
 
@@ -255,7 +199,7 @@ static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int ms
                             const double *positions, const double *rotations, int count,
                             int64_t now)
 {
-    char key[RN_RX_UUID_LENGTH];
+    char key[RN_WIRE_UUID_LENGTH];
     int len = rx_key(uuid, uuid_len, key);
     rx_remote *remote = rx_find(rx, key, len);
     int k, code = 0;
@@ -324,13 +268,13 @@ int rn_rx_set_session(rn_rx *rx, uint32_t relay_ip_be, uint16_t relay_port_be,
                       const char *key, size_t key_len, const char *own_uuid, size_t uuid_len)
 {
     size_t i;
-    if (rx == NULL || key == NULL || own_uuid == NULL || key_len > RN_RX_KEY_LENGTH)
+    if (rx == NULL || key == NULL || own_uuid == NULL || key_len > RN_WIRE_KEY_LENGTH)
         return RJ_EINVAL;
     rx->relay_ip = relay_ip_be;
     rx->relay_port = relay_port_be;
     memset(rx->key, 0, sizeof rx->key);
     for (i = 0; i < key_len; i++)
-        rx->key[i] = (unsigned char)rx_lower(key[i]);
+        rx->key[i] = rn_wire_fold((unsigned char)key[i]);
     rx->own_len = rx_key(own_uuid, uuid_len, rx->own);
     rx->count = rx->next = 0; /* datagrams of an earlier session are not ours */
     return RJ_OK;
@@ -345,8 +289,8 @@ void rn_rx_observe(rn_rx *rx, int on)
 static int rx_key_matches(const rn_rx *rx, const unsigned char *field)
 {
     int i;
-    for (i = 0; i < RN_RX_KEY_LENGTH; i++)
-        if ((unsigned char)rx_lower((char)field[i]) != rx->key[i])
+    for (i = 0; i < RN_WIRE_KEY_LENGTH; i++)
+        if (rn_wire_fold(field[i]) != rx->key[i])
             return 0;
     return 1;
 }
@@ -372,7 +316,7 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
     int64_t now;
     const char *uuid;
     int msec, num, count, own, r;
-    char key[RN_RX_UUID_LENGTH];
+    char key[RN_WIRE_UUID_LENGTH];
 
     if (rx->ips[i] != rx->relay_ip || rx->ports[i] != rx->relay_port) {
         c->foreign_address++;
@@ -386,23 +330,23 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
         c->runt++;
         return RN_RX_IDLE;
     }
-    if (!rx_key_matches(rx, d + RX_OFF_KEY)) {
+    if (!rx_key_matches(rx, d + RN_WIRE_OFF_KEY)) {
         c->wrong_key++;
         return RN_RX_IDLE;
     }
-    now = rn_rx_now_ns();
+    now = rn_wire_now_ns();
     c->datagrams++;
     c->bytes += len;
     c->last_rx_ns = now;
-    if (d[RX_OFF_COM] != RX_TRANSFER) {
+    if (d[RN_WIRE_OFF_COM] != RN_WIRE_CMD_TRANSFER) {
         if (out == NULL || cap < (size_t)len)
             return RN_RX_IDLE;
         memcpy(out, d, (size_t)len);
         *out_len = len;
         return RN_RX_OTHER;
     }
-    msec = (d[RX_OFF_MSEC] << 8) | d[RX_OFF_MSEC + 1];
-    num = (d[RX_OFF_NUM] << 8) | d[RX_OFF_NUM + 1];
+    msec = (int)rn_wire_rd16be(d + RN_WIRE_OFF_MSEC);
+    num = (int)rn_wire_rd16be(d + RN_WIRE_OFF_NUM);
     count = rn_wire_decode_joints(d, (size_t)len, num, RX_MAX_RECORDS, rx->numbers, rx->modes,
                                   rx->rec_pos, rx->rec_rot);
     if (count < 0) {
@@ -413,11 +357,11 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
         c->empty++;
         return RN_RX_IDLE;
     }
-    uuid = (const char *)d + RX_OFF_UUID;
-    own = rx_key(uuid, RN_RX_UUID_LENGTH, key);
+    uuid = (const char *)d + RN_WIRE_OFF_UUID;
+    own = rx_key(uuid, RN_WIRE_UUID_LENGTH, key);
     if (own == rx->own_len && memcmp(key, rx->own, (size_t)own) == 0)
-        c->rtt_ms = ((rx_minute_clock() - msec) % RX_MINUTE + RX_MINUTE) % RX_MINUTE;
-    r = rx_write_records(rx, uuid, RN_RX_UUID_LENGTH, msec, rx->numbers, rx->modes,
+        c->rtt_ms = ((rn_wire_minute_clock() - msec) % RN_WIRE_MINUTE + RN_WIRE_MINUTE) % RN_WIRE_MINUTE;
+    r = rx_write_records(rx, uuid, RN_WIRE_UUID_LENGTH, msec, rx->numbers, rx->modes,
                          rx->rec_pos, rx->rec_rot, count, now);
     switch (r) {
     case RN_RX_STALE: c->stale++; return RN_RX_IDLE;
@@ -436,7 +380,7 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
     int64_t deadline;
     if (rx == NULL)
         return -EINVAL;
-    deadline = rn_rx_now_ns() + (int64_t)(timeout_ms > 0 ? timeout_ms : 0) * 1000000;
+    deadline = rn_wire_now_ns() + (int64_t)(timeout_ms > 0 ? timeout_ms : 0) * 1000000;
     for (;;) {
         int64_t left;
         int r;
@@ -446,7 +390,7 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
                 return r;
         }
         rx->count = rx->next = 0;
-        left = deadline - rn_rx_now_ns();
+        left = deadline - rn_wire_now_ns();
         if (left <= 0)
             return RN_RX_IDLE;
         r = rn_recv_wait(fd, rx->buf, RN_RX_SLOT, RX_BATCH, rx->lens, rx->ips, rx->ports, 0,
@@ -472,7 +416,7 @@ int rn_rx_write(rn_rx *rx, const char *uuid, size_t uuid_len, int msec,
 
 int rn_rx_delete(rn_rx *rx, const char *uuid, size_t uuid_len)
 {
-    char key[RN_RX_UUID_LENGTH], text[RN_RX_UUID_LENGTH + 1];
+    char key[RN_WIRE_UUID_LENGTH], text[RN_WIRE_UUID_LENGTH + 1];
     int len, ch;
     rx_remote *remote;
     rx_refused *refused;
@@ -510,7 +454,7 @@ int rn_rx_clear(rn_rx *rx)
 
 int rn_rx_channel_of(const rn_rx *rx, const char *uuid, size_t uuid_len)
 {
-    char key[RN_RX_UUID_LENGTH];
+    char key[RN_WIRE_UUID_LENGTH];
     const rx_remote *remote;
     if (rx == NULL || uuid == NULL)
         return 0;

@@ -1,4 +1,4 @@
-/* The network client's receive path (rinions/client.py), without Python.
+/* The network client's receive path (rinions/net/client/), without Python.
  *
  * Plain C99, no Python. One rn_rx serves one client-port socket and one shared-memory set
  * (shm_joint.h). rn_rx_poll waits for datagrams and handles TRANSFER, nearly all traffic,
@@ -6,12 +6,12 @@
  * (wire_codec.h), the UUID's network channel allocated on first sight (1..20, then 21),
  * stale (duplicated or reordered) frames dropped by the minute clock, and the frame
  * published under the channel's seqlock. Every other command from the relay is handed
- * back to the caller. The rules are those of rinions/client_channels.py, which stays the
+ * back to the caller. The rules are those of rinions/net/client/channels.py, which stays the
  * reference; tests check that both give the same shared memory.
  *
- * Times are rn_rx_now_ns(): CLOCK_MONOTONIC (the clock of Python's time.monotonic on
- * POSIX), GetTickCount64 on Windows. One thread uses an rn_rx at a time; the counters
- * may be read from another thread (a snapshot, not atomic as a whole).
+ * Times are nanoseconds of the wire's one monotonic clock (rn_wire_clock_ns, wire_codec.h),
+ * which is Python's time.monotonic. One thread uses an rn_rx at a time; the counters may be
+ * read from another thread (a snapshot, not atomic as a whole).
  */
 #ifndef RINIONS_NET_RX_H
 #define RINIONS_NET_RX_H
@@ -21,8 +21,6 @@
 
 #include "shm_joint.h"
 
-#define RN_RX_KEY_LENGTH 16  /* the header's relay key field */
-#define RN_RX_UUID_LENGTH 36 /* the header's UUID field as the client reads it */
 #define RN_RX_REMOTES 21     /* network channels 1..21 */
 #define RN_RX_REFUSED 64     /* UUIDs refused by a full table, remembered for the retry */
 #define RN_RX_SLOT 2048      /* receive slot: larger datagrams are counted as too_long */
@@ -42,11 +40,11 @@
 typedef struct rn_rx rn_rx;
 
 /* What rn_rx_poll saw and did; datagrams it handed back are counted only in the first
- * three fields. Malformed TRANSFERs are counted by rinions.protocol's reason. */
+ * three fields. Malformed TRANSFERs are counted by rinions.net.codec's reason. */
 typedef struct rn_rx_counters {
     int64_t datagrams;  /* from the relay address with our key, any command */
     int64_t bytes;      /* their sizes */
-    int64_t last_rx_ns; /* rn_rx_now_ns() of the last of them; 0 before */
+    int64_t last_rx_ns; /* rn_wire_clock_ns() of the last of them; 0 before */
     int64_t published;  /* frames written into shared memory */
     int64_t rtt_ms;     /* minute-clock delay of our own last echo; -1 before one */
     int64_t foreign_address;
@@ -114,6 +112,5 @@ uint16_t *rn_rx_scratch_flags(rn_rx *rx);
 double *rn_rx_scratch_positions(rn_rx *rx);
 double *rn_rx_scratch_rotations(rn_rx *rx);
 
-int64_t rn_rx_now_ns(void);
 
 #endif

@@ -9,6 +9,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "_wire.h"
 #include "fanout.h"
 
 #ifdef _WIN32
@@ -18,32 +19,19 @@ struct rn_relay_lock {
 };
 #else
 #include <pthread.h>
-#include <time.h>
 struct rn_relay_lock {
     pthread_mutex_t mutex;
 };
 #endif
 
-/* Header offsets (RINIONS_SPEC.md Appendix A; rinions/formats.py HDR_OFF_*). */
-#define RP_OFF_COM 0
-#define RP_OFF_KEY 4
-#define RP_OFF_UUID 21
-#define RP_OFF_PORT 58
-#define RP_HEADER_SIZE 64
-#define RP_TRANSFER 0x04
+/* The public header's lengths are the wire's (_wire.h); a mismatch does not compile. */
+typedef char rp_key_length_is_the_wire_s[RN_RELAY_KEY_LENGTH == RN_WIRE_KEY_LENGTH ? 1 : -1];
+typedef char rp_uuid_length_is_the_wire_s[RN_RELAY_UUID_LENGTH == RN_WIRE_UUID_LENGTH ? 1 : -1];
 
 /* The UUID field up to its NUL, lower case, NUL padded (relay_state._uuid_key). */
 static void rp_uuid_key(const unsigned char *field, unsigned char *key)
 {
-    int i, end = 0;
-    memset(key, 0, RN_RELAY_UUID_LENGTH);
-    for (i = 0; i < RN_RELAY_UUID_LENGTH && !end; i++) {
-        unsigned char ch = field[i];
-        if (ch == 0)
-            end = 1;
-        else
-            key[i] = (ch >= 'A' && ch <= 'Z') ? (unsigned char)(ch - 'A' + 'a') : ch;
-    }
+    rn_wire_uuid_key(field, RN_WIRE_UUID_LENGTH, key);
 }
 
 /* The registrant that sent d from ip_be, or -1 (not registered, or its UUID differs). */
@@ -51,9 +39,9 @@ static int rp_sender(const rn_relay_group *g, const unsigned char *d, uint32_t i
 {
     uint16_t port_be;
     int k;
-    memcpy(&port_be, d + RP_OFF_PORT, 2); /* network order, as port_be[] holds it */
+    memcpy(&port_be, d + RN_WIRE_OFF_PORT, 2); /* network order, as port_be[] holds it */
     for (k = 0; k < g->members; k++) {
-        const unsigned char *uuid = d + RP_OFF_UUID;
+        const unsigned char *uuid = d + RN_WIRE_OFF_UUID;
         unsigned char key[RN_RELAY_UUID_LENGTH];
         if (g->ip_be[k] != ip_be || g->port_be[k] != port_be)
             continue;
@@ -81,8 +69,8 @@ int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf,
 
         if (g->collect && g->items >= g->max_items)
             return i; /* the caller sends what was collected, then calls again */
-        if (len < RP_HEADER_SIZE || d[RP_OFF_COM] != RP_TRANSFER ||
-            memcmp(d + RP_OFF_KEY, g->key, RN_RELAY_KEY_LENGTH) != 0)
+        if (len < RN_WIRE_HEADER_SIZE || d[RN_WIRE_OFF_COM] != RN_WIRE_CMD_TRANSFER ||
+            memcmp(d + RN_WIRE_OFF_KEY, g->key, RN_RELAY_KEY_LENGTH) != 0)
             return i;
         k = rp_sender(g, d, ip_be[i]);
         if (k < 0)
@@ -181,13 +169,7 @@ void rn_relay_lock_release(rn_relay_lock *lock)
 
 double rn_relay_now(void)
 {
-#ifdef _WIN32
-    return (double)GetTickCount64() / 1000.0;
-#else
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + (double)ts.tv_nsec / 1e9;
-#endif
+    return (double)rn_wire_now_ns() / 1e9;
 }
 
 int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned char *buf,

@@ -1,12 +1,16 @@
 /* Strict codec of the UDP joint records; see wire_codec.h. */
+#if !defined(_WIN32) && !defined(_GNU_SOURCE) && !defined(_POSIX_C_SOURCE)
+#define _POSIX_C_SOURCE 200809L /* clock_gettime (_wire.h) under -std=c99 */
+#endif
+
 #include "wire_codec.h"
 
 #include <limits.h>
 #include <string.h>
 
-#define RN_WIRE_HEAD 4u      /* <HH> mode, joint number */
-#define RN_WIRE_POS_BYTES 12u /* <3f> */
-#define RN_WIRE_ROT_BYTES 16u /* <4f> */
+#include "_wire.h"
+
+#define RN_WIRE_HEAD ((size_t)RN_WIRE_RECORD_HEAD)
 #define RN_WIRE_MIN_RECORD (RN_WIRE_HEAD + RN_WIRE_POS_BYTES) /* smallest record with data */
 #define RN_WIRE_PRESENCE (RN_WIRE_POSITION | RN_WIRE_ROTATION)
 #define RN_WIRE_NON_JOINT_BITS (0xFFu & ~(unsigned)RN_WIRE_PRESENCE) /* log-record bits */
@@ -110,8 +114,8 @@ int rn_wire_decode_joints(const unsigned char *data, size_t len, long num, size_
         mode = rn_rd16(p);
         has_pos = (mode & RN_WIRE_POSITION) != 0;
         has_rot = (mode & RN_WIRE_ROTATION) != 0;
-        size = RN_WIRE_HEAD + (has_pos ? RN_WIRE_POS_BYTES : 0) +
-               (has_rot ? RN_WIRE_ROT_BYTES : 0);
+        size = RN_WIRE_HEAD + (has_pos ? (size_t)RN_WIRE_POS_BYTES : 0) +
+               (has_rot ? (size_t)RN_WIRE_ROT_BYTES : 0);
         if (size > len - off)
             return RN_WIRE_E_RECORD_PAST_END; /* the highest-precedence record fault */
         off += size;
@@ -193,8 +197,8 @@ long rn_wire_encode_joints(const uint16_t *flags, const double *positions,
         unsigned char *p;
         if (!has_pos && !has_rot)
             continue;
-        size = RN_WIRE_HEAD + (has_pos ? RN_WIRE_POS_BYTES : 0) +
-               (has_rot ? RN_WIRE_ROT_BYTES : 0);
+        size = RN_WIRE_HEAD + (has_pos ? (size_t)RN_WIRE_POS_BYTES : 0) +
+               (has_rot ? (size_t)RN_WIRE_ROT_BYTES : 0);
         if (size > cap - used)
             return RN_WIRE_E_CAPACITY;
         p = out + used;
@@ -213,4 +217,38 @@ long rn_wire_encode_joints(const uint16_t *flags, const double *positions,
     if (count != NULL)
         *count = records;
     return (long)used;
+}
+
+#define RN_WIRE_ENTRY(name) {#name, (long)(name)}
+static const rn_wire_constant rn_wire_table[] = {
+    RN_WIRE_ENTRY(RN_WIRE_HEADER_SIZE), RN_WIRE_ENTRY(RN_WIRE_KEY_LENGTH),
+    RN_WIRE_ENTRY(RN_WIRE_UUID_LENGTH), RN_WIRE_ENTRY(RN_WIRE_OFF_COM),
+    RN_WIRE_ENTRY(RN_WIRE_OFF_REPLY), RN_WIRE_ENTRY(RN_WIRE_OFF_MSEC),
+    RN_WIRE_ENTRY(RN_WIRE_OFF_KEY), RN_WIRE_ENTRY(RN_WIRE_OFF_UUID),
+    RN_WIRE_ENTRY(RN_WIRE_OFF_PORT), RN_WIRE_ENTRY(RN_WIRE_OFF_NUM),
+    RN_WIRE_ENTRY(RN_WIRE_OFF_TSZ), RN_WIRE_ENTRY(RN_WIRE_CMD_LOGIN),
+    RN_WIRE_ENTRY(RN_WIRE_CMD_LOGOUT), RN_WIRE_ENTRY(RN_WIRE_CMD_REGIST),
+    RN_WIRE_ENTRY(RN_WIRE_CMD_TRANSFER), RN_WIRE_ENTRY(RN_WIRE_CMD_DELETE),
+    RN_WIRE_ENTRY(RN_WIRE_CMD_ALIVE), RN_WIRE_ENTRY(RN_WIRE_CMD_TRANSFER_LOG),
+    RN_WIRE_ENTRY(RN_WIRE_CMD_LOG), RN_WIRE_ENTRY(RN_WIRE_CMD_LOG_START),
+    RN_WIRE_ENTRY(RN_WIRE_CMD_LOG_STOP), RN_WIRE_ENTRY(RN_WIRE_JOINT_COUNT),
+    RN_WIRE_ENTRY(RN_WIRE_POSITION), RN_WIRE_ENTRY(RN_WIRE_ROTATION),
+    RN_WIRE_ENTRY(RN_WIRE_RECORD_HEAD), RN_WIRE_ENTRY(RN_WIRE_POS_BYTES),
+    RN_WIRE_ENTRY(RN_WIRE_ROT_BYTES), RN_WIRE_ENTRY(RN_WIRE_MAX_RECORD),
+    RN_WIRE_ENTRY(RN_WIRE_MINUTE), {NULL, 0},
+};
+
+const rn_wire_constant *rn_wire_constants(void)
+{
+    return rn_wire_table;
+}
+
+int64_t rn_wire_clock_ns(void)
+{
+    return rn_wire_now_ns();
+}
+
+const char *rn_wire_clock_name(void)
+{
+    return RN_WIRE_CLOCK_NAME;
 }

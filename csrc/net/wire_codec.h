@@ -1,7 +1,9 @@
 /* Strict codec of the UDP joint records (RINIONS_SPEC.md 5.4, Appendix A).
  *
- * Plain C99, no Python; used by rinions/protocol.py through cffi, with the same
- * acceptance rules and error reasons as its pure-Python fallback. A joint record is
+ * Plain C99, no Python; called from Python only by rinions/net/codec_native.py, with the
+ * same acceptance rules and error reasons as the pure-Python reference rinions/net/codec.py.
+ * The wire's numbers (header size, joint count, record layout) are in the private _wire.h;
+ * rn_wire_constants() reports them so that Python can check its own against them. A joint record is
  * <HH> mode, SHM joint number, then <3f> position if mode & 0x01 and <4f> rotation if
  * mode & 0x02, all little-endian; the payload is read and written byte by byte, so the
  * host's byte order and alignment do not matter. Nothing is read or written outside
@@ -13,13 +15,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define RN_WIRE_HEADER_SIZE 64 /* the UDP header before the joint records */
-#define RN_WIRE_JOINT_COUNT 34 /* SHM joint numbers 0..33 */
-#define RN_WIRE_POSITION 0x0001
-#define RN_WIRE_ROTATION 0x0002
-#define RN_WIRE_MAX_RECORD 32 /* head + position + rotation */
-
-/* Negative results, one per rinions.protocol ProtocolError reason (and two caller faults).
+/* Negative results, one per rinions.net.codec ProtocolError reason (and two caller faults).
  * When several faults are present the reason is chosen in this order of precedence:
  * NUM_TOO_LARGE, RECORD_PAST_END, BAD_MODE, BAD_JOINT, NON_FINITE. */
 #define RN_WIRE_E_NUM_TOO_LARGE (-1)   /* num records cannot fit in the bytes present */
@@ -54,5 +50,19 @@ int rn_wire_decode_joints(const unsigned char *data, size_t len, long num, size_
 long rn_wire_encode_joints(const uint16_t *flags, const double *positions,
                            const double *rotations, int n, unsigned int keep, int forced_from,
                            unsigned char *out, size_t cap, int *count);
+
+/* One wire constant as compiled: its _wire.h name and value. */
+typedef struct rn_wire_constant {
+    const char *name;
+    long value;
+} rn_wire_constant;
+
+/* Every constant of _wire.h, ended by an entry whose name is NULL. */
+const rn_wire_constant *rn_wire_constants(void);
+
+/* The monotonic clock of every C unit (_wire.h), in nanoseconds: time.monotonic_ns()'s. */
+int64_t rn_wire_clock_ns(void);
+/* Its name as time.get_clock_info("monotonic").implementation spells it. */
+const char *rn_wire_clock_name(void);
 
 #endif

@@ -2,13 +2,15 @@
 
 Two threads touch it. The capture loop calls :meth:`NetworkClient.send_frame`, which never
 waits on the network: frames over the ``fps`` cap are dropped, the datagram is encoded
-into a reusable buffer and handed to a non-blocking socket. A receive thread owns the
-client-port socket (spec 5.1): it accepts only datagrams from the group's relay address
-carrying our relay key (5.8), writes remote frames into their channels
-(:mod:`rinions.net.client.channels`), sends ALIVE right after joining and every ``keepalive``
-seconds with the original's rate request (5.6), and logs in again with backoff when the
-relay goes silent or removes us (:mod:`rinions.net.client.session`). The session the sender
-uses is one immutable object swapped atomically, so no lock is taken per frame.
+into a reusable buffer and handed to a non-blocking socket. A receive thread
+(:mod:`rinions.net.client.receive`) owns the client-port socket, writes remote frames into
+their channels, keeps the membership alive and joins again when it is lost. The session the
+sender uses is one immutable object swapped atomically, so no lock is taken per frame.
+
+One engine for the whole client, chosen at construction (``"auto" | "c" | "python"``): the
+receive path (:mod:`~rinions.net.client.channels_native` or
+:mod:`~rinions.net.client.channels`) and the codec (:class:`rinions.net.codec.Codec`) of
+the same engine, so ``engine="python"`` runs no C in the client (shared memory aside).
 
 Differences from the original, on purpose: keep-alive every 20 s instead of 3 minutes;
 every datagram length-checked and only TRANSFER/TRANSFER_LOG/LOG decoded as joint data;
@@ -21,84 +23,65 @@ from __future__ import annotations
 
 import logging
 import socket
-import struct
-import sys
 import threading
 import time
 from collections import Counter
 
 import numpy as np
 
-from rinions.errors import ProtocolError, RelayError
-from rinions.formats import (
-    HDR_OFF_COM,
-    HDR_OFF_KEY,
-    HDR_OFF_PORT,
-    HDR_OFF_UUID,
-    HEADER_HEAD_STRUCT,
-    HEADER_SIZE,
-    HEADER_TAIL_STRUCT,
-    JOINT_COUNT,
-    KEY_LENGTH,
-    PRESENCE_MASK,
-    UUID_LENGTH,
-    Command,
-    Flag,
-)
+from rinions._native import ENGINES, choose_engine
+from rinions.errors import ConfigError, RelayError
+from rinions.formats import JOINT_COUNT, KEY_LENGTH, PRESENCE_MASK, Flag
 from rinions.frame import PoseFrame
-from rinions.net import codec as protocol
+from rinions.net import codec as wire_codec
 from rinions.net.client import channels_native as client_native
 from rinions.net.client.channels import ChannelStore, FrameObserver, RemoteChannels
 from rinions.net.client.config import ClientConfig
 from rinions.net.client.pacing import Backoff, FrameRateCap
+from rinions.net.client.receive import ReceiveLoop
 from rinions.net.client.session import Session, join
 from rinions.net.client.stats import ClientStats, RateMeter, rate_request
-from rinions.net.minute_clock import minute_clock, minute_elapsed
+from rinions.net.minute_clock import minute_clock
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ENGINES", "ClientConfig", "ClientStats", "NetworkClient"]
 
-#: Receive paths: "c" (csrc/net_rx.c, GIL-free) and "python" (the reference).
-ENGINES = ("c", "python")
-
 _RECV_BYTES = 65536
 _SOCKET_BUFFER = 1 << 20
-_TRANSFER = int(Command.TRANSFER)
-_DELETE = int(Command.DELETE)
-_REGIST = int(Command.REGIST)
-_JOINT_DATA = (int(Command.TRANSFER_LOG), int(Command.LOG))
 _POSITION = int(Flag.POSITION)
 _PRESENCE = int(PRESENCE_MASK)
 _ALL_BITS = 0xFFFF
 _NO_POSITION = _ALL_BITS & ~_POSITION
-_KEY_END = HDR_OFF_KEY + KEY_LENGTH
-_UUID_END = HDR_OFF_UUID + UUID_LENGTH
 
 
-def _block_with_timeout(sock: socket.socket, seconds: float) -> None:
-    """Blocking receives that return after ``seconds`` (kernel SO_RCVTIMEO).
+def client_engine(engine: str, shm: object) -> str:
+    """Resolve ``"auto" | "c" | "python"`` for a client writing into ``shm``.
 
-    One system call per datagram, unlike a Python-level timeout (poll, then receive).
+    The C receive path needs the built core and a real SegmentSet; ``"auto"`` falls back to
+    Python for any other store, ``"c"`` refuses it.
     """
-    sock.settimeout(None)
-    if sys.platform == "win32":
-        value = struct.pack("<L", max(1, int(seconds * 1000)))
-    else:
-        whole = int(seconds)
-        value = struct.pack("ll", whole, int((seconds - whole) * 1_000_000))
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, value)
+    name = choose_engine(engine, "client")
+    if name == "c" and not client_native.available(shm):
+        if engine == "c":
+            raise ConfigError(
+                "engine 'c' needs a rinions.shm SegmentSet to write into; "
+                "use engine 'python' for another channel store"
+            )
+        return "python"
+    return name
 
 
-class NetworkClient:
+class NetworkClient(ReceiveLoop):
     """One membership of a relay group, for the lifetime of ``start()`` .. ``stop()``.
 
     ``shm`` is the writable :class:`rinions.shm.segments.SegmentSet` the viewer reads; the client
     owns its network slots and channels 1..21 (and, in ``"net"`` output mode, clears
     local slot 0 while joined). ``on_frame`` is called in the receive thread after each
     remote frame is published (tests and the end-to-end benchmark use it). ``engine``
-    chooses the receive path; by default the C one when the core is built and ``shm`` is
-    a real :class:`rinions.shm.segments.SegmentSet`.
+    (``"auto" | "c" | "python"``) chooses the receive path and the codec together; "auto"
+    is C when the core is built and ``shm`` is a real
+    :class:`rinions.shm.segments.SegmentSet`.
     """
 
     def __init__(
@@ -107,18 +90,15 @@ class NetworkClient:
         shm: ChannelStore,
         *,
         on_frame: FrameObserver | None = None,
-        engine: str | None = None,
+        engine: str = "auto",
     ) -> None:
         self.config = config
         self._shm = shm
         self._uuid_b = config.uuid.encode("ascii")
         self._own_key = self._uuid_b.lower()
         self._drops: Counter = Counter()
-        if engine is None:
-            engine = "c" if client_native.available(shm) else "python"
-        if engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
-        self.engine = engine
+        self.engine = engine = client_engine(engine, shm)
+        self._codec = wire_codec.for_engine(engine)
         self._native: client_native.NativeRemoteChannels | None = None
         if engine == "c":
             self._native = client_native.NativeRemoteChannels(shm, self._drops, on_frame=on_frame)
@@ -128,7 +108,7 @@ class NetworkClient:
         self._native_seen = (0, 0)  # C counters (datagrams, bytes) already in self._in
         self._cap = FrameRateCap(config.fps)
         self._backoff = Backoff(config.backoff_initial, config.backoff_max)
-        self._encoder = protocol.TransferEncoder()
+        self._encoder = self._codec.encoder()
         self._out = RateMeter()
         self._in = RateMeter()
         self._session: Session | None = None
@@ -193,8 +173,8 @@ class NetworkClient:
         session, self._session = self._session, None
         if session is not None and self._send_sock is not None:
             for message in (
-                protocol.delete(session.key, self._uuid_b, session.nat_port),
-                protocol.logout(session.key, self._uuid_b, session.nat_port),
+                self._codec.delete(session.key, self._uuid_b, session.nat_port),
+                self._codec.logout(session.key, self._uuid_b, session.nat_port),
             ):
                 self._send_quietly(self._send_sock, message, session.data_addr)
         if self._state != "stopped":
@@ -291,194 +271,6 @@ class NetworkClient:
             drops=dict(drops),
             last_error=self._last_error,
         )
-
-    # -- receive thread ----------------------------------------------------------------
-    def _receive_loop(self) -> None:
-        sock = self._sock
-        assert sock is not None
-        receive = self._receive_native if self._native is not None else self._receive_python
-        self._prepare_socket(sock)
-        while not self._stopping.is_set():
-            session = self._session
-            now = time.monotonic()
-            if session is None:
-                self._rejoin_when_due(now)
-                self._prepare_socket(sock)  # join() used Python timeouts
-                continue
-            self._keep_alive(session, now)
-            if self._session is not session:
-                continue
-            try:
-                receive(session, sock)  # returns after a datagram or after the tick
-            except (BlockingIOError, TimeoutError, InterruptedError):
-                continue
-            except ConnectionRefusedError:  # ICMP after an ALIVE to a port that closed
-                continue
-            except OSError as exc:
-                if not self._stopping.is_set():
-                    log.warning("receive failed: %s", exc)
-                    self._stopping.wait(self._tick)
-
-    def _prepare_socket(self, sock: socket.socket) -> None:
-        if self._native is not None:
-            sock.setblocking(False)  # rn_rx_poll waits itself, without the GIL
-        else:
-            _block_with_timeout(sock, self._tick)
-
-    def _receive_python(self, session: Session, sock: socket.socket) -> None:
-        """One datagram (or the tick) through the Python reference path."""
-        n, source = sock.recvfrom_into(self._recv_buf)  # one syscall; returns after the tick
-        if source != session.data_addr:
-            self._drops["foreign_address"] += 1
-            return
-        try:
-            self._handle(session, self._recv_view[:n], time.monotonic())
-        except Exception:  # a bug or a closed SHM set must not end reception
-            self._count_internal_error()
-
-    def _receive_native(self, session: Session, sock: socket.socket) -> None:
-        """Up to one tick in C: TRANSFERs are published there; other commands come back."""
-        native = self._native
-        assert native is not None
-        try:
-            data = native.poll(sock.fileno(), self._tick_ms)
-            now = time.monotonic()
-            self._absorb_native_counters(native, now)
-            if data is not None:
-                self._dispatch(memoryview(data), now)
-        except OSError:
-            raise
-        except Exception:  # an observer's bug or a closed SHM set must not end reception
-            self._count_internal_error()
-
-    def _absorb_native_counters(
-        self, native: client_native.NativeRemoteChannels, now: float
-    ) -> None:
-        """Fold what the C path received since the last look into the rate meter."""
-        counters = native.counters()
-        packets, nbytes = self._native_seen
-        if counters.datagrams != packets:
-            self._in.add(counters.bytes - nbytes, now, packets=counters.datagrams - packets)
-            self._native_seen = (counters.datagrams, counters.bytes)
-            self._last_rx = now
-        if counters.rtt_ms >= 0:
-            self._rtt_ms = int(counters.rtt_ms)
-
-    def _count_internal_error(self) -> None:
-        self._drops["internal_error"] += 1
-        log.exception("network client: error while handling a datagram")
-
-    def _handle(self, session: Session, data: memoryview, now: float) -> None:
-        """One datagram from the relay's address (Python path): key, then the command."""
-        size = len(data)
-        if size < HEADER_SIZE:
-            self._count_malformed("runt")
-            return
-        key = data[HDR_OFF_KEY:_KEY_END]
-        if key != self._key_field and bytes(key).lower() != self._key_field_lower:
-            self._drops["wrong_key"] += 1
-            return
-        self._last_rx = now
-        self._in.add(size, now)
-        self._dispatch(data, now)
-
-    def _dispatch(self, data: memoryview, now: float) -> None:
-        """A datagram with our key. TRANSFER (nearly all traffic) reads its few header
-        fields in place, with the formats' offsets, as the relay does; everything else goes
-        through the codec."""
-        command = data[HDR_OFF_COM]
-        try:
-            if command == _TRANSFER:
-                uuid = bytes(data[HDR_OFF_UUID:_UUID_END]).split(b"\0", 1)[0]
-                msec = HEADER_HEAD_STRUCT.unpack_from(data)[2]
-                num = HEADER_TAIL_STRUCT.unpack_from(data, HDR_OFF_PORT)[1]
-                joints = protocol.decode_joints(data, num)
-            else:
-                header = protocol.decode_header(data)
-                uuid, msec = header.uuid, header.msec
-                if command in _JOINT_DATA:
-                    _, joints, _ = protocol.decode_packet(data)
-                elif command == _DELETE:
-                    self._on_delete(uuid, now)
-                    return
-                elif command == _REGIST:
-                    return  # late answer to a retransmitted REGIST
-                else:
-                    self._drops["unexpected_command"] += 1
-                    return
-        except ProtocolError as exc:
-            self._count_malformed(exc.reason)
-            return
-        if joints is None or len(joints) == 0:
-            self._drops["empty"] += 1
-            return
-        if uuid.lower() == self._own_key:
-            self._rtt_ms = minute_elapsed(msec)
-        self._channels.write(uuid, msec, joints, now)
-
-    def _count_malformed(self, reason: str) -> None:
-        self._malformed += 1
-        self._drops[f"malformed:{reason}"] += 1
-
-    def _on_delete(self, uuid: bytes, now: float) -> None:
-        channel = self._channels.delete(uuid)
-        if uuid.lower() != self._own_key:
-            log.debug("DELETE for %r cleared channel %s", uuid, channel)
-            return
-        if self.config.rejoin_on_delete:
-            log.warning(
-                "relay removed us (%s) from group %r; leaving it and joining again",
-                self.config.uuid,
-                self.config.group,
-            )
-            self._lose_session("removed by the relay (DELETE for our UUID)", now)
-        else:
-            log.warning("relay removed us from group %r; leaving the network", self.config.group)
-            self._session = None
-            self._channels.clear()
-            self._state = "left"
-            self._stopping.set()
-
-    def _keep_alive(self, session: Session, now: float) -> None:
-        if self._alive_requested or now - self._last_alive >= self.config.keepalive:
-            self._alive_requested = False
-            self._send_alive(session, now)
-        if now - max(self._last_rx, session.joined_at) > self._silence:
-            log.warning(
-                "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
-            )
-            self._lose_session(f"relay silent for {self._silence:g} s", now)
-
-    def _send_alive(self, session: Session, now: float) -> None:
-        fps = rate_request(self._max_kbps, self._in.kbpf)
-        message = protocol.alive(session.key, self._uuid_b, session.nat_port, fps)
-        if self._sock is not None and self._send_quietly(self._sock, message, session.data_addr):
-            self._alives_sent += 1
-        self._last_alive = now
-
-    def _lose_session(self, reason: str, now: float) -> None:
-        self._session = None
-        self._state = "rejoining"
-        self._last_error = reason
-        self._next_join_at = now
-
-    def _rejoin_when_due(self, now: float) -> None:
-        wait = self._next_join_at - now
-        if wait > 0:
-            self._stopping.wait(min(wait, self._tick))
-            return
-        try:
-            session = self._join(self._previous)
-        except RelayError as exc:
-            if self._stopping.is_set():
-                return
-            delay = self._backoff.next_delay()
-            self._last_error = str(exc)
-            self._next_join_at = time.monotonic() + delay
-            log.warning("%s; next attempt in %.1f s", exc, delay)
-            return
-        log.info("joined group %r again at %s", self.config.group, session.data_addr)
-        self._on_joined(session)
 
     # -- helpers -------------------------------------------------------------------------
     def _join(self, previous: Session | None) -> Session:

@@ -1,0 +1,299 @@
+"""The network client's receive thread: datagrams in, keep-alive out, joining again.
+
+Part of :class:`rinions.net.client.network_client.NetworkClient` (a mixin: it works on the
+client's own state and is not used alone). The thread owns the client-port socket (spec
+5.1): it accepts only datagrams from the group's relay address carrying our relay key
+(5.8), writes remote frames into their channels (:mod:`rinions.net.client.channels`, or
+in C by :mod:`rinions.net.client.channels_native`), sends ALIVE right after joining and
+every ``keepalive`` seconds with the original's rate request (5.6), and logs in again with
+backoff when the relay goes silent or removes us (:mod:`rinions.net.client.session`).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import Counter
+from typing import TYPE_CHECKING
+
+from rinions.errors import ProtocolError, RelayError
+from rinions.formats import (
+    HDR_OFF_COM,
+    HDR_OFF_KEY,
+    HDR_OFF_PORT,
+    HDR_OFF_UUID,
+    HEADER_HEAD_STRUCT,
+    HEADER_SIZE,
+    HEADER_TAIL_STRUCT,
+    KEY_LENGTH,
+    UUID_LENGTH,
+    Command,
+)
+from rinions.net.client.pacing import Backoff
+from rinions.net.client.stats import RateMeter, rate_request
+from rinions.net.minute_clock import minute_elapsed
+
+if TYPE_CHECKING:
+    from rinions.net.client.channels import RemoteChannels
+    from rinions.net.client.channels_native import NativeRemoteChannels
+    from rinions.net.client.config import ClientConfig
+    from rinions.net.client.session import Session
+    from rinions.net.codec import Codec
+
+log = logging.getLogger("rinions.net.client.network_client")
+
+_TRANSFER = int(Command.TRANSFER)
+_DELETE = int(Command.DELETE)
+_REGIST = int(Command.REGIST)
+_JOINT_DATA = (int(Command.TRANSFER_LOG), int(Command.LOG))
+_KEY_END = HDR_OFF_KEY + KEY_LENGTH
+_UUID_END = HDR_OFF_UUID + UUID_LENGTH
+
+
+def _block_with_timeout(sock: socket.socket, seconds: float) -> None:
+    """Blocking receives that return after ``seconds`` (kernel SO_RCVTIMEO).
+
+    One system call per datagram, unlike a Python-level timeout (poll, then receive).
+    """
+    sock.settimeout(None)
+    if sys.platform == "win32":
+        value = struct.pack("<L", max(1, int(seconds * 1000)))
+    else:
+        whole = int(seconds)
+        value = struct.pack("ll", whole, int((seconds - whole) * 1_000_000))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, value)
+
+
+class ReceiveLoop:
+    """The receive-thread half of the client; the attributes are the client's own."""
+
+    config: ClientConfig
+    _codec: Codec
+    _channels: RemoteChannels | NativeRemoteChannels
+    _native: NativeRemoteChannels | None
+    _native_seen: tuple[int, int]
+    _drops: Counter
+    _in: RateMeter
+    _backoff: Backoff
+    _session: Session | None
+    _previous: Session | None
+    _state: str
+    _sock: socket.socket | None
+    _stopping: threading.Event
+    _recv_buf: bytearray
+    _recv_view: memoryview
+    _last_rx: float
+    _last_alive: float
+    _alive_requested: bool
+    _next_join_at: float
+    _max_kbps: int
+    _rtt_ms: int | None
+    _alives_sent: int
+    _malformed: int
+    _last_error: str | None
+    _silence: float
+    _tick: float
+    _tick_ms: int
+    _uuid_b: bytes
+    _own_key: bytes
+    _key_field: bytes
+    _key_field_lower: bytes
+
+    def _join(self, previous: Session | None) -> Session:
+        raise NotImplementedError
+
+    def _on_joined(self, session: Session) -> None:
+        raise NotImplementedError
+
+    @staticmethod
+    def _send_quietly(sock: socket.socket, message: bytes, to: tuple[str, int]) -> bool:
+        raise NotImplementedError
+
+    def _receive_loop(self) -> None:
+        sock = self._sock
+        assert sock is not None
+        receive = self._receive_native if self._native is not None else self._receive_python
+        self._prepare_socket(sock)
+        while not self._stopping.is_set():
+            session = self._session
+            now = time.monotonic()
+            if session is None:
+                self._rejoin_when_due(now)
+                self._prepare_socket(sock)  # join() used Python timeouts
+                continue
+            self._keep_alive(session, now)
+            if self._session is not session:
+                continue
+            try:
+                receive(session, sock)  # returns after a datagram or after the tick
+            except (BlockingIOError, TimeoutError, InterruptedError):
+                continue
+            except ConnectionRefusedError:  # ICMP after an ALIVE to a port that closed
+                continue
+            except OSError as exc:
+                if not self._stopping.is_set():
+                    log.warning("receive failed: %s", exc)
+                    self._stopping.wait(self._tick)
+
+    def _prepare_socket(self, sock: socket.socket) -> None:
+        if self._native is not None:
+            sock.setblocking(False)  # rn_rx_poll waits itself, without the GIL
+        else:
+            _block_with_timeout(sock, self._tick)
+
+    def _receive_python(self, session: Session, sock: socket.socket) -> None:
+        """One datagram (or the tick) through the Python reference path."""
+        n, source = sock.recvfrom_into(self._recv_buf)  # one syscall; returns after the tick
+        if source != session.data_addr:
+            self._drops["foreign_address"] += 1
+            return
+        try:
+            self._handle(session, self._recv_view[:n], time.monotonic())
+        except Exception:  # a bug or a closed SHM set must not end reception
+            self._count_internal_error()
+
+    def _receive_native(self, session: Session, sock: socket.socket) -> None:
+        """Up to one tick in C: TRANSFERs are published there; other commands come back."""
+        native = self._native
+        assert native is not None
+        try:
+            data = native.poll(sock.fileno(), self._tick_ms)
+            now = time.monotonic()
+            self._absorb_native_counters(native, now)
+            if data is not None:
+                self._dispatch(memoryview(data), now)
+        except OSError:
+            raise
+        except Exception:  # an observer's bug or a closed SHM set must not end reception
+            self._count_internal_error()
+
+    def _absorb_native_counters(self, native: NativeRemoteChannels, now: float) -> None:
+        """Fold what the C path received since the last look into the rate meter."""
+        counters = native.counters()
+        packets, nbytes = self._native_seen
+        if counters.datagrams != packets:
+            self._in.add(counters.bytes - nbytes, now, packets=counters.datagrams - packets)
+            self._native_seen = (counters.datagrams, counters.bytes)
+            self._last_rx = now
+        if counters.rtt_ms >= 0:
+            self._rtt_ms = int(counters.rtt_ms)
+
+    def _count_internal_error(self) -> None:
+        self._drops["internal_error"] += 1
+        log.exception("network client: error while handling a datagram")
+
+    def _handle(self, session: Session, data: memoryview, now: float) -> None:
+        """One datagram from the relay's address (Python path): key, then the command."""
+        size = len(data)
+        if size < HEADER_SIZE:
+            self._count_malformed("runt")
+            return
+        key = data[HDR_OFF_KEY:_KEY_END]
+        if key != self._key_field and bytes(key).lower() != self._key_field_lower:
+            self._drops["wrong_key"] += 1
+            return
+        self._last_rx = now
+        self._in.add(size, now)
+        self._dispatch(data, now)
+
+    def _dispatch(self, data: memoryview, now: float) -> None:
+        """A datagram with our key. TRANSFER (nearly all traffic) reads its few header
+        fields in place, with the formats' offsets, as the relay does; everything else goes
+        through the codec."""
+        command = data[HDR_OFF_COM]
+        try:
+            if command == _TRANSFER:
+                uuid = bytes(data[HDR_OFF_UUID:_UUID_END]).split(b"\0", 1)[0]
+                msec = HEADER_HEAD_STRUCT.unpack_from(data)[2]
+                num = HEADER_TAIL_STRUCT.unpack_from(data, HDR_OFF_PORT)[1]
+                joints = self._codec.decode_joints(data, num)
+            else:
+                header = self._codec.decode_header(data)
+                uuid, msec = header.uuid, header.msec
+                if command in _JOINT_DATA:
+                    _, joints, _ = self._codec.decode_packet(data)
+                elif command == _DELETE:
+                    self._on_delete(uuid, now)
+                    return
+                elif command == _REGIST:
+                    return  # late answer to a retransmitted REGIST
+                else:
+                    self._drops["unexpected_command"] += 1
+                    return
+        except ProtocolError as exc:
+            self._count_malformed(exc.reason)
+            return
+        if joints is None or len(joints) == 0:
+            self._drops["empty"] += 1
+            return
+        if uuid.lower() == self._own_key:
+            self._rtt_ms = minute_elapsed(msec)
+        self._channels.write(uuid, msec, joints, now)
+
+    def _count_malformed(self, reason: str) -> None:
+        self._malformed += 1
+        self._drops[f"malformed:{reason}"] += 1
+
+    def _on_delete(self, uuid: bytes, now: float) -> None:
+        channel = self._channels.delete(uuid)
+        if uuid.lower() != self._own_key:
+            log.debug("DELETE for %r cleared channel %s", uuid, channel)
+            return
+        if self.config.rejoin_on_delete:
+            log.warning(
+                "relay removed us (%s) from group %r; leaving it and joining again",
+                self.config.uuid,
+                self.config.group,
+            )
+            self._lose_session("removed by the relay (DELETE for our UUID)", now)
+        else:
+            log.warning("relay removed us from group %r; leaving the network", self.config.group)
+            self._session = None
+            self._channels.clear()
+            self._state = "left"
+            self._stopping.set()
+
+    def _keep_alive(self, session: Session, now: float) -> None:
+        if self._alive_requested or now - self._last_alive >= self.config.keepalive:
+            self._alive_requested = False
+            self._send_alive(session, now)
+        if now - max(self._last_rx, session.joined_at) > self._silence:
+            log.warning(
+                "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
+            )
+            self._lose_session(f"relay silent for {self._silence:g} s", now)
+
+    def _send_alive(self, session: Session, now: float) -> None:
+        fps = rate_request(self._max_kbps, self._in.kbpf)
+        message = self._codec.alive(session.key, self._uuid_b, session.nat_port, fps)
+        if self._sock is not None and self._send_quietly(self._sock, message, session.data_addr):
+            self._alives_sent += 1
+        self._last_alive = now
+
+    def _lose_session(self, reason: str, now: float) -> None:
+        self._session = None
+        self._state = "rejoining"
+        self._last_error = reason
+        self._next_join_at = now
+
+    def _rejoin_when_due(self, now: float) -> None:
+        wait = self._next_join_at - now
+        if wait > 0:
+            self._stopping.wait(min(wait, self._tick))
+            return
+        try:
+            session = self._join(self._previous)
+        except RelayError as exc:
+            if self._stopping.is_set():
+                return
+            delay = self._backoff.next_delay()
+            self._last_error = str(exc)
+            self._next_join_at = time.monotonic() + delay
+            log.warning("%s; next attempt in %.1f s", exc, delay)
+            return
+        log.info("joined group %r again at %s", self.config.group, session.data_addr)
+        self._on_joined(session)
