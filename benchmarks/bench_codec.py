@@ -1,4 +1,4 @@
-"""Joint-record codec benchmark: the C codec (csrc/wire_codec.c) vs the numpy fallback.
+"""Joint-record codec benchmark: the C engine (csrc/net/wire_codec.c) vs the Python reference.
 
 The datagram is the paper's 19-joint TRANSFER (15 rotations, the root position, the 4
 reserved 32-byte records: 504 bytes), the client's and the capture loop's common case.
@@ -7,7 +7,7 @@ and the speed-up. "decode_joints" decodes a pool of distinct datagrams in turn (
 receive loop does); "decode_packet" adds the header; "encode_into" is TransferEncoder
 into its reusable buffer (the client's send path) with another PoseFrame every call,
 "encode_into reused" with the same frame buffers refilled (includes a 34x4 copy), and
-"encode_transfer" the module function.
+"encode_transfer" the codec's convenience function. Each engine is a ``Codec(engine)``.
 
 Usage: python benchmarks/bench_codec.py [--quick]
 """
@@ -25,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from rinions import _native  # noqa: E402
 from rinions.formats import Flag  # noqa: E402
 from rinions.frame import PoseFrame  # noqa: E402
 from rinions.net import codec as protocol  # noqa: E402
@@ -57,12 +58,12 @@ def per_call_us(fn, calls: int, repeats: int) -> float:
     return statistics.median(runs)
 
 
-def operations() -> dict:
+def operations(protocol: protocol.Codec) -> dict:
     frames = [paper_frame(i / 10) for i in range(64)]
     datagrams = [protocol.encode_transfer(KEY, UUID, 8100, i, f, reserved=True)
                  for i, f in enumerate(frames)]  # fmt: skip
     assert len(datagrams[0]) == 504 and protocol.decode_header(datagrams[0]).num == 19
-    encoder = protocol.TransferEncoder()
+    encoder = protocol.encoder()
     counter = iter(range(1 << 62))
 
     def decode_joints():
@@ -96,16 +97,11 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer calls (smoke run)")
     args = parser.parse_args()
     calls, repeats = (300, 3) if args.quick else (3000, 7)
-    engines = [e for e in protocol.ENGINES if e != "c" or protocol._wire is not None]
+    engines = ["c", "python"] if _native.available("codec") else ["python"]
     results: dict[str, dict[str, float]] = {}
-    previous = protocol.engine()
-    try:
-        for name in engines:
-            protocol.set_engine(name)
-            for op, fn in operations().items():
-                results.setdefault(op, {})[name] = per_call_us(fn, calls, repeats)
-    finally:
-        protocol.set_engine(previous)
+    for name in engines:
+        for op, fn in operations(protocol.Codec(name)).items():
+            results.setdefault(op, {})[name] = per_call_us(fn, calls, repeats)
     if "c" not in engines:
         print("the C codec is not built (python csrc/build_ffi.py): fallback only")
     print("19-joint TRANSFER (504 bytes), us per datagram, median")

@@ -153,13 +153,40 @@ def test_any_uuid_in_any_case_is_accepted(u):
     assert config.parse_uuid(text.upper()) == text
 
 
-@given(st.text(max_size=40))
-def test_uuid_parser_never_crashes(text):
-    try:
-        value = config.parse_uuid(text)
-    except ValueError:
-        return
-    assert len(value) == 36
+def _uuid_oracle(text: str) -> str | None:
+    """What parse_uuid must return for ``text``, worked out independently: the stripped
+    text in lower case when it is five groups of 8-4-4-4-12 ASCII hex digits, else None."""
+    stripped = text.strip()
+    groups = stripped.split("-")
+    hex_digits = set("0123456789abcdefABCDEF")
+    if [len(g) for g in groups] != [8, 4, 4, 4, 12] or not set("".join(groups)) <= hex_digits:
+        return None
+    return stripped.lower()
+
+
+@st.composite
+def _uuid_like(draw) -> str:
+    """Any text, or a near miss of a valid UUID: any case, one character changed, cut,
+    padded with whitespace."""
+    if draw(st.booleans()):
+        return draw(st.text(max_size=40))
+    text = str(draw(st.uuids()))
+    text = text.upper() if draw(st.booleans()) else text
+    at = draw(st.integers(0, 40))
+    change = draw(st.sampled_from(["", "g", "-", "0", "F", " ", "\u0660", "\n"]))
+    text = (text[:at] + change + text[at + 1 :])[: draw(st.integers(30, 40))]
+    pad = draw(st.sampled_from(["", " ", "\t", "\n"]))
+    return pad + text + pad
+
+
+@given(_uuid_like())
+def test_uuid_parser_accepts_exactly_the_8_4_4_4_12_hex_form(text):
+    want = _uuid_oracle(text)
+    if want is None:
+        with pytest.raises(ValueError, match="must be the 36-character animation UUID"):
+            config.parse_uuid(text)
+    else:
+        assert config.parse_uuid(text) == want
 
 
 @given(st.integers(1, 65535), st.sampled_from(["localhost", "10.0.0.1", "[::1]", "relay.org"]))

@@ -88,22 +88,23 @@ def check_constants(ffi: Any, lib: Any) -> list[str]:
     return faults
 
 
-_checked: tuple[Any, Any] | None = None
+_checked: Any = None  #: the library whose constants were checked
 
 
 def require() -> tuple[Any, Any]:
-    """(ffi, lib) of the wire codec, its constants checked once; NativeUnavailable else."""
+    """(ffi, lib) of the wire codec, its constants checked once per library; else
+    NativeUnavailable. Asked of rinions._native on every call, so nothing here outlives it."""
     global _checked
-    if _checked is None:
-        ffi, lib = _native.require("codec")
+    ffi, lib = _native.require("codec")
+    if _checked is not lib:
         faults = check_constants(ffi, lib)
         if faults:
             raise NativeUnavailable(
                 "the C wire codec was built from other wire constants than rinions/formats.py "
                 f"({'; '.join(faults)}): rebuild it with 'pip install .'"
             )
-        _checked = ffi, lib
-    return _checked
+        _checked = lib
+    return ffi, lib
 
 
 def _reasons(lib: Any) -> dict[int, tuple[str, str]]:
