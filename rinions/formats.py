@@ -1,8 +1,11 @@
 """The binary formats other programs read: shared-memory layout and UDP wire constants.
 
-This is the one place the numbers are written on the Python side. The C header
-``csrc/shm_joint.h`` defines the same shared-memory numbers and ``tests/test_formats.py``
-fails if the two ever differ. Facts: ``RINIONS_SPEC.md`` sections 1, 5 and Appendix A.
+This is the one place the numbers are written on the Python side. In C, the public header
+``csrc/shm_joint.h`` states the shared-memory numbers and the private ``csrc/net/_wire.h``
+the UDP ones (for every C unit that reads datagrams). Both are compared with these values
+as the compiled library reports them (``tests/test_formats.py``; for the wire,
+:func:`rinions.net.codec_native.check_constants`, which also runs before the C codec is
+first used). Facts: ``RINIONS_SPEC.md`` sections 1, 5 and Appendix A.
 
 Shared-memory extension (ours, ignored by the patched viewer and every original reader):
 bytes 4-7 of the ``mPelvis`` record of channel *n* hold a little-endian u32 sequence
