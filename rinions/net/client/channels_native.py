@@ -1,4 +1,4 @@
-"""The C receive path (``csrc/net_rx.c``) behind the :class:`RemoteChannels` interface.
+"""The C receive path (``csrc/net/net_rx.c``) behind the :class:`RemoteChannels` interface.
 
 Why: on a machine where 20 clients share two cores, every microsecond of Python per
 received datagram is paid 20 times over in wake-up order, and it was most of the
@@ -22,6 +22,7 @@ from rinions import _native
 from rinions.errors import ShmError
 from rinions.formats import JOINT_COUNT, UUID_LENGTH
 from rinions.frame import PoseFrame
+from rinions.net import codec_native
 from rinions.net.client.channels import (
     DEFAULT_RESYNC_AFTER,
     DEFAULT_RESYNC_MS,
@@ -70,6 +71,7 @@ class NativeRemoteChannels:
         retry_full_after: float = DEFAULT_RETRY_FULL_AFTER,
     ) -> None:
         ffi, lib = _native.require("client")
+        codec_native.require()  # net_rx.c reads datagrams by _wire.h: its numbers checked
         self._ffi, self._lib = ffi, lib
         self._store = store
         self._drops = drops
