@@ -17,8 +17,6 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rinions"))
 
 _counter = itertools.count()
 
-#: In CI a C core that is not built is a failure, not a skip (rinions._native.available).
-IN_CI = os.environ.get("CI", "").lower() == "true"
 
 def _spec_data() -> Path:
     """The read-only test data: $RINIONS_SPEC_DATA, else shared/spec/data next to the
@@ -63,7 +61,7 @@ def require_c(feature: str) -> None:
     if _native.available(feature):
         return
     message = f"C core without {feature} (python csrc/build_ffi.py)"
-    if IN_CI:
+    if os.environ.get("CI", "").lower() == "true":
         pytest.fail(f"{message}: CI must build and test the C engines")
     pytest.skip(message)
 

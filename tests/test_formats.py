@@ -5,10 +5,14 @@ The numbers are compared with what the compiled library reports, never read from
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
+import shutil
+import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from cffi import FFI
 
 from rinions import formats
@@ -154,3 +158,41 @@ def _build_codec(tmp_path: Path, defines: dict[str, str], name: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_a_c_core_that_is_not_built_fails_in_ci_and_skips_elsewhere(monkeypatch) -> None:
+    """tests/conftest.py require_c: CI=true turns the skip of a C-engine test into a failure."""
+    from conftest import require_c
+
+    from rinions import _native
+
+    monkeypatch.setattr(_native, "available", lambda feature: False)
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="CI must build and test the C engines"):
+        require_c("codec")
+    monkeypatch.setenv("CI", "")
+    with pytest.raises(pytest.skip.Exception, match="C core without codec"):
+        require_c("codec")
+
+
+@pytest.mark.parametrize(
+    ("compiler", "flags"),
+    [
+        ("cc", ["-D_GNU_SOURCE"]),  # Linux
+        ("cc", ["-U__linux__"]),  # other POSIX systems
+        ("x86_64-w64-mingw32-gcc", []),  # Windows, Python 3.13+: QueryPerformanceCounter
+        ("x86_64-w64-mingw32-gcc", ["-DRN_WIRE_CLOCK_TICKCOUNT"]),  # older: GetTickCount64
+    ],
+)
+def test_the_wire_header_compiles_cleanly_on_every_platform_branch(compiler, flags, tmp_path):
+    """csrc/net/_wire.h's clock and case fold, through the codec that reports them."""
+    tool = shutil.which(compiler) or (shutil.which("gcc") if compiler == "cc" else None)
+    if tool is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"{compiler} is missing: CI must build every platform branch")
+        pytest.skip(f"{compiler} not installed")
+    cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags,
+           "-I", str(CSRC / "net"), "-c", str(CSRC / "net" / "wire_codec.c"),
+           "-o", str(tmp_path / "wire_codec.o")]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
