@@ -4,6 +4,8 @@ TRANSFER headers carry it in ``msec`` (spec 5.2, 5.5) and the original estimates
 trip from its own echoed value (5.8). It wraps every 60 s (``MINUTE_CLOCK_MODULO``), so any
 comparison of two readings must be made modulo the minute: :func:`minute_delta` gives the
 signed shortest distance, which is what ordering and delay checks need (spec 9.1.13).
+The C receive path reads the same clock and distance from ``csrc/net/_wire.h``
+(``rn_wire_minute_clock``, ``rn_wire_minute_delta``).
 """
 
 from __future__ import annotations
