@@ -161,7 +161,7 @@ def test_two_runs_see_each_other_through_a_relay(tmp_path, shm_prefix):
 def test_first_command_plays_the_demo_into_channel_zero(tmp_path, shm_prefix):
     log = tmp_path / "demo.log"
     take = tmp_path / "take.bvh"
-    run = spawn("--seconds", "30", "--quiet", "--record", str(take), prefix=shm_prefix, log=log)
+    run = spawn("--seconds", "30", "--record", str(take), prefix=shm_prefix, log=log)
     try:
         def live_channel_zero():
             snapshot = monitor(shm_prefix)
