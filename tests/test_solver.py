@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
-from rinions.errors import ConfigError
+from rinions import _native
+from rinions.errors import ConfigError, NativeUnavailable
 from rinions.formats import JOINT, Flag
 from rinions.frame import PoseFrame, SensorFrame
 from rinions.motion import ground_truth as motions
 from rinions.motion import quat
+from rinions.motion.filters import build_filters, original_filters
 from rinions.motion.jointsets import get_joint_set
-from rinions.motion.limits import DEFAULT_LIMITS
+from rinions.motion.limits import DEFAULT_LIMITS, ORDER_GROUPS
 from rinions.motion.skeleton import forward_kinematics
 from rinions.motion.solver import Solver
 
@@ -213,45 +217,170 @@ def test_other_joint_sets_solve_and_flag(name: str) -> None:
     assert motions.direction_errors(pos, solved, bones).mean() < 0.5
 
 
-def _kernel_built() -> bool:
-    from rinions.motion.solver import _native_kernel
+def _rotation_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Largest component difference of quaternions up to sign (q and -q: one rotation)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return np.minimum(np.abs(a - b).max(axis=-1), np.abs(a + b).max(axis=-1))
 
-    return _native_kernel() is not None
+
+def _same_rotations(a: np.ndarray, b: np.ndarray, atol: float = 1e-9) -> None:
+    err = _rotation_error(a, b)
+    assert err.max() <= atol, (err.max(), np.unravel_index(np.argmax(err), err.shape))
 
 
-@pytest.mark.skipif(not _kernel_built(), reason="C core built without the solver kernel")
+def _at_the_wrap(rotations: np.ndarray) -> np.ndarray:
+    """(..., 34) True where an Euler angle of the limit decomposition is +-180 degrees.
+
+    There the clamp of spec 3.12 is discontinuous: 1e-16 of rounding decides between the
+    boxes' two ends, so two correct engines may differ (the limits rule, issue 12).
+    """
+    wrap = np.zeros(rotations.shape[:-1], dtype=bool)
+    for order, joints in ORDER_GROUPS:
+        e1, e2 = quat.to_euler_pair(rotations[..., joints, :], order)
+        near = np.abs(np.abs(np.concatenate((e1, e2), axis=-1)) - np.pi) < 1e-6
+        wrap[..., joints] = near.any(axis=-1)
+    return wrap
+
+
+def _same_limited_rotations(limited, raw) -> None:
+    """C and Python outputs agree, the same before the limits and after them (but at a wrap)."""
+    _same_rotations(raw[0], raw[1])
+    err = _rotation_error(limited[0], limited[1])
+    apart = err > 1e-9
+    assert not np.any(apart & ~_at_the_wrap(raw[1])), err.max()
+
+
+def _noisy_motion(js, seed: int, frames: int = 60):
+    """Random poses blended into a walk, sensor noise, confidence dropouts (some long)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames) / 30
+    local, root = motions.procedural_motion("walking", t)
+    poses, _ = motions.random_poses(frames, rng)
+    local = quat.slerp(local, poses, 0.3)
+    pos, world = forward_kinematics(local, root)
+    sdk = js.from_sl(pos, True) + rng.normal(0, 0.01 / js.scale, (frames, len(js), 3))
+    conf = rng.uniform(0.4, 1.0, (frames, len(js)))  # some joints drop below the threshold
+    conf[20:42, rng.integers(len(js))] = 0.0  # one joint lost longer than the hold time
+    return t, sdk, conf, world
+
+
+#: Solver configurations compared between the engines (filters, limits on or off).
+ENGINE_CONFIGS = {
+    "default chain": {},  # bone lengths, One Euro, the limits table
+    "no filters, no limits": dict(filters=(), limits=False),
+    "original filters, limits": dict(filters="original"),
+}
+
+
+def _solvers(js, config: str, limits: bool = True) -> list[Solver]:
+    """A C and a Python solver of one configuration (optionally without its limits)."""
+    out = []
+    for engine in ("c", "python"):
+        kw = dict(ENGINE_CONFIGS[config])
+        if kw.get("filters") == "original":
+            kw["filters"] = original_filters()
+        if not limits:
+            kw["limits"] = False
+        out.append(Solver(js, engine=engine, **kw))
+    return out
+
+
+needs_c = pytest.mark.skipif(
+    not _native.available("solver") and os.environ.get("CI") != "true",
+    reason="C core not built (in CI this is a failure)",
+)
+
+
+#: (joint set, upper-body profile, configuration) of the engine comparisons.
+ENGINE_CASES = [
+    *((name, False, config) for name in ("nite2", "openni1", "kinect_v1", "kinect_v2", "generic")
+      for config in ("default chain", "no filters, no limits")),
+    ("nite2", True, "default chain"), ("kinect_v2", True, "default chain"),
+    ("nite2", False, "original filters, limits"), ("kinect_v2", False, "original filters, limits"),
+]  # fmt: skip
+
+
+@needs_c
+@pytest.mark.parametrize(("name", "upper", "config"), ENGINE_CASES)
+def test_c_and_python_engines_agree_frame_by_frame(name: str, upper: bool, config: str) -> None:
+    js = get_joint_set(name)
+    t, sdk, conf, world = _noisy_motion(js, seed=21)
+    orient = js.orientations_from_sl(world, True) if js.orientations else None
+    limited, raw = _solvers(js, config), _solvers(js, config, limits=False)
+    outs = [PoseFrame() for _ in range(4)]
+    for i in range(len(t)):
+        frame = SensorFrame(t[i], name, positions=sdk[i], confidence=conf[i], upper_body=upper,
+                            orientations=None if orient is None else orient[i],
+                            orientation_confidence=None if orient is None else conf[i])  # fmt: skip
+        for solver, out in zip(limited + raw, outs):
+            solver.solve(frame, out)
+        rot = [out.rotations for out in outs]
+        _same_limited_rotations(rot[:2], rot[2:])
+        for a, b in (outs[:2], outs[2:]):
+            np.testing.assert_allclose(a.positions, b.positions, atol=1e-9)
+            np.testing.assert_array_equal(a.flags, b.flags)
+        np.testing.assert_array_equal(limited[0].fresh, limited[1].fresh)
+
+
+@needs_c
+@pytest.mark.parametrize("config", list(ENGINE_CONFIGS))
 @pytest.mark.parametrize("name", ["nite2", "openni1", "kinect_v1", "kinect_v2", "generic"])
 @pytest.mark.parametrize("upper", [False, True])
-def test_c_kernel_matches_the_numpy_reference(name: str, upper: bool) -> None:
+def test_c_and_python_engines_agree_on_recordings(name: str, upper: bool, config: str) -> None:
     js = get_joint_set(name)
-    rng = np.random.default_rng(21)
-    local, root = motions.random_poses(60, rng)
-    pos, world = forward_kinematics(local, root)
-    sdk = js.from_sl(pos, True) + rng.normal(0, 0.01 / js.scale, (60, len(js), 3))
-    conf = rng.uniform(0.4, 1.0, (60, len(js)))  # some joints drop below the threshold
+    t, sdk, conf, world = _noisy_motion(js, seed=22)
     kw = {}
     if js.orientations:
         kw = dict(orientations=js.orientations_from_sl(world, True), orientation_confidence=conf)
-    # Limits off: their kernels are compared in test_limits (a limit clamp at the +-180
-    # degree wrap can pick either equally near candidate on 1e-15 differences).
-    results = [
-        Solver(js, engine=engine, limits=False).solve_batch(sdk, conf, upper_body=upper, **kw)
-        for engine in ("numpy", "c")
-    ]
-    for a, b in zip(*results):
-        np.testing.assert_allclose(a, b, atol=1e-9)
-    # The per-frame path (kept C pointers) agrees with the batch path too.
-    solver = Solver(js, engine="c")
-    out = PoseFrame()
-    for i in range(0, 60, 7):
-        solver.solve(SensorFrame(i / 30, name, positions=sdk[i], confidence=conf[i],
-                                 upper_body=upper), out)  # fmt: skip
-    assert np.all(np.isfinite(out.rotations))
+    limited = [s.solve_batch(sdk, conf, upper_body=upper, **kw) for s in _solvers(js, config)]
+    raw = [s.solve_batch(sdk, conf, upper_body=upper, **kw)[0]
+           for s in _solvers(js, config, limits=False)]  # fmt: skip
+    _same_limited_rotations([r[0] for r in limited], raw)
+    np.testing.assert_allclose(limited[0][1], limited[1][1], atol=1e-9)  # root positions
+    np.testing.assert_array_equal(limited[0][2], limited[1][2])  # flags
 
 
-def test_engine_option_is_checked() -> None:
+def test_engine_option_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ConfigError):
         Solver("nite2", engine="gpu")
+    with pytest.warns(DeprecationWarning, match="engine='python'"):
+        assert Solver("nite2", engine="numpy").engine == "python"
+    monkeypatch.setattr(_native, "lib", None)  # as on an install without a compiler
+    assert Solver("nite2").engine == "python"
+    with pytest.raises(NativeUnavailable, match="pip install"):
+        Solver("nite2", engine="c")
+
+
+class _NoC:
+    """Stands in for the C library: any use of it fails the test."""
+
+    def __getattr__(self, name: str):
+        raise AssertionError(f"the python engine touched the C core ({name})")
+
+
+def test_the_python_engine_runs_no_c(monkeypatch: pytest.MonkeyPatch) -> None:
+    t, sdk, conf, _ = _noisy_motion(NITE, seed=5, frames=40)
+    frames = [_frame(t[i], sdk[i], conf[i]) for i in range(len(t))]
+    pose = PoseFrame()
+    pose.rotations[JOINT["mKneeLeft"]] = quat.from_axis_angle([1, 0, 0], 1.0)
+    pose.flags[JOINT["mKneeLeft"]] = int(Flag.ROTATION)
+
+    def run(engine: str):
+        # Every filter there is (bone lengths and One Euro have C twins) and the limits.
+        chain = build_filters(vibration=True, rotation_smoothing="ema")
+        solver = Solver("nite2", engine=engine, filters=chain)
+        live = [solver.solve(f).rotations for f in frames]
+        live.append(solver.solve(SensorFrame(2.0, "bvh", pose=pose)).rotations)
+        return np.array(live), solver.solve_batch(sdk, conf)[0]
+
+    reference = run("c") if _native.available("solver") else None
+    monkeypatch.setattr(_native, "lib", _NoC())
+    monkeypatch.setattr(_native, "ffi", _NoC())
+    live, batch = run("python")
+    assert np.isfinite(live).all() and np.isfinite(batch).all()
+    if reference is not None:
+        _same_rotations(live, reference[0])
+        _same_rotations(batch, reference[1])
 
 
 def test_dropouts_and_nans_agree_between_frame_and_batch_paths() -> None:

@@ -17,6 +17,10 @@ seconds. ``kind`` says which of the two it takes; ``reset()`` forgets the user.
   alignment and renormalisation (the original's rotation average did neither, 9.2.8).
 
 ``build_filters`` turns option strings into a chain.
+
+This module is the pure-Python reference and never calls C: ``solver_native`` holds the C
+twins of ``OneEuro`` and ``BoneLengthCheck`` (same interface, same results), which the
+``Solver`` puts in place of these when its engine is "c".
 """
 
 from __future__ import annotations
@@ -25,20 +29,11 @@ import math
 
 import numpy as np
 
-from rinions import _native
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, JOINT_COUNT
 from rinions.motion import quat
 
 MAX_WINDOW = 15  #: the original clamps windows to 1..15 (its ring holds 20)
-
-
-def _native_kernel(name: str):
-    """(ffi, lib) when the C core has kernel ``name`` (csrc/solver_core.c), else None."""
-    lib = _native.lib
-    if lib is None or not hasattr(lib, name):
-        return None
-    return _native.ffi, lib
 
 
 def average_weights(kind: str, window: int) -> np.ndarray:
@@ -109,20 +104,13 @@ class OneEuro:
         *,
         speed_window: int = 9,
         deadband: float = 0.15,
-        engine: str = "auto",
     ) -> None:
         if min_cutoff <= 0 or d_cutoff <= 0 or beta < 0 or deadband < 0:
             raise ConfigError("One Euro cutoffs must be > 0, beta and deadband >= 0")
         if speed_window == 1 or speed_window < 0:
             raise ConfigError("One Euro speed_window must be 0 (classic) or >= 2")
-        if engine not in ("auto", "numpy"):
-            raise ConfigError(f"engine must be 'auto' or 'numpy', got {engine!r}")
         self.min_cutoff, self.beta, self.d_cutoff = min_cutoff, beta, d_cutoff
         self.speed_window, self.deadband = int(speed_window), deadband
-        kernel = _native_kernel("rn_one_euro") if engine == "auto" else None
-        self._kernel = kernel if self.speed_window else None
-        self._t1 = np.zeros(1)
-        self._t1_c = kernel[0].from_buffer("double[]", self._t1) if self._kernel else None
         self.reset()
 
     def reset(self) -> None:
@@ -132,26 +120,11 @@ class OneEuro:
         n = max(self.speed_window, 1)
         self._raw = np.zeros((n, JOINT_COUNT, 3))
         self._raw_t = np.full((n, JOINT_COUNT), np.nan)
-        self._head = np.zeros(1, dtype=np.int32)
-        if self._kernel is not None:
-            ffi = self._kernel[0]
-            self._c_state = [
-                ffi.from_buffer("double[]", a) for a in (self._x, self._t, self._raw, self._raw_t)
-            ] + [ffi.from_buffer("int32_t[]", self._head)]
 
     def apply_batch(self, positions: np.ndarray, valid: np.ndarray, times: np.ndarray) -> None:
-        """Filter (F, 34, 3) positions in place, frame after frame (one C call if built)."""
-        if self._kernel is None:
-            for i in range(len(times)):
-                self.apply(positions[i], valid[i], float(times[i]))
-            return
-        ffi, lib = self._kernel
-        lib.rn_one_euro(
-            len(times), ffi.from_buffer("double[]", positions),
-            ffi.from_buffer("uint8_t[]", np.ascontiguousarray(valid, dtype=bool).view(np.uint8)),
-            ffi.from_buffer("double[]", np.ascontiguousarray(times, dtype=float)),
-            *self._c_state, self.speed_window, self.min_cutoff, self.beta, self.deadband,
-        )  # fmt: skip
+        """Filter (F, 34, 3) positions in place, frame after frame."""
+        for i in range(len(times)):
+            self.apply(positions[i], valid[i], float(times[i]))
 
     @staticmethod
     def _alpha(cutoff: np.ndarray, dt: np.ndarray) -> np.ndarray:
@@ -176,15 +149,6 @@ class OneEuro:
         return np.where(n >= 2, np.linalg.norm(slope, axis=-1), 0.0)
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
-        if self._kernel is not None and positions.flags.c_contiguous:
-            ffi, lib = self._kernel
-            self._t1[0] = t
-            lib.rn_one_euro(
-                1, ffi.from_buffer("double[]", positions),
-                ffi.from_buffer("uint8_t[]", valid.view(np.uint8)), self._t1_c,
-                *self._c_state, self.speed_window, self.min_cutoff, self.beta, self.deadband,
-            )  # fmt: skip
-            return
         dt = t - self._t
         running = valid & (dt > 0)  # NaN (never seen) compares False
         same = valid & (dt == 0)  # a repeated time stamp: keep the last output
@@ -269,10 +233,8 @@ class BoneLengthCheck:
 
     kind = "position"
 
-    def __init__(
-        self, learn_time: float = 2.0, tolerance: float = 0.3, *, engine: str = "auto"
-    ) -> None:
-        self.learn_time, self.tolerance, self._engine = learn_time, tolerance, engine
+    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3) -> None:
+        self.learn_time, self.tolerance = learn_time, tolerance
         self._a = np.array([JOINT[a] for a, _, _ in CHECKED_BONES])
         self._b = np.array([JOINT[b] for _, b, _ in CHECKED_BONES])
         ranges = [r if r else (0.0, np.inf) for _, _, r in CHECKED_BONES]
@@ -289,25 +251,9 @@ class BoneLengthCheck:
         self._set_bounds(self._lo, self._hi)
 
     def _set_bounds(self, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Current plausible range per bone (kept in one buffer the C kernel reads)."""
+        """Current plausible range per bone (one buffer, updated in place: the C twin reads it)."""
         if not hasattr(self, "_bounds"):
             self._bounds = np.empty((2, len(self._lo)))
-            self._lengths = np.empty(len(self._lo))
-            kernel = _native_kernel("rn_bone_check") if self._engine == "auto" else None
-            self._c = None
-            if kernel is not None:
-                ffi, lib = kernel
-                keep = (np.ascontiguousarray(self._a, np.int32),
-                        np.ascontiguousarray(self._b, np.int32),
-                        np.ascontiguousarray(self._below, np.uint8))  # fmt: skip
-                self._c = (ffi, lib, keep, (
-                    len(self._lo), ffi.from_buffer("int32_t[]", keep[0]),
-                    ffi.from_buffer("int32_t[]", keep[1]),
-                    ffi.from_buffer("double[]", self._bounds[0]),
-                    ffi.from_buffer("double[]", self._bounds[1]),
-                    ffi.from_buffer("uint8_t[]", keep[2]),
-                    ffi.from_buffer("double[]", self._lengths),
-                ))  # fmt: skip
         self._bounds[0], self._bounds[1] = lo, hi
         self._cur_lo, self._cur_hi = self._bounds[0], self._bounds[1]
 
@@ -339,13 +285,6 @@ class BoneLengthCheck:
             valid[rows] &= ~hit
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
-        if self._c is not None and positions.flags.c_contiguous and valid.flags.c_contiguous:
-            ffi, lib, _, args = self._c
-            flags = ffi.from_buffer("uint8_t[]", valid.view(np.uint8))
-            lib.rn_bone_check(ffi.from_buffer("double[]", positions), flags, *args)
-            if self.learned is None:
-                self._learn_step(self._lengths, t)
-            return
         d = positions[self._b] - positions[self._a]
         length = np.sqrt(np.einsum("ij,ij->i", d, d))
         both = valid[self._a] & valid[self._b]
@@ -357,17 +296,6 @@ class BoneLengthCheck:
                 self._learn(np.array(self._samples))
         if bad.any():
             valid &= ~np.any(self._below[bad], axis=0)
-
-    def _learn_step(self, lengths: np.ndarray, t: float) -> None:
-        """One learning sample from the kernel's lengths (-1: an end not valid)."""
-        both = lengths >= 0
-        if not both.any():
-            return
-        fine = both & (lengths >= self._cur_lo) & (lengths <= self._cur_hi)
-        self._start = t if self._start is None else self._start
-        self._samples.append(np.where(fine, lengths, np.nan))
-        if t - self._start >= self.learn_time:
-            self._learn(np.array(self._samples))
 
     def _learn(self, samples: np.ndarray) -> None:
         """Median per bone of the samples; the user's bounds follow from it."""

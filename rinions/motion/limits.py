@@ -6,6 +6,9 @@ first). Clamping follows the original: decompose into both Euler solutions, keep
 rotation if either already lies in the box, otherwise clamp both and keep the clamped
 rotation closer to the original. Two of the original's bugs are fixed: the file is really
 applied (9.2.2) and the closer candidate is chosen by the true rotation angle (9.2.4).
+
+This module is the pure-Python reference and never calls C; ``solver_native.NativeLimits``
+is the same ``JointLimits`` clamped by ``rn_limit_rotations``.
 """
 
 from __future__ import annotations
@@ -17,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rinions import _native
 from rinions.errors import ConfigError
 from rinions.formats import JOINT, JOINT_COUNT
 from rinions.motion import quat
@@ -111,32 +113,6 @@ class JointLimits:
         merged.update({k.upper(): tuple(v) for k, v in table.items()})
         return JointLimits.from_degrees(merged)
 
-    def native_args(self) -> tuple | None:
-        """(lib, enabled, orders, low, high, keep_tol) for ``rn_limit_rotations``, or None."""
-        kernel = _native_kernel()
-        if kernel is None:
-            return None
-        self._apply_native(kernel, None)
-        return (kernel[1], *self._c_tables[1], _KEEP_TOL)
-
-    def _apply_native(self, kernel, out: np.ndarray | None) -> None:
-        ffi, lib = kernel
-        tables = getattr(self, "_c_tables", None)
-        if tables is None:
-            arrays = (
-                np.ascontiguousarray(self.enabled, dtype=np.uint8),
-                np.array([["xyz".index(c) for c in o] for o in JOINT_EULER_ORDERS], np.int32),
-                np.ascontiguousarray(self.low, dtype=float),
-                np.ascontiguousarray(self.high, dtype=float),
-            )
-            kinds = ("uint8_t[]", "int32_t[]", "double[]", "double[]")
-            tables = (arrays, [ffi.from_buffer(k, a) for k, a in zip(kinds, arrays)])
-            object.__setattr__(self, "_c_tables", tables)
-        if out is None:
-            return
-        frames = out.size // (JOINT_COUNT * 4)
-        lib.rn_limit_rotations(frames, ffi.from_buffer("double[]", out), *tables[1], _KEEP_TOL)
-
     def contains(self, rotations: np.ndarray, tol: float = 1e-6) -> np.ndarray:
         """(..., 34) bool: rotation inside its box under either Euler solution."""
         rotations = np.asarray(rotations, dtype=float)
@@ -153,22 +129,13 @@ class JointLimits:
             inside[..., joints] = ok1 | ok2
         return inside
 
-    def apply(
-        self, rotations: np.ndarray, out: np.ndarray | None = None, *, engine: str = "auto"
-    ) -> np.ndarray:
-        """Clamp (..., 34, 4) local rotations into their boxes (spec 3.12 steps 1-5).
-
-        engine: "auto" uses the C kernel when built (same results), "numpy" forces numpy.
-        """
+    def apply(self, rotations: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Clamp (..., 34, 4) local rotations into their boxes (spec 3.12 steps 1-5)."""
         rotations = np.asarray(rotations, dtype=float)
         if out is None:
             out = rotations.copy()
         elif out is not rotations:
             out[...] = rotations
-        kernel = _native_kernel() if engine == "auto" else None
-        if kernel is not None and out.flags.c_contiguous:
-            self._apply_native(kernel, out)
-            return out
         for order, joints in ORDER_GROUPS:
             joints = joints[self.enabled[joints]]
             if joints.size == 0:
@@ -179,8 +146,8 @@ class JointLimits:
             hi = _in_order(self.high[joints], order)
             c1 = np.clip(e1, lo, hi)
             c2 = np.clip(e2, lo, hi)
-            keep = np.all(np.abs(c1 - e1) <= _KEEP_TOL, axis=-1)
-            keep |= np.all(np.abs(c2 - e2) <= _KEEP_TOL, axis=-1)
+            keep = np.all(np.abs(c1 - e1) <= KEEP_TOL, axis=-1)
+            keep |= np.all(np.abs(c2 - e2) <= KEEP_TOL, axis=-1)
             if np.all(keep):
                 continue
             q1 = quat.from_euler(c1, order)
@@ -190,14 +157,6 @@ class JointLimits:
             best = quat.align_signs(best, q)
             out[..., joints, :] = np.where(keep[..., None], q, best)
         return out
-
-
-def _native_kernel():
-    """(ffi, lib) when the C core has the limits kernel, else None (numpy path)."""
-    lib = _native.lib
-    if lib is None or not hasattr(lib, "rn_limit_rotations"):
-        return None
-    return _native.ffi, lib
 
 
 def _in_order(xyz: np.ndarray, order: str) -> np.ndarray:
@@ -214,7 +173,7 @@ ORDER_GROUPS: tuple[tuple[str, np.ndarray], ...] = tuple(
 #: The built-in limits.
 DEFAULT_LIMITS: JointLimits = JointLimits.from_degrees(DEFAULT_LIMITS_DEG)
 
-_KEEP_TOL = 1e-9  #: radians; rounding of the Euler round trip is not a violation
+KEEP_TOL = 1e-9  #: radians; rounding of the Euler round trip is not a violation
 
 _NUMBER = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 
