@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rinions import _native
 from rinions.errors import ConfigError
 from rinions.formats import JOINT
 from rinions.motion import quat
 from rinions.motion.filters import (
+    CHECKED_BONES,
     BoneLengthCheck,
     MovingAverage,
     OneEuro,
@@ -20,6 +24,10 @@ from rinions.motion.filters import (
     build_filters,
     original_filters,
 )
+from rinions.motion.solver import Solver
+
+if _native.available("solver"):
+    from rinions.motion.solver_native import NativeBoneLengthCheck, NativeOneEuro
 
 
 def test_weights_of_the_original() -> None:
@@ -70,14 +78,43 @@ def test_one_euro_steadies_a_still_joint_and_follows_a_moving_one() -> None:
     assert np.max(np.abs(followed[60:, :, 0] - ramp[60:, :, 0])) < 1.0 / 30  # < 1 frame
 
 
-def test_one_euro_classic_form_and_restart_after_loss() -> None:
-    f = OneEuro(speed_window=0)
-    pos = np.zeros((34, 3))
+def _alpha(cutoff: float, dt: float) -> float:
+    """The One Euro smoothing factor of a cutoff (Hz) over dt seconds (Casiez et al. 2012)."""
+    tau = 1.0 / (2.0 * np.pi * cutoff)
+    return 1.0 / (1.0 + tau / dt)
+
+
+def _first_step(f) -> np.ndarray:
+    """A joint at 0 m, then at (1, 1, 1) m one frame (1/30 s) later: the filtered output."""
     valid = np.ones(34, dtype=bool)
-    f.apply(pos, valid, 0.0)
+    f.apply(np.zeros((34, 3)), valid, 0.0)
     jump = np.full((34, 3), 1.0)
     f.apply(jump, valid, 1 / 30)
-    assert np.all(jump < 1.0) and np.all(jump > 0.0)  # smoothed
+    return jump
+
+
+def test_one_euro_first_step_is_the_factor_worked_out_by_hand() -> None:
+    dt = 1 / 30
+    # No speed term: a fixed low pass, alpha = 2 pi / (2 pi + 30) = 0.1731707...
+    fixed = _first_step(OneEuro(min_cutoff=1.0, beta=0.0, speed_window=0))
+    np.testing.assert_allclose(fixed, 0.17317072, atol=1e-8)
+    # Classic form: speed from the derivative (30 m/s per axis) low-passed at d_cutoff = 1 Hz:
+    # |dx| = sqrt(3) * 30 * 0.17317 = 8.998 m/s -> cutoff 0.5 + 45 * (8.998 - 0.15) = 398.7 Hz.
+    speed = np.sqrt(3) * _alpha(1.0, dt) * (1.0 / dt)
+    classic = _first_step(OneEuro(speed_window=0))
+    np.testing.assert_allclose(classic, _alpha(0.5 + 45.0 * (speed - 0.15), dt), atol=1e-12)
+    np.testing.assert_allclose(classic, 0.98816529, atol=1e-8)
+    # Default form: least-squares slope of two samples, sqrt(3) / dt = 51.96 m/s, so the
+    # cutoff is 0.5 + 2 * (51.96 - 0.15) = 104.1 Hz.
+    default = _first_step(OneEuro(min_cutoff=0.5, beta=2.0, deadband=0.15))
+    np.testing.assert_allclose(default, _alpha(0.5 + 2.0 * (np.sqrt(3) / dt - 0.15), dt))
+    np.testing.assert_allclose(default, 0.95615474, atol=1e-8)
+
+
+def test_one_euro_classic_form_and_restart_after_loss() -> None:
+    f = OneEuro(speed_window=0)
+    valid = np.ones(34, dtype=bool)
+    _first_step(f)
     lost = valid.copy()
     lost[3] = False
     f.apply(np.zeros((34, 3)), lost, 2 / 30)
@@ -154,26 +191,6 @@ def test_build_filters_from_option_strings() -> None:
         build_filters("kalman")
 
 
-def test_one_euro_c_kernel_matches_numpy_including_losses_and_repeats() -> None:
-    rng = np.random.default_rng(0)
-    frames = np.cumsum(rng.normal(0, 0.01, (200, 34, 3)), axis=0)
-    valid = rng.uniform(size=(200, 34)) > 0.05
-    times = np.arange(200) / 30
-    times[50] = times[49]  # a repeated time stamp
-    outputs = []
-    for engine, batch in (("numpy", False), ("auto", False), ("auto", True)):
-        f = OneEuro(engine=engine)
-        data, ok = frames.copy(), valid.copy()
-        if batch:
-            f.apply_batch(data, ok, times)
-        else:
-            for i in range(200):
-                f.apply(data[i], ok[i], times[i])
-        outputs.append(data)
-    np.testing.assert_allclose(outputs[1], outputs[0], atol=1e-12)
-    np.testing.assert_allclose(outputs[2], outputs[0], atol=1e-12)
-
-
 def test_bone_length_batch_matches_frame_by_frame() -> None:
     rng = np.random.default_rng(1)
     frames = np.zeros((120, 34, 3))
@@ -191,22 +208,88 @@ def test_bone_length_batch_matches_frame_by_frame() -> None:
     assert not one[95, JOINT["mKneeLeft"]] and one[80, JOINT["mKneeLeft"]]
 
 
-def test_bone_length_c_kernel_matches_numpy() -> None:
-    rng = np.random.default_rng(2)
-    frames = np.zeros((150, 34, 3))
-    frames[:, JOINT["mHipLeft"]] = [0, 0.1, 1.0]
-    frames[:, JOINT["mKneeLeft"]] = [0, 0.1, 0.55]
-    frames[:, JOINT["mKneeLeft"], 2] += rng.normal(0, 0.02, 150)
-    frames[10, JOINT["mKneeLeft"], 2] = -1.0  # impossible thigh during learning
-    frames[90:100, JOINT["mKneeLeft"], 2] = 0.2
-    frames[:, JOINT["mAnkleLeft"]] = frames[:, JOINT["mKneeLeft"]] - [0, 0, 0.45]
-    valid = rng.uniform(size=(150, 34)) > 0.03
-    times = np.arange(150) / 30
-    results = []
-    for engine in ("numpy", "auto"):
-        check, ok = BoneLengthCheck(engine=engine), valid.copy()
-        for i in range(150):
-            check.apply(frames[i], ok[i], times[i])
-        results.append((ok, check.learned))
-    np.testing.assert_array_equal(results[0][0], results[1][0])
-    np.testing.assert_allclose(results[0][1], results[1][1], equal_nan=True)
+needs_c = pytest.mark.skipif(
+    not _native.available("solver") and os.environ.get("CI") != "true",
+    reason="C core not built (in CI this is a failure)",
+)
+
+
+def _random_track(seed: int, frames: int, step: float, drop: float, repeat: bool):
+    """Random-walk positions (F, 34, 3), a valid mask with losses, times with a repeat."""
+    rng = np.random.default_rng(seed)
+    data = np.cumsum(rng.normal(0, step, (frames, 34, 3)), axis=0)
+    valid = rng.uniform(size=(frames, 34)) > drop
+    times = np.cumsum(rng.uniform(0.01, 0.06, frames))
+    if repeat and frames > 2:
+        times[frames // 2] = times[frames // 2 - 1]  # a repeated time stamp
+    return data, valid, times
+
+
+@needs_c
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    frames=st.integers(1, 60),
+    window=st.integers(2, 12),
+    min_cutoff=st.floats(0.05, 5.0),
+    beta=st.floats(0.0, 60.0),
+    deadband=st.floats(0.0, 0.5),
+    drop=st.floats(0.0, 0.3),
+    repeat=st.booleans(),
+)
+def test_one_euro_c_twin_matches_python(
+    seed, frames, window, min_cutoff, beta, deadband, drop, repeat
+) -> None:
+    data, valid, times = _random_track(seed, frames, 0.01, drop, repeat)
+    kw = dict(min_cutoff=min_cutoff, beta=beta, speed_window=window, deadband=deadband)
+    python = OneEuro(**kw)
+    twin, batch = NativeOneEuro.like(python), NativeOneEuro.like(python)
+    a, b, c = data.copy(), data.copy(), data.copy()
+    for i in range(frames):
+        python.apply(a[i], valid[i].copy(), times[i])
+        twin.apply(b[i], valid[i].copy(), times[i])
+    batch.apply_batch(c, valid.copy(), times)
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(c, a, rtol=0, atol=1e-9)
+
+
+@needs_c
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    frames=st.integers(1, 120),
+    learn_time=st.floats(0.1, 2.0),
+    tolerance=st.floats(0.05, 0.5),
+    drop=st.floats(0.0, 0.2),
+)
+def test_bone_length_c_twin_matches_python(seed, frames, learn_time, tolerance, drop) -> None:
+    rng = np.random.default_rng(seed)
+    pos = np.zeros((frames, 34, 3))
+    for a, b, _ in CHECKED_BONES:  # bones of about 0.45 m, some far off (too long or short)
+        length = rng.choice([0.45, 0.1, 0.8, 1.5], size=frames, p=[0.85, 0.05, 0.05, 0.05])
+        direction = quat.normalize(rng.normal(size=(frames, 4)))[:, :3]
+        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+        noise = rng.normal(0, 0.02, frames)
+        pos[:, JOINT[b]] = pos[:, JOINT[a]] + direction * (length + noise)[:, None]
+    valid = rng.uniform(size=(frames, 34)) > drop
+    times = np.arange(frames) / 30
+    python = BoneLengthCheck(learn_time, tolerance)
+    twin = NativeBoneLengthCheck.like(python)
+    ok_p, ok_c = valid.copy(), valid.copy()
+    for i in range(frames):
+        python.apply(pos[i], ok_p[i], times[i])
+        twin.apply(pos[i], ok_c[i], times[i])
+    np.testing.assert_array_equal(ok_c, ok_p)
+    assert (twin.learned is None) == (python.learned is None)
+    if python.learned is not None:
+        np.testing.assert_allclose(twin.learned, python.learned, atol=1e-12, equal_nan=True)
+
+
+def test_the_solver_passes_its_engine_down_to_the_filters() -> None:
+    chain = build_filters(vibration=True)
+    python = Solver("nite2", engine="python", filters=chain)
+    assert [type(f) for f in python.position_filters] == [type(f) for f in chain]
+    if _native.available("solver"):
+        c = Solver("nite2", engine="c", filters=chain)
+        names = [type(f).__name__ for f in c.position_filters]
+        assert names == ["NativeBoneLengthCheck", "NativeOneEuro", "VibrationCanceller"]

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from rinions import _native
 from rinions.errors import ConfigError
 from rinions.formats import JOINT
 from rinions.motion import ground_truth as motions
@@ -21,19 +23,114 @@ from rinions.motion.limits import (
     parse_restriction,
 )
 
+#: Spec 3.12 "Effective built-in limits in degrees", copied here by hand from the spec (not
+#: from rinions.motion.limits): (X min, X max, Y min, Y max, Z min, Z max).
+SPEC_3_12: dict[str, tuple[int, int, int, int, int, int]] = {
+    "TORSO": (-40, 40, -50, 90, -35, 35),
+    "CHEST": (-30, 30, -45, 22, -45, 45),
+    "NECK": (-30, 30, -37, 22, -45, 45),
+    "HEAD": (-30, 30, -37, 22, -45, 45),
+    "L_COLLAR": (-30, 30, 0, 0, -30, 10),
+    "R_COLLAR": (-30, 30, 0, 0, -10, 30),
+    "L_SHLDR": (-91, 97, -135, 90, -180, 98),
+    "R_SHLDR": (-97, 91, -135, 90, -98, 180),
+    "L_ELBOW": (-146, 146, -90, 79, -146, 13),
+    "R_ELBOW": (-146, 146, -90, 79, -13, 146),
+    "L_WRIST": (-90, 86, -45, 45, -25, 36),
+    "R_WRIST": (-86, 90, -45, 45, -36, 25),
+    "L_HIP": (-17, 88, -155, 45, -85, 105),
+    "R_HIP": (-88, 17, -155, 45, -105, 85),
+    "L_KNEE": (0, 0, 0, 150, 0, 0),
+    "R_KNEE": (0, 0, 0, 150, 0, 0),
+    "L_ANKLE": (-74, 15, -31, 63, -26, 26),
+    "R_ANKLE": (-15, 74, -31, 63, -26, 26),
+}
+#: Spec 3.12 order table: the SHM joint of each limit name and its extrinsic Euler order.
+SPEC_ORDERS = {
+    "TORSO": ("mTorso", "zxy"), "CHEST": ("mChest", "zxy"), "NECK": ("mNeck", "zxy"),
+    "HEAD": ("mHead", "zxy"), "L_HIP": ("mHipLeft", "zxy"), "R_HIP": ("mHipRight", "zxy"),
+    "L_KNEE": ("mKneeLeft", "zxy"), "R_KNEE": ("mKneeRight", "zxy"),
+    "L_COLLAR": ("mCollarLeft", "yxz"), "R_COLLAR": ("mCollarRight", "yxz"),
+    "L_ELBOW": ("mElbowLeft", "yxz"), "R_ELBOW": ("mElbowRight", "yxz"),
+    "L_SHLDR": ("mShoulderLeft", "yzx"), "R_SHLDR": ("mShoulderRight", "yzx"),
+    "L_WRIST": ("mWristLeft", "yzx"), "R_WRIST": ("mWristRight", "yzx"),
+    "L_ANKLE": ("mAnkleLeft", "xzy"), "R_ANKLE": ("mAnkleRight", "xzy"),
+}  # fmt: skip
 
-def test_orders_and_table_values_of_the_spec() -> None:
-    assert JOINT_EULER_ORDERS[JOINT["mTorso"]] == "zxy"
-    assert JOINT_EULER_ORDERS[JOINT["mKneeLeft"]] == "zxy"
-    assert JOINT_EULER_ORDERS[JOINT["mElbowRight"]] == "yxz"
-    assert JOINT_EULER_ORDERS[JOINT["mCollarLeft"]] == "yxz"
-    assert JOINT_EULER_ORDERS[JOINT["mShoulderLeft"]] == "yzx"
-    assert JOINT_EULER_ORDERS[JOINT["mWristRight"]] == "yzx"
-    assert JOINT_EULER_ORDERS[JOINT["mAnkleLeft"]] == "xzy"
+needs_c = pytest.mark.skipif(
+    not _native.available("solver") and os.environ.get("CI") != "true",
+    reason="C core not built (in CI this is a failure)",
+)
+
+
+def _engines() -> list[JointLimits]:
+    """The built-in limits as each engine applies them (Python; C when built or in CI)."""
+    out = [DEFAULT_LIMITS]
+    if _native.available("solver") or os.environ.get("CI") == "true":
+        from rinions.motion.solver_native import NativeLimits
+
+        out.append(NativeLimits.like(DEFAULT_LIMITS))
+    return out
+
+
+def test_every_row_of_the_spec_table_and_its_order() -> None:
     table = DEFAULT_LIMITS.degrees()
-    assert table["R_SHLDR"] == (-97, 91, -135, 90, -98, 180)
-    assert table["L_ELBOW"] == (-146, 146, -90, 79, -146, 13)
-    assert not DEFAULT_LIMITS.enabled[JOINT["mPelvis"]]
+    assert set(table) == set(SPEC_3_12)
+    for name, box in SPEC_3_12.items():
+        np.testing.assert_allclose(table[name], box, rtol=0, atol=1e-9, err_msg=name)
+        joint, order = SPEC_ORDERS[name]
+        assert JOINT_EULER_ORDERS[JOINT[joint]] == order, name
+    limited = {JOINT[joint] for joint, _ in SPEC_ORDERS.values()}
+    assert set(np.flatnonzero(DEFAULT_LIMITS.enabled)) == limited  # pelvis, hands, feet: free
+
+
+def test_the_copied_table_is_the_spec_document(spec_data: Path) -> None:
+    spec = spec_data.parent / "RINIONS_SPEC.md"
+    if not spec.is_file():
+        pytest.skip(f"no {spec}")
+    text = spec.read_text(encoding="utf-8").split("### 3.12", 1)[1].split("### 3.13", 1)[0]
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip().replace("\u2212", "-") for c in line.strip("|").split("|")]
+        if len(cells) == 8 and cells[0] in SPEC_3_12:
+            rows[cells[0]] = tuple(int(c) for c in cells[1:7])
+    assert rows == SPEC_3_12
+
+
+_MIDDLE = {order: order[1] for _, order in SPEC_ORDERS.values()}
+
+
+def _probes():
+    """(limit name, axis, bound in degrees, outward sign) for every bound a lone rotation
+    about that axis can cross: not +-180 (no beyond) and not past 90 on the middle axis of
+    the order (there the Euler triple folds over)."""
+    for name, box in SPEC_3_12.items():
+        order = SPEC_ORDERS[name][1]
+        for k, axis in enumerate("xyz"):
+            for bound, outward in ((box[2 * k], -1.0), (box[2 * k + 1], 1.0)):
+                if abs(bound) >= 180 or (axis == _MIDDLE[order] and abs(bound) >= 90):
+                    continue
+                yield name, axis, bound, outward
+
+
+@pytest.mark.parametrize("limits", _engines(), ids=lambda lim: type(lim).__name__)
+def test_each_bound_of_the_table_clamps_at_the_spec_value(limits: JointLimits) -> None:
+    probes = list(_probes())
+    assert len(probes) > 80  # nearly all of the 108 bounds
+    for name, axis, bound, outward in probes:
+        joint = JOINT[SPEC_ORDERS[name][0]]
+        unit = np.eye(3)["xyz".index(axis)]
+        at_bound = quat.from_axis_angle(unit, np.radians(bound))
+        for step, expected in ((5.0, at_bound), (-5.0, None)):
+            q = quat.identity(34)
+            q[joint] = quat.from_axis_angle(unit, np.radians(bound + outward * step))
+            box = SPEC_3_12[name][2 * "xyz".index(axis) : 2 * "xyz".index(axis) + 2]
+            if expected is None and box[0] == box[1]:
+                continue  # a pinned axis has no inside
+            out = limits.apply(q)[joint]
+            target = q[joint] if expected is None else expected
+            err = np.degrees(quat.angle_between(out, target))
+            assert err < 1e-6, (name, axis, bound, step, err)
 
 
 def _random_rotations(n: int, seed: int) -> np.ndarray:
@@ -86,6 +183,9 @@ def test_the_nearer_of_the_two_clamped_solutions_is_chosen() -> None:
 
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-180, 180), min_size=6, max_size=6))
+# z pinned at -180 (or 180): the clamp rebuilds z = -180, its decomposition reads +180.
+@example([89.0, 89.0, -148.55484561684474, 25.000888839333243, -180.0, -180.0])
+@example([-10.0, 10.0, -30.0, 30.0, 180.0, 180.0])
 def test_override_box_holds_for_any_valid_box(values: list[float]) -> None:
     lo = np.minimum(values[0::2], values[1::2])
     hi = np.maximum(values[0::2], values[1::2])
@@ -141,8 +241,30 @@ def test_from_degrees_rejects_unknown_names() -> None:
         JointLimits.from_degrees({"TAIL": (0, 0, 0, 0, 0, 0)})
 
 
-def test_c_kernel_matches_numpy() -> None:
-    q = _random_rotations(500, 9)
-    np.testing.assert_allclose(
-        DEFAULT_LIMITS.apply(q), DEFAULT_LIMITS.apply(q, engine="numpy"), atol=1e-12
-    )
+@needs_c
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    frames=st.integers(1, 50),
+    boxes=st.dictionaries(
+        st.sampled_from(sorted(SPEC_3_12)),
+        st.lists(st.floats(-180, 180), min_size=6, max_size=6),
+        max_size=6,
+    ),
+)
+def test_c_limits_kernel_matches_python(seed: int, frames: int, boxes: dict) -> None:
+    from rinions.motion.solver_native import NativeLimits
+
+    table = {
+        name: tuple(float(v) for lo, hi in zip(b[0::2], b[1::2]) for v in sorted((lo, hi)))
+        for name, b in boxes.items()
+    }
+    python = DEFAULT_LIMITS.override(table)
+    native = NativeLimits.like(python)
+    q = _random_rotations(frames, seed)
+    expected, got = python.apply(q), native.apply(q)
+    err = np.minimum(np.abs(expected - got).max(-1), np.abs(expected + got).max(-1))
+    assert err.max() < 1e-12
+    single = q[0].copy()
+    native.apply(single, out=single)  # in place, one frame
+    np.testing.assert_allclose(single, expected[0], atol=1e-12)

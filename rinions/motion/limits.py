@@ -122,10 +122,10 @@ class JointLimits:
             if joints.size == 0:
                 continue
             e1, e2 = quat.to_euler_pair(rotations[..., joints, :], order)
-            lo = _in_order(self.low[joints], order) - tol
-            hi = _in_order(self.high[joints], order) + tol
-            ok1 = np.all((e1 >= lo) & (e1 <= hi), axis=-1)
-            ok2 = np.all((e2 >= lo) & (e2 <= hi), axis=-1)
+            lo = _in_order(self.low[joints], order)
+            hi = _in_order(self.high[joints], order)
+            ok1 = np.all(_within(e1, lo, hi, tol), axis=-1)
+            ok2 = np.all(_within(e2, lo, hi, tol), axis=-1)
             inside[..., joints] = ok1 | ok2
         return inside
 
@@ -157,6 +157,17 @@ class JointLimits:
             best = quat.align_signs(best, q)
             out[..., joints, :] = np.where(keep[..., None], q, best)
         return out
+
+
+def _within(angles: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float) -> np.ndarray:
+    """Angles inside [lo, hi] up to tol, as angles: -180 and +180 degrees are one angle.
+
+    Each angle is taken at its turn nearest the box's middle, so a rotation clamped onto a
+    bound at 180 degrees is inside even when its decomposition comes back as -180.
+    """
+    middle = 0.5 * (lo + hi)
+    turned = angles - 2.0 * np.pi * np.round((angles - middle) / (2.0 * np.pi))
+    return (turned >= lo - tol) & (turned <= hi + tol)
 
 
 def _in_order(xyz: np.ndarray, order: str) -> np.ndarray:
