@@ -204,13 +204,37 @@ def test_openni2_without_package(monkeypatch):
 
 def test_openni2_frames_through_the_solver(fake_openni):
     from rinions.drivers.openni2 import OpenNI2Driver
+    from rinions.formats import JOINT
+    from rinions.motion import ground_truth as motions
+    from rinions.motion import quat
     from rinions.motion import solver as solver_module
+    from rinions.motion.skeleton import forward_kinematics
 
+    # The rest pose: every rotation is the identity, the avatar stands where the user does.
     fake_openni.reset([{1: fake_openni.UserPose(nite_pose())}] * 4)
     solver = solver_module.Solver("nite2")
     with OpenNI2Driver() as driver:
         poses = [solver.solve(f) for f in take(driver, 4)]
-    assert poses[-1].tracking and np.isfinite(poses[-1].rotations).all()
+    assert poses[-1].tracking
+    assert np.degrees(quat.angle(poses[-1].rotations)).max() < 1e-4
+    np.testing.assert_allclose(poses[-1].positions[JOINT["mPelvis"]], 0.0, atol=1e-9)
+    pelvis = SL_SKELETON.rest_positions[JOINT["mPelvis"]] + STAND
+    np.testing.assert_allclose(poses[-1].positions[JOINT["Avatar"]], pelvis, atol=1e-6)
+    # A known waving pose with NiTE's joint orientations: every joint the solver rotates
+    # comes out as the truth's local rotation (float32 millimetres: 1e-5 degrees).
+    local, root = motions.procedural_motion("waving", np.array([0.4]))
+    truth, world = forward_kinematics(local, root + STAND)
+    nite = get_joint_set("nite2")
+    sdk, orient = nite.from_sl(truth), nite.orientations_from_sl(world)
+    fake_openni.reset([{1: fake_openni.UserPose(sdk[0], orientations=orient[0])}] * 4)
+    solver.reset()
+    with OpenNI2Driver() as driver:
+        pose = [solver.solve(f) for f in take(driver, 4)][-1]
+    rotated = solver.rotated_joints
+    assert len(rotated) == 16 and pose.valid[rotated].all()
+    err = np.degrees(quat.angle_between(pose.rotations[rotated], local[0, rotated]))
+    assert err.max() < 1e-4, err
+    assert np.degrees(quat.angle(local[0, rotated])).max() > 30  # not the rest pose again
 
 
 # --------------------------------------------------------------------------- Kinect v2
