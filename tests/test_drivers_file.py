@@ -198,23 +198,34 @@ def test_synthetic_options_and_pacing(monkeypatch):
 
 @pytest.mark.parametrize("joint_set", ["nite2", "kinect_v2"])
 def test_synthetic_motion_survives_the_solver(joint_set):
+    """The solver reproduces every measured bone; all the error left is the One Euro lag.
+
+    A bone whose two ends are measured is aimed exactly (0 degrees unfiltered). With the
+    default chain, the solved bone is the bone between the *filtered* joint positions, so
+    its error is the filter's own lag on 1 Hz waving (up to 11.8 degrees on the forearm).
+    """
     from rinions.motion import ground_truth as motions
     from rinions.motion import solver as solver_module
+    from rinions.motion.filters import OneEuro
 
-    solver = solver_module.Solver(joint_set)
-    with SyntheticDriver(motion="waving", joint_set=joint_set, pace=False, seconds=2) as d:
-        poses = [solver.solve(f) for f in d.frames()]
     local, root = motions.procedural_motion("waving", np.arange(60) / 30)
     truth, _ = skeleton.forward_kinematics(local, root)
-    assert all(p.tracking for p in poses[5:])
-    for i in (20, 45, 59):
-        solved, _ = skeleton.forward_kinematics(poses[i].rotations)
-        for a, b in (("mShoulderLeft", "mElbowLeft"), ("mElbowLeft", "mWristLeft"),
-                     ("mHipRight", "mKneeRight")):  # fmt: skip
-            u = solved[JOINT[b]] - solved[JOINT[a]]
-            v = truth[i, JOINT[b]] - truth[i, JOINT[a]]
-            cos = np.dot(u, v) / np.linalg.norm(u) / np.linalg.norm(v)
-            assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 12.0, (i, b)
+    filtered = truth.copy()
+    OneEuro().apply_batch(filtered, np.ones((60, 34), dtype=bool), np.arange(60) / 30)
+    bones = [(JOINT[a], JOINT[b]) for a, b in (("mShoulderLeft", "mElbowLeft"),
+             ("mElbowLeft", "mWristLeft"), ("mHipRight", "mKneeRight"))]  # fmt: skip
+    bones = np.array(bones)
+    # 1e-5 degrees: arccos of a dot product near 1 resolves about 1e-6 degrees (2.1e-8 rad).
+    for filters, reference in ((None, filtered), ((), truth)):
+        solver = solver_module.Solver(joint_set, filters=filters)
+        with SyntheticDriver(motion="waving", joint_set=joint_set, pace=False, seconds=2) as d:
+            poses = [solver.solve(f) for f in d.frames()]
+        assert all(p.tracking for p in poses)
+        solved, _ = skeleton.forward_kinematics(np.array([p.rotations for p in poses]))
+        err = motions.direction_errors(reference, solved, bones)
+        assert err.max() < 1e-5, (filters, err.max())
+    lag = motions.direction_errors(truth, filtered, bones)
+    assert 5.0 < lag.max() < 12.0  # the filter does smooth (and lags) here
 
 
 # ------------------------------------------------------------------------- base helpers
