@@ -7,7 +7,8 @@ Run: ``python benchmarks/bench_solver.py [--quick]``. Prints, side by side:
 * with 1.5 cm Gaussian noise at 30 fps: jitter (RMS frame-to-frame change of bone
   direction, truth still) unfiltered / filtered, and the lag the filters add on 1 Hz waving;
 * speed: one 15-joint NiTE frame through ``Solver.solve`` (median us) and 10,000-frame
-  ``solve_batch`` (frames/s), C kernel against the numpy reference path.
+  ``solve_batch`` (frames/s), ``engine="auto"`` (the C kernels) against ``engine="python"``
+  (the pure-Python reference: no C at all, filters and limits included).
 """
 
 from __future__ import annotations
@@ -133,8 +134,8 @@ def speed(repeats: int) -> None:
     sdk = js.from_sl(pos, True)
     print("\n== Speed: one 15-joint NiTE frame via Solver.solve (median us), "
           "10,000 frames via solve_batch (frames/s, best of 3) ==")  # fmt: skip
-    print(f"{'configuration':40s} | {'C us':>7s} {'(quiet)':>7s} {'numpy us':>9s} | "
-          f"{'C fps':>9s} {'numpy fps':>9s}")  # fmt: skip
+    print(f"{'configuration':40s} | {'C us':>7s} {'(quiet)':>7s} {'Python us':>9s} | "
+          f"{'C fps':>9s} {'Python fps':>10s}")  # fmt: skip
     configs = (
         ("geometry only (no filters, no limits)", dict(filters=(), limits=False)),
         ("+ joint limits", dict(filters=())),
@@ -142,20 +143,23 @@ def speed(repeats: int) -> None:
     )
     for label, kw in configs:
         row = []
-        for engine in ("auto", "numpy"):
+        for engine in ("auto", "python"):
             solver = Solver("nite2", engine=engine, **kw)
             n = repeats if engine == "auto" else max(repeats // 20, 50)
             row.append((_single_frame_us(solver, sdk, n), _batch_fps(solver, sdk)))
-        ((c_us, c_quiet), c_fps), ((np_us, _), np_fps) = row
-        print(f"{label:40s} | {c_us:7.1f} {c_quiet:7.1f} {np_us:9.1f} | {c_fps:9.0f} {np_fps:9.0f}")
+        ((c_us, c_quiet), c_fps), ((py_us, _), py_fps) = row
+        print(f"{label:40s} | {c_us:7.1f} {c_quiet:7.1f} {py_us:9.1f} | "
+              f"{c_fps:9.0f} {py_fps:10.0f}")  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer poses and repeats")
+    parser.add_argument("--speed", action="store_true", help="only the speed table")
     args = parser.parse_args()
-    accuracy(300 if args.quick else 2000)
-    noise(6.0 if args.quick else 20.0)
+    if not args.speed:
+        accuracy(300 if args.quick else 2000)
+        noise(6.0 if args.quick else 20.0)
     speed(500 if args.quick else 3000)
 
 
