@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ast
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from rinions.formats import JOINT, Flag
 from rinions.frame import PoseFrame, SensorFrame
 from rinions.motion import ground_truth as motions
 from rinions.motion import quat
+from rinions.motion import solver as solver_module
 from rinions.motion.filters import build_filters, original_filters
 from rinions.motion.jointsets import get_joint_set
 from rinions.motion.limits import DEFAULT_LIMITS, ORDER_GROUPS
@@ -20,6 +23,14 @@ from rinions.motion.skeleton import forward_kinematics
 from rinions.motion.solver import Solver
 
 NITE = get_joint_set("nite2")
+
+
+@pytest.fixture(params=["c", "python"])
+def engine(request: pytest.FixtureRequest) -> str:
+    """Each behaviour test runs on both engines (C: unless not built outside CI)."""
+    if request.param == "c" and not _native.available("solver") and os.environ.get("CI") != "true":
+        pytest.skip("C core not built (in CI this is a failure)")
+    return request.param
 
 
 def _sensor_frames(kind: str, seconds: float = 2.0, joint_set=NITE, mirror=True, fps=30.0):
@@ -35,9 +46,9 @@ def _frame(t: float, positions: np.ndarray, confidence=None, **kw) -> SensorFram
     return SensorFrame(timestamp=t, joint_set="nite2", positions=positions, confidence=conf, **kw)
 
 
-def test_solve_writes_into_out_and_sets_flags() -> None:
+def test_solve_writes_into_out_and_sets_flags(engine: str) -> None:
     t, local, root, pos, _, sdk = _sensor_frames("waving", 0.2)
-    solver = Solver("nite2", filters=())
+    solver = Solver("nite2", engine=engine, filters=())
     out = PoseFrame()
     result = solver.solve(_frame(0.0, sdk[0]), out)
     assert result is out
@@ -49,9 +60,9 @@ def test_solve_writes_into_out_and_sets_flags() -> None:
     np.testing.assert_allclose(np.linalg.norm(out.rotations, axis=-1), 1.0)
 
 
-def test_solve_matches_truth_and_solve_batch() -> None:
+def test_solve_matches_truth_and_solve_batch(engine: str) -> None:
     t, local, root, pos, _, sdk = _sensor_frames("walking", 1.0)
-    solver = Solver("nite2", filters=())
+    solver = Solver("nite2", engine=engine, filters=())
     batch_rot, batch_root, batch_flags = solver.solve_batch(sdk)
     out = PoseFrame()
     for i in range(len(t)):
@@ -64,9 +75,9 @@ def test_solve_matches_truth_and_solve_batch() -> None:
     assert motions.direction_errors(pos, solved, bones).max() < 0.1  # limits: near-straight knees
 
 
-def test_origin_is_the_pelvis_at_first_detection() -> None:
+def test_origin_is_the_pelvis_at_first_detection(engine: str) -> None:
     t, local, root, pos, _, sdk = _sensor_frames("walking", 1.0)
-    solver = Solver("nite2", filters=())
+    solver = Solver("nite2", engine=engine, filters=())
     out = PoseFrame()
     solver.solve(_frame(0.0, sdk[0]), out)
     np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], 0.0, atol=1e-12)
@@ -78,11 +89,11 @@ def test_origin_is_the_pelvis_at_first_detection() -> None:
     np.testing.assert_allclose(out.positions[JOINT["mPelvis"]], 0.0, atol=1e-12)
 
 
-def test_low_confidence_joint_is_held_then_expires() -> None:
+def test_low_confidence_joint_is_held_then_expires(engine: str) -> None:
     t, local, root, pos, _, sdk = _sensor_frames("waving", 2.0)
     hand = NITE.index("RIGHT_HAND")  # feeds mWristLeft in mirror mode
-    solver = Solver("nite2", filters=(), limits=False, hold_time=0.5)
-    reference = Solver("nite2", filters=(), limits=False)
+    solver = Solver("nite2", engine=engine, filters=(), limits=False, hold_time=0.5)
+    reference = Solver("nite2", engine=engine, filters=(), limits=False)
     out, expected = PoseFrame(), PoseFrame()
     solver.solve(_frame(0.0, sdk[0]), out)
     conf = np.ones(15)
@@ -106,18 +117,18 @@ def test_low_confidence_joint_is_held_then_expires() -> None:
     assert quat.angle(out.rotations[JOINT["mElbowLeft"]]) > np.radians(30)
 
 
-def test_pelvis_rotation_follows_the_hips_when_turning() -> None:
+def test_pelvis_rotation_follows_the_hips_when_turning(engine: str) -> None:
     t, local, root, pos, world, sdk = _sensor_frames("turning", 8.0, fps=2.0)
-    rot, _, _ = Solver("nite2", filters=()).solve_batch(sdk, fps=2.0)
+    rot, _, _ = Solver("nite2", engine=engine, filters=()).solve_batch(sdk, fps=2.0)
     err = quat.angle_between(rot[:, JOINT["mPelvis"]], local[:, JOINT["mPelvis"]])
     assert np.degrees(err).max() < 1e-6
 
 
-def test_mirror_off_and_on_are_reflections() -> None:
+def test_mirror_off_and_on_are_reflections(engine: str) -> None:
     t, local, root, pos, _, sdk_on = _sensor_frames("waving", 0.1)
     mirrored_user = NITE.from_sl(pos, mirror=True)
-    on = Solver("nite2", filters=(), mirror=True).solve_batch(mirrored_user)[0]
-    off = Solver("nite2", filters=(), mirror=False).solve_batch(mirrored_user)[0]
+    on = Solver("nite2", engine=engine, filters=(), mirror=True).solve_batch(mirrored_user)[0]
+    off = Solver("nite2", engine=engine, filters=(), mirror=False).solve_batch(mirrored_user)[0]
     p_on, _ = forward_kinematics(on, root)
     p_off, _ = forward_kinematics(off, root)
     # The same sensor data drive the left hand with mirror on and the right one with it off.
@@ -125,9 +136,9 @@ def test_mirror_off_and_on_are_reflections() -> None:
     assert p_off[0, JOINT["mWristRight"], 2] > 1.8 and p_off[0, JOINT["mWristLeft"], 2] < 1.3
 
 
-def test_upper_body_profile_keeps_legs_still_and_root_at_zero() -> None:
+def test_upper_body_profile_keeps_legs_still_and_root_at_zero(engine: str) -> None:
     t, local, root, pos, _, sdk = _sensor_frames("crouching", 2.0)
-    solver = Solver("nite2", filters=())
+    solver = Solver("nite2", engine=engine, filters=())
     out = PoseFrame()
     for i in (0, 30):
         solver.solve(_frame(t[i], sdk[i], upper_body=True), out)
@@ -139,15 +150,16 @@ def test_upper_body_profile_keeps_legs_still_and_root_at_zero() -> None:
         np.testing.assert_allclose(out.rotations[JOINT["mKneeLeft"]], [0, 0, 0, 1])
 
 
-def test_root_mode_reproduces_the_original_and_its_error() -> None:
+def test_root_mode_reproduces_the_original_and_its_error(engine: str) -> None:
     """Spec 9.2.3: arm forward + forearm up comes out as forearm forward in the viewer."""
     local = quat.identity(34)
     local[JOINT["mShoulderLeft"]] = quat.from_axis_angle([0, 0, 1], -np.pi / 2)
     local[JOINT["mElbowLeft"]] = quat.from_axis_angle([1, 0, 0], np.pi / 2)
     pos, _ = forward_kinematics(local[None])
     sdk = NITE.from_sl(pos, True)
-    parent = Solver("nite2", filters=(), limits=False).solve_batch(sdk)[0]
-    root = Solver("nite2", filters=(), limits=False, frame="root").solve_batch(sdk)[0]
+    kw = dict(engine=engine, filters=(), limits=False)
+    parent = Solver("nite2", **kw).solve_batch(sdk)[0]
+    root = Solver("nite2", frame="root", **kw).solve_batch(sdk)[0]
     for rot, expect_up in ((parent, True), (root, False)):
         p, _ = forward_kinematics(rot)
         forearm = p[0, JOINT["mWristLeft"]] - p[0, JOINT["mElbowLeft"]]
@@ -163,7 +175,7 @@ def test_root_mode_reproduces_the_original_and_its_error() -> None:
     assert quat.angle_between(root[0, JOINT["mElbowLeft"]], swing) < 1e-9
 
 
-def test_twist_from_sdk_orientations() -> None:
+def test_twist_from_sdk_orientations(engine: str) -> None:
     rng = np.random.default_rng(7)
     joints = ("mTorso", "mNeck", "mHead", "mShoulderLeft", "mShoulderRight", "mElbowLeft",
               "mElbowRight", "mHipLeft", "mHipRight", "mKneeLeft", "mKneeRight")  # fmt: skip
@@ -171,7 +183,7 @@ def test_twist_from_sdk_orientations() -> None:
     pos, world = forward_kinematics(local, root)
     sdk = NITE.from_sl(pos, True)
     orient = NITE.orientations_from_sl(world, True)
-    solver = Solver("nite2", filters=(), limits=False)
+    solver = Solver("nite2", engine=engine, filters=(), limits=False)
     without = solver.solve_batch(sdk)[0]
     with_orient = solver.solve_batch(sdk, orientations=orient,
                                      orientation_confidence=np.ones((50, 15)))[0]  # fmt: skip
@@ -186,11 +198,11 @@ def test_twist_from_sdk_orientations() -> None:
     np.testing.assert_allclose(low[0], without, atol=1e-12)
 
 
-def test_pose_pass_through_applies_limits() -> None:
+def test_pose_pass_through_applies_limits(engine: str) -> None:
     pose = PoseFrame()
     pose.rotations[JOINT["mKneeLeft"]] = quat.from_axis_angle([1, 0, 0], 1.0)
     pose.flags[JOINT["mKneeLeft"]] = int(Flag.ROTATION)
-    out = Solver("nite2", filters=()).solve(SensorFrame(0.0, "bvh", pose=pose))
+    out = Solver("nite2", engine=engine, filters=()).solve(SensorFrame(0.0, "bvh", pose=pose))
     assert DEFAULT_LIMITS.contains(out.rotations).all()
     assert out.flags[JOINT["mKneeLeft"]] == Flag.ROTATION
 
@@ -205,10 +217,10 @@ def test_not_tracking_clears_output_and_bad_options_raise() -> None:
 
 
 @pytest.mark.parametrize("name", ["kinect_v1", "kinect_v2", "openni1", "generic"])
-def test_other_joint_sets_solve_and_flag(name: str) -> None:
+def test_other_joint_sets_solve_and_flag(name: str, engine: str) -> None:
     js = get_joint_set(name)
     t, local, root, pos, _, sdk = _sensor_frames("walking", 0.5, joint_set=js)
-    rot, root_out, flags = Solver(js, filters=()).solve_batch(sdk)
+    rot, root_out, flags = Solver(js, engine=engine, filters=()).solve_batch(sdk)
     assert rot.shape == (len(t), 34, 4) and root_out.shape == (len(t), 3)
     np.testing.assert_allclose(root_out[0], 0.0, atol=1e-12)
     assert np.all(flags[:, JOINT["mPelvis"]] & Flag.POSITION)
@@ -383,7 +395,7 @@ def test_the_python_engine_runs_no_c(monkeypatch: pytest.MonkeyPatch) -> None:
         _same_rotations(batch, reference[1])
 
 
-def test_dropouts_and_nans_agree_between_frame_and_batch_paths() -> None:
+def test_dropouts_and_nans_agree_between_frame_and_batch_paths(engine: str) -> None:
     t, local, root, pos, _, sdk = _sensor_frames("walking", 2.0)
     rng = np.random.default_rng(3)
     conf = np.where(rng.uniform(size=(len(t), 15)) < 0.1, 0.0, 1.0)
@@ -391,8 +403,8 @@ def test_dropouts_and_nans_agree_between_frame_and_batch_paths() -> None:
     sdk = sdk.copy()
     sdk[5, NITE.index("HEAD")] = np.nan
     conf[5, NITE.index("HEAD")] = 1.0  # a NaN position counts as not seen
-    batch_rot, batch_root, _ = Solver("nite2").solve_batch(sdk, conf)
-    solver, out = Solver("nite2"), PoseFrame()
+    batch_rot, batch_root, _ = Solver("nite2", engine=engine).solve_batch(sdk, conf)
+    solver, out = Solver("nite2", engine=engine), PoseFrame()
     for i in range(len(t)):
         solver.solve(_frame(t[i], sdk[i], conf[i]), out)
         assert np.all(np.isfinite(out.rotations)) and np.all(np.isfinite(out.positions))
@@ -401,3 +413,28 @@ def test_dropouts_and_nans_agree_between_frame_and_batch_paths() -> None:
     lost = batch_root[36:40]  # the hip is held 0.5 s (15 frames), then the body stays put
     np.testing.assert_allclose(lost, np.broadcast_to(batch_root[35], lost.shape))
     assert np.ptp(batch_root[21:35], axis=0).max() > 1e-3  # while held, the body still moves
+
+
+def test_only_solver_native_reaches_the_solver_c() -> None:
+    """The seam: the rules modules never touch rinions._native; solver.py only chooses."""
+    folder = Path(solver_module.__file__).parent
+    for path in sorted(folder.glob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        imported = any(
+            (isinstance(n, ast.ImportFrom) and n.module == "rinions"
+             and any(a.name == "_native" for a in n.names))
+            or (isinstance(n, ast.ImportFrom) and (n.module or "").startswith("rinions._"))
+            or (isinstance(n, ast.Import) and any(a.name.startswith("rinions._") for a in n.names))
+            for n in ast.walk(tree)
+        )  # fmt: skip
+        used = {n.attr for n in ast.walk(tree)
+                if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
+                and n.value.id == "_native"}  # fmt: skip
+        kernels = {n.attr for n in ast.walk(tree)
+                   if isinstance(n, ast.Attribute) and n.attr.startswith("rn_")}  # fmt: skip
+        if path.name == "solver_native.py":
+            assert used == {"require"} and kernels, path.name
+        elif path.name == "solver.py":
+            assert used == {"choose_engine"} and not kernels, path.name
+        else:
+            assert not imported and not used and not kernels, path.name
