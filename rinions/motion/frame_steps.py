@@ -82,7 +82,11 @@ class FrameSteps:
         return valid
 
     def solve_frame(
-        self, plan: Plan, valid: np.ndarray, orientations=None, orientation_ok=None
+        self,
+        plan: Plan,
+        valid: np.ndarray,
+        orientations: np.ndarray | None = None,
+        orientation_ok: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``solve_poses`` of this frame's ``positions``: rotations (34, 4), ok (34,), pelvis."""
         rot, ok, pelvis = self.solve_poses(

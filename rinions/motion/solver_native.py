@@ -89,7 +89,16 @@ class NativePlan:
         self._args = [ffi.from_buffer(k, a) for k, a in zip(kinds, self._keep)]
         self.counts = (len(ints), len(plan.ends), len(plan.virtual), len(plan.all_joints))
 
-    def solve(self, positions, valid, orientations, orientation_ok, rotations, ok, pelvis):
+    def solve(
+        self,
+        positions: np.ndarray,
+        valid: np.ndarray,
+        orientations: np.ndarray | None,
+        orientation_ok: np.ndarray | None,
+        rotations: np.ndarray,
+        ok: np.ndarray,
+        pelvis: np.ndarray,
+    ) -> None:
         """``rn_solve_poses`` on contiguous arrays (masks as uint8 views)."""
         ffi = self.ffi
         self.call(
@@ -101,8 +110,9 @@ class NativePlan:
             ffi.from_buffer("double[]", pelvis),
         )  # fmt: skip
 
-    def call(self, frames, positions, valid, orientations, orientation_ok, rotations, ok, pelvis):
+    def call(self, frames: int, *pointers: Any) -> None:
         """``rn_solve_poses`` on C pointers (the per-frame path keeps its pointers)."""
+        positions, valid, orientations, orientation_ok, rotations, ok, pelvis = pointers
         rows, row_data, ends, virtual, offsets, pairs, config, mid = self._args
         n_rows, n_ends, n_virtual, n_all = self.counts
         self.lib.rn_solve_poses(
@@ -172,7 +182,13 @@ class NativeSteps(FrameSteps):
         )  # fmt: skip
         return self._valid
 
-    def solve_frame(self, plan: Plan, valid: np.ndarray, orientations=None, orientation_ok=None):
+    def solve_frame(
+        self,
+        plan: Plan,
+        valid: np.ndarray,
+        orientations: np.ndarray | None = None,
+        orientation_ok: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         native = self._native_plan(plan)
         if valid is not self._valid:
             np.copyto(self._valid, valid)
@@ -199,7 +215,14 @@ class NativeSteps(FrameSteps):
         self.lib.rn_hold_rotations(rot_ptr, ok_ptr, t, self.hold_time, *self._state_ptrs[2:])
         return rotations
 
-    def solve_poses(self, plan, positions, valid, orientations=None, orientation_ok=None):
+    def solve_poses(
+        self,
+        plan: Plan,
+        positions: np.ndarray,
+        valid: np.ndarray,
+        orientations: np.ndarray | None = None,
+        orientation_ok: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         f = positions.shape[0]
         rot = np.empty((f, JOINT_COUNT, 4))
         ok = np.empty((f, JOINT_COUNT), dtype=bool)
@@ -214,7 +237,9 @@ class NativeSteps(FrameSteps):
         )  # fmt: skip
         return rot, ok, pelvis
 
-    def frames_input(self, sdk, confidence, times):
+    def frames_input(
+        self, sdk: np.ndarray, confidence: np.ndarray | None, times: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         ffi = self.ffi
         f, n = sdk.shape[:2]
         pos = np.empty((f, JOINT_COUNT, 3))
@@ -232,7 +257,9 @@ class NativeSteps(FrameSteps):
         )  # fmt: skip
         return pos, valid
 
-    def frames_hold_rotations(self, rotations, ok, times):
+    def frames_hold_rotations(
+        self, rotations: np.ndarray, ok: np.ndarray, times: np.ndarray
+    ) -> np.ndarray:
         if not _contiguous(rotations):
             rotations[...] = self.frames_hold_rotations(np.ascontiguousarray(rotations), ok, times)
             return rotations
