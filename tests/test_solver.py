@@ -281,6 +281,7 @@ ENGINE_CONFIGS = {
     "default chain": {},  # bone lengths, One Euro, the limits table
     "no filters, no limits": dict(filters=(), limits=False),
     "original filters, limits": dict(filters="original"),
+    "root form": dict(frame="root"),  # the original's form: numpy geometry, engine's hold
 }
 
 
@@ -309,6 +310,7 @@ ENGINE_CASES = [
       for config in ("default chain", "no filters, no limits")),
     ("nite2", True, "default chain"), ("kinect_v2", True, "default chain"),
     ("nite2", False, "original filters, limits"), ("kinect_v2", False, "original filters, limits"),
+    ("nite2", False, "root form"), ("kinect_v1", False, "root form"),
 ]  # fmt: skip
 
 
