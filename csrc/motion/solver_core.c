@@ -1,4 +1,5 @@
-/* Motion-solver kernels: see solver_core.h. Mirrors rinions/solver.py step by step. */
+/* Motion-solver kernels: see solver_core.h. Mirrors rinions/motion/geometry.py and
+ * frame_steps.py step by step. */
 #include "solver_core.h"
 
 #include <math.h>

@@ -1,8 +1,9 @@
-/* Motion-solver kernels for rinions/solver.py and rinions/limits.py.
+/* Motion-solver kernels; their one Python caller is rinions/motion/solver_native.py.
  *
  * Plain C99 math, no Python. The per-frame geometry (aim bones, twist sources, hinges)
- * is described by the plan tables that rinions.solver.build_plan makes; the Python module
- * keeps a numpy implementation of exactly the same steps, and the tests check both agree.
+ * is described by the plan tables that rinions.motion.plan.build_plan makes; the pure-Python
+ * reference of every kernel lives in rinions/motion (geometry, frame_steps, filters, limits)
+ * and the tests compare both, value by value.
  * Quaternions are x, y, z, w; positions (34, 3) SL frame; arrays are C-contiguous doubles.
  */
 #ifndef RINIONS_SOLVER_CORE_H
@@ -37,7 +38,7 @@ void rn_limit_rotations(int frames, double *rotations,
                         const uint8_t *enabled, const int32_t *orders,
                         const double *low, const double *high, double keep_tol);
 
-/* One Euro filter (rinions.filters.OneEuro, least-squares speed form) over `frames`
+/* One Euro filter (rinions.motion.filters.OneEuro, least-squares speed form) over `frames`
  * frames of (34, 3) positions in place. valid (F, 34); times (F). State kept by the caller:
  * x (34, 3) last outputs, t (34) their times (NaN: none), ring (window, 34, 3) raw samples,
  * ring_t (window, 34) their times (NaN: empty), head (1) newest ring slot. */
@@ -45,9 +46,9 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
                  double *x, double *t, double *ring, double *ring_t, int32_t *head,
                  int window, double min_cutoff, double beta, double deadband);
 
-/* Per-frame input step of rinions.solver.Solver.solve: SDK positions (n, 3) -> SL frame
- * (row vector times to_sl (3, 3)) scattered to the 34 joints (src[k] -> dst[k]), the
- * confidence threshold (confidence NULL: all seen; a NaN position is never seen), and
+/* Per-frame input step (rinions.motion.frame_steps.FrameSteps.frame_input): SDK positions
+ * (n, 3) -> SL frame (row vector times to_sl (3, 3)) scattered to the 34 joints
+ * (src[k] -> dst[k]), the confidence threshold (confidence NULL: all seen; a NaN position is never seen), and
  * hold-last: a joint not seen keeps its last position for hold_time seconds. Updates
  * held (34, 3) / held_time (34); writes positions (34, 3) (0 where invalid) and
  * valid (34). Returns 1 when every measured joint was seen. */
@@ -61,7 +62,7 @@ int rn_frame_input(const double *sdk, const double *confidence, const double *to
 void rn_hold_rotations(double *rotations, const uint8_t *ok, double now, double hold_time,
                        double *held, double *held_time);
 
-/* Bone-length plausibility (rinions.filters.BoneLengthCheck) for one frame: bone k runs
+/* Bone-length plausibility (rinions.motion.filters.BoneLengthCheck) for one frame: bone k runs
  * from joint a[k] to b[k]; when both ends are valid its length (written to lengths, or -1)
  * must lie in [lo[k], hi[k]], otherwise the joints of below[k] (n_bones, 34) are
  * invalidated. Returns the number of implausible bones. */
