@@ -48,8 +48,9 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
 
 /* Per-frame input step (rinions.motion.frame_steps.FrameSteps.frame_input): SDK positions
  * (n, 3) -> SL frame (row vector times to_sl (3, 3)) scattered to the 34 joints
- * (src[k] -> dst[k]), the confidence threshold (confidence NULL: all seen; a NaN position is never seen), and
- * hold-last: a joint not seen keeps its last position for hold_time seconds. Updates
+ * (src[k] -> dst[k]), the confidence threshold (confidence NULL: all seen; a NaN
+ * position is never seen), and hold-last: a joint not seen keeps its last position for
+ * hold_time seconds. Updates
  * held (34, 3) / held_time (34); writes positions (34, 3) (0 where invalid) and
  * valid (34). Returns 1 when every measured joint was seen. */
 int rn_frame_input(const double *sdk, const double *confidence, const double *to_sl,
