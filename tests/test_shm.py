@@ -302,7 +302,9 @@ def test_a_new_channel_holds_its_first_frame_before_the_index_names_it(shm_prefi
     uuid = uuid_n(7)
     frame = sample_frame(6.0)
     stop = threading.Event()
-    releases = [0]  # bumped before every release: an empty read during one does not count
+    # releases started and finished: a read that overlaps a release (one in progress when the
+    # watcher looked the UUID up, or one started before it read) may see the cleared channel
+    releases = [0, 0]
     empty_hits: list[int] = []
     found_hits: list[int] = []
     with SegmentSet(shm_prefix) as shm, SegmentSet(shm_prefix, writable=False) as reader:
@@ -310,6 +312,8 @@ def test_a_new_channel_holds_its_first_frame_before_the_index_names_it(shm_prefi
         def watch() -> None:
             while not stop.is_set():
                 before = releases[0]
+                if releases[1] != before:
+                    continue  # a release is under way
                 channel = reader.find_channel(uuid)
                 if channel is not None:
                     found_hits.append(channel)
@@ -332,6 +336,7 @@ def test_a_new_channel_holds_its_first_frame_before_the_index_names_it(shm_prefi
                 assert shm.allocate_channel(uuid, frame) == channel  # existing: same channel
                 releases[0] += 1
                 shm.release_uuid(uuid)
+                releases[1] += 1
                 rounds += 1
                 if rounds % 500 == 0:
                     time.sleep(0.001)  # hand the GIL over even where C calls keep it
