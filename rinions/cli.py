@@ -20,7 +20,7 @@ from rinions import __version__, config
 from rinions.errors import ConfigError, RinionsError
 
 PROG = "rinions"
-SUBCOMMANDS = ("run", "relay", "monitor", "drivers", "devices", "target-bvh", "config")
+SUBCOMMANDS = ("run", "relay", "monitor", "drivers", "devices", "target-bvh", "config", "netem")
 OWN_LOGGING = ("relay",)  #: commands that set up logging themselves (log files, -d)
 
 DESCRIPTION = """\
@@ -228,6 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
         "replaces with live data. Upload it, play it, and give its UUID to --uuid.",
     )
     _attach_delegate(target, "rinions.files.target")
+
+    netem = sub.add_parser(
+        "netem", help="rehearse a distant connection: delay, jitter and loss in front of a relay",
+    )
+    _attach_delegate(netem, "rinions.net.netem.command")
 
     cfg = sub.add_parser("config", help="show the effective configuration",
                          description="Configuration commands.")
