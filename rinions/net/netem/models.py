@@ -92,8 +92,8 @@ class LinkConfig:
             )
         if self.rate_burst < 1:
             raise InvalidSetting("rate_burst", f"must be at least 1 byte, not {self.rate_burst}")
-        if self.loss_burst is not None:
-            shortest = 1.0 / (1.0 - self.loss) if self.loss < 1 else math.inf
+        if self.loss_burst is not None and self.loss < 1:  # at loss 1 every burst is endless
+            shortest = 1.0 / (1.0 - self.loss)
             if not (math.isfinite(self.loss_burst) and self.loss_burst >= shortest - 1e-12):
                 raise InvalidSetting(
                     "loss_burst",
