@@ -293,7 +293,8 @@ def test_a_seed_replays_exactly(seed):
 
 
 def test_any_object_travels_with_its_size():
-    link = Link(LinkConfig(rate_kbps=8, rate_burst=1), random.Random(0))  # 1000 bytes/s
+    config = LinkConfig(rate_kbps=8, rate_burst=1, queue_ms=1000)  # 1000 bytes/s
+    link = Link(config, random.Random(0))
     item = ("socket", b"payload", ("host", 1))
     assert link.push(0.0, item, 500) == [(0.0, item)]  # a full bucket passes one datagram
     assert link.push(0.0, item, 500) == [(pytest.approx(0.5), item)]  # by its size, not len
