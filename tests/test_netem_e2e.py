@@ -14,8 +14,7 @@ import subprocess
 import sys
 
 import pytest
-
-from tests.test_e2e import (
+from test_e2e import (
     ROOT,
     UUID_A,
     UUID_B,
