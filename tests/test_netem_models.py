@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from rinions.errors import ConfigError
 from rinions.net.netem.models import (
     JITTER_DISTS,
+    PARETO_FLOOR,
     REORDER_GAP_S,
     InvalidSetting,
     Link,
@@ -128,7 +129,7 @@ def test_jitter_is_a_standard_deviation_around_the_delay(dist):
     mean, sd = statistics.fmean(values), statistics.pstdev(values)
     assert abs(mean - 0.100) < 4.5 * 0.010 / math.sqrt(n)
     # sd of a sample sd: normal ~ sd/sqrt(2n); the heavy-tailed Pareto needs more room
-    assert sd == pytest.approx(0.010, rel=0.03 if dist != "pareto" else 0.12)
+    assert sd == pytest.approx(0.010, rel=0.03 if dist != "pareto" else 0.08)
 
 
 def test_distribution_shapes():
@@ -141,7 +142,8 @@ def test_distribution_shapes():
     assert min(uniform) < 0.050 - 0.95 * half_width  # it fills its support
     pareto = delays(LinkConfig(delay_ms=50, jitter_ms=10, jitter_dist="pareto",
                                jitter_reorders=True), n)  # fmt: skip
-    floor = 0.050 - 0.010 * 0.5 / math.sqrt(0.75)
+    floor = 0.050 + 0.010 * PARETO_FLOOR
+    assert abs(PARETO_FLOOR + 0.7746) < 1e-4  # -(mean - 1) / sd of a shape-5 Pareto
     assert min(pareto) >= floor - 1e-12
     assert statistics.median(pareto) < 0.050  # skewed: most early, a long late tail
     assert max(pareto) > 0.050 + 4 * 0.010

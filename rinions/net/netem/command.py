@@ -47,7 +47,7 @@ models (in this order):
              on arrival (tail drop).
   delay      --delay-ms D plus jitter: --jitter-ms J is the STANDARD DEVIATION of the
              delay for every --jitter-dist: normal; uniform (half-width 1.73 x J); pareto
-             (shape 3, zero mean: at least D - 0.58 J, a long tail of late datagrams, like
+             (shape 5, zero mean: at least D - 0.77 J, a long tail of late datagrams, like
              Wi-Fi retries). Delays below 0 are cut to 0. Jitter KEEPS ORDER by default (a
              datagram never leaves before the one ahead, like a queue; with J comparable to
              the datagram spacing the mean rises and the spread narrows a little);

@@ -21,8 +21,8 @@ Stages, in the order a datagram meets them:
    ``queue_ms`` is dropped on arrival (tail drop, counted as ``overflow``).
 4. **Delay and jitter.** ``delay_ms`` plus ``jitter_ms`` times a draw of zero mean and
    unit variance: ``jitter_ms`` is the **standard deviation** for every distribution.
-   ``normal``; ``uniform`` (half-width sqrt(3) x jitter); ``pareto`` (shape 3, shifted to
-   zero mean: as low as -0.58 x jitter, a long tail of late datagrams, like Wi-Fi
+   ``normal``; ``uniform`` (half-width sqrt(3) x jitter); ``pareto`` (shape 5, shifted to
+   zero mean: as low as -0.77 x jitter, a long tail of late datagrams, like Wi-Fi
    retries). A delay below 0 is cut to 0. By default delays **keep order**: a datagram
    never leaves before the one ahead of it (a queue), which raises the mean and narrows
    the spread a little when the jitter is comparable to the datagram spacing;
@@ -46,9 +46,10 @@ __all__ = ["JITTER_DISTS", "InvalidSetting", "Link", "LinkConfig", "LinkStats", 
 
 JITTER_DISTS: tuple[str, ...] = ("normal", "uniform", "pareto")
 _SQRT3 = math.sqrt(3.0)
-_PARETO_SHAPE = 3.0
-_PARETO_MEAN = _PARETO_SHAPE / (_PARETO_SHAPE - 1.0)  # 1.5 for x_m = 1
+_PARETO_SHAPE = 5.0  #: a long tail whose sample spread still settles (4th moment finite)
+_PARETO_MEAN = _PARETO_SHAPE / (_PARETO_SHAPE - 1.0)  # for x_m = 1
 _PARETO_STD = math.sqrt(_PARETO_SHAPE / ((_PARETO_SHAPE - 1.0) ** 2 * (_PARETO_SHAPE - 2.0)))
+PARETO_FLOOR = -(_PARETO_MEAN - 1.0) / _PARETO_STD  #: lowest unit draw of the pareto jitter
 REORDER_GAP_S = 1e-5  #: a held datagram leaves this long after the one that overtook it
 MAX_REORDER = 0.5  #: swap-with-next cannot hold back more than every other datagram
 
@@ -296,7 +297,7 @@ class Link:
 
 
 def replay(
-    config: LinkConfig, arrivals: list[tuple[float, bytes]], seed: int | None = 0
+    config: LinkConfig, arrivals: list[tuple[float, Any]], seed: int | str | None = 0
 ) -> tuple[list[tuple[float, bytes]], LinkStats]:
     """Run ``arrivals`` (time-sorted) through a fresh link and return every event, in send
     order, with the link's counters; the offline twin of what the proxy does."""

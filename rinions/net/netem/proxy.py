@@ -66,6 +66,12 @@ class _Counters:
     extra: dict[str, int] = field(default_factory=dict)
 
 
+def link_seed(seed: int, flow: int, direction: str) -> str:
+    """Seed of the ``direction`` link of the ``flow``-th client (0 = the first one seen), so
+    a run can be replayed offline with :func:`rinions.net.netem.models.replay`."""
+    return f"{seed}:{flow}:{direction}"
+
+
 def resolve(host: str, port: int, what: str) -> Addr:
     """IPv4 address of ``host`` as a (dotted quad, port) pair, or a NetemError."""
     try:
@@ -347,8 +353,8 @@ class NetemProxy:
         self._counters.flows += 1
         flow = _Flow(
             client, upstream,
-            Link(self._up_config, random.Random(f"{self.seed}:{index}:up")),
-            Link(self._down_config, random.Random(f"{self.seed}:{index}:down")),
+            Link(self._up_config, random.Random(link_seed(self.seed, index, "up"))),
+            Link(self._down_config, random.Random(link_seed(self.seed, index, "down"))),
             now,
         )  # fmt: skip
         with self._lock:
