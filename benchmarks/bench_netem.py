@@ -24,7 +24,7 @@ A later step adds the end-to-end rows (sender's frame -> receiver's shared memor
 motion error, largest jump, ``--playout off|auto``): :data:`CONDITIONS` and
 :func:`start_netem` are shared for that.
 
-    python benchmarks/bench_netem.py [--seconds 30] [--pps 100] [--seed 1]
+    python benchmarks/bench_netem.py [--seconds 30] [--pps 100] [--kept-pps 30] [--seed 1]
 """
 
 from __future__ import annotations
@@ -205,12 +205,17 @@ def _within(measured: float, configured: float, floor: float = 10.0) -> bool:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="per run (default 30)")
-    parser.add_argument("--pps", type=float, default=100.0, help="probe datagrams per second")
+    parser.add_argument("--pps", type=float, default=100.0,
+                        help="probe datagrams per second, --jitter-reorders runs (default 100)")
+    parser.add_argument("--kept-pps", type=float, default=30.0,
+                        help="the same for the order-kept runs (default 30: one sender's "
+                             "frame rate, whose spacing shapes the delays)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--only", help="run the conditions whose name contains this")
     args = parser.parse_args()
-    print(f"rinions netem accuracy on loopback: {args.pps:g} datagrams/s of {SIZE} bytes, "
-          f"{args.seconds:g} s per run, seed {args.seed}, load {os.getloadavg()[0]:.2f}")
+    print(f"rinions netem accuracy on loopback: {args.pps:g} ('free') and {args.kept_pps:g} "
+          f"('kept') datagrams/s of {SIZE} bytes, {args.seconds:g} s per run, seed {args.seed}, "
+          f"load {os.getloadavg()[0]:.2f}")
     print("  delay and sd in ms (configured / measured); loss and reorder in % "
           "(configured / model / measured); error = |measured - model| per datagram, ms")
     head = (f"  {'condition':46} {'order':5} {'delay':>13} {'sd':>11} {'loss %':>15} "
@@ -221,7 +226,8 @@ def main() -> None:
         if args.only and args.only not in cond.name:
             continue
         for free in (True, False):
-            run = probe(cond.link, args.seconds, args.pps, args.seed, free)
+            pps = args.pps if free else args.kept_pps
+            run = probe(cond.link, args.seconds, pps, args.seed, free)
             f = figures(cond.link, run, args.seed, free)
             d, j = cond.link.get("delay_ms", 0.0), cond.link.get("jitter_ms", 0.0)
             loss, burst = cond.link.get("loss", 0.0), cond.link.get("loss_burst", 0.0)
