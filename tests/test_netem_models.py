@@ -79,10 +79,10 @@ def test_independent_loss_has_the_configured_rate(loss, seed):
 @given(loss=st.floats(0.01, 0.2), extra=st.floats(0.0, 6.0), seed=st.integers(0, 2**32))
 def test_gilbert_loss_has_the_configured_rate_and_mean_burst(loss, extra, seed):
     burst = 1 / (1 - loss) + extra
-    n = 60000
+    n = int(max(20000, 500 * burst / loss))  # about 500 bursts
     pattern = loss_pattern(loss, burst, n, seed)
     runs = bursts(pattern)
-    assert len(runs) > 100
+    assert len(runs) > 250
     # burst lengths are geometric with mean b: standard error of the mean ~ sqrt(b(b-1)/k)
     se_burst = math.sqrt(burst * max(burst - 1, 0.05) / len(runs))
     assert abs(statistics.fmean(runs) - burst) < 4.5 * se_burst
