@@ -212,6 +212,8 @@ def main() -> None:
                              "frame rate, whose spacing shapes the delays)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--only", help="run the conditions whose name contains this")
+    parser.add_argument("--e2e-seconds", type=float, default=30.0,
+                        help="end-to-end run per condition (0: skip; default 30)")
     args = parser.parse_args()
     print(f"rinions netem accuracy on loopback: {args.pps:g} ('free') and {args.kept_pps:g} "
           f"('kept') datagrams/s of {SIZE} bytes, {args.seconds:g} s per run, seed {args.seed}, "
@@ -252,6 +254,46 @@ def main() -> None:
     print("  'free': --jitter-reorders, measured vs configured; 'kept': the default (order "
           "kept), measured vs the model; loss: measured = model, datagram by datagram")
     print(f"  target (proxy within 10%): {'met' if all(verdicts) else 'NOT met'}")
+    if args.e2e_seconds > 0:
+        end_to_end(args)
+
+
+def _free_range(count: int) -> tuple[int, int]:
+    for base in range(47200, 60000, count):
+        socks = []
+        try:
+            for port in range(base, base + count):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(sock)
+                sock.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        finally:
+            for sock in socks:
+                sock.close()
+        return base, base + count - 1
+    raise SystemExit("no free UDP port range for the relay")
+
+
+def end_to_end(args: argparse.Namespace) -> None:
+    """Sender behind the proxy -> relay -> receiver's shared memory (benchmarks/netem_e2e.py)."""
+    import netem_e2e
+
+    print(f"end to end: sender ({netem_e2e.FPS:g} fps, turning {netem_e2e.SPEED_DEG:g} deg/s) "
+          f"behind rinions netem -> relay -> receiver's shared memory, {args.e2e_seconds:g} s "
+          f"per row, load {os.getloadavg()[0]:.2f}")
+    print(f"  {'condition':46} {'playout':7} {'p50 ms':>7} {'p99 ms':>7} {'stalls/min':>10} "
+          f"{'error deg':>9} {'jump deg':>8} {'own step':>8} {'shown':>11}")
+    for cond in CONDITIONS:
+        if args.only and args.only not in cond.name:
+            continue
+        for playout in ("off",):  # "auto" when the client has its playout buffer
+            f = netem_e2e.run(start_netem, cond.link, args.e2e_seconds, args.seed,
+                              _free_range(20), playout)  # fmt: skip
+            print(f"  {cond.name:46} {playout:7} {f['p50']:7.1f} {f['p99']:7.1f} "
+                  f"{f['stalls_min']:10.1f} {f['error']:9.2f} {f['jump']:8.1f} "
+                  f"{f['own_step']:8.1f} {f.get('shown', 0):5d}/{f.get('sent', 0):<5d}",
+                  flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
