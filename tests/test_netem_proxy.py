@@ -90,6 +90,21 @@ def test_loss_and_duplication_count_per_direction():
         assert [server.recvfrom(100)[0] for _ in range(2)] == [b"twice", b"twice"]
 
 
+def test_a_datagram_held_for_reordering_leaves_when_nobody_overtakes_it():
+    server, client = udp(), udp()
+    up = LinkConfig(reorder=0.3, reorder_hold_ms=30)  # holds 3 in 7 of the lone ones
+    with server, client, proxy_to(server, up, LinkConfig()) as p:
+        waits = []
+        for i in range(12):  # one at a time: nothing can overtake a held one
+            sent = time.monotonic()
+            client.sendto(b"%d" % i, p.address)
+            assert server.recvfrom(100)[0] == b"%d" % i
+            waits.append(time.monotonic() - sent)
+        held = [w for w in waits if w >= 0.030]
+        assert held and len(held) < len(waits)  # the seed holds some, not all
+        assert p.stats()["up"]["reordered"] == 0  # released on time, still in order
+
+
 def test_a_datagram_from_a_stranger_to_an_upstream_socket_is_dropped():
     server, client, stranger = udp(), udp(0.3), udp()
     with server, client, stranger, proxy_to(server, LinkConfig(), LinkConfig()) as p:

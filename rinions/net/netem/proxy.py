@@ -25,7 +25,8 @@ import socket
 import struct
 import threading
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from rinions.errors import RinionsError
 from rinions.formats import HDR_OFF_PORT, HEADER_SIZE, Command, Reply
@@ -63,7 +64,6 @@ class _Counters:
     send_errors: int = 0
     flows: int = 0
     late_us_max: float = 0.0  #: worst lateness of a send against its scheduled time
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 def link_seed(seed: int, flow: int, direction: str) -> str:
@@ -109,7 +109,7 @@ class NetemProxy:
         seed: int | None = None,
         rewrite_login: bool = True,
         spin_s: float = SPIN_S,
-        clock=time.monotonic,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._target = resolve(target[0], target[1], "--to")
         self._up_config, self._down_config = up, down
