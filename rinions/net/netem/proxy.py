@@ -132,9 +132,13 @@ class NetemProxy:
         self._wake_r.setblocking(False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
         self._buf = bytearray(MAX_DATAGRAM)
-        listen_ip = resolve(listen[0], listen[1], "--listen")
-        self._host = listen_ip[0]
-        self._add_listener(listen_ip, self._target, "--listen")
+        try:
+            listen_ip = resolve(listen[0], listen[1], "--listen")
+            self._host = listen_ip[0]
+            self._add_listener(listen_ip, self._target, "--listen")
+        except NetemError:
+            self._close_all()
+            raise
 
     # -- public ---------------------------------------------------------------------------
 
