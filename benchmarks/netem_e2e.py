@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from rinions.errors import ShmBusy
 from rinions.formats import VIEWER_JOINT_NUMBERS, Flag
 from rinions.frame import PoseFrame
 from rinions.net.client.network_client import ClientConfig, NetworkClient
@@ -114,34 +115,51 @@ def run(start_netem, link: dict, seconds: float, seed: int, ports: tuple[int, in
         raise ValueError("today's client has no playout buffer: only playout='off'")
     ctx = mp.get_context("spawn")
     ready, stop, results, rstop = ctx.Queue(), ctx.Event(), ctx.Queue(), ctx.Event()
-    relay = ctx.Process(target=_relay_main, args=(ready, stop, ports))
-    relay.start()
-    login = ready.get(timeout=30)
-    netem, proxy_port = start_netem(("127.0.0.1", login), link, seed, direction="up")
-    prefix = f"nsr{os.getpid()}_"
-    receiver = ctx.Process(target=_receiver_main, args=(login, prefix, rstop))
-    receiver.start()
-    start_at = time.time() + 3.0
-    sender = ctx.Process(target=_sender_main, args=(proxy_port, seconds, start_at, results))
-    sender.start()
+    relay = ctx.Process(target=_relay_main, args=(ready, stop, ports), daemon=True)
+    procs = [relay]
+    netem = None
+    try:
+        relay.start()
+        login = ready.get(timeout=30)
+        netem, proxy_port = start_netem(("127.0.0.1", login), link, seed, direction="up")
+        prefix = f"nsr{os.getpid()}_"
+        receiver = ctx.Process(target=_receiver_main, args=(login, prefix, rstop), daemon=True)
+        receiver.start()
+        start_at = time.time() + 3.0
+        sender = ctx.Process(target=_sender_main, args=(proxy_port, seconds, start_at, results),
+                             daemon=True)  # fmt: skip
+        sender.start()
+        procs += [receiver, sender]
+        time.sleep(1.0)
+        reads = _watch(prefix, start_at + seconds + 1.0)
+        sent = results.get(timeout=60)
+    finally:
+        rstop.set()
+        stop.set()
+        for proc in reversed(procs):
+            proc.join(30)
+            if proc.is_alive():
+                proc.terminate()
+        if netem is not None:
+            netem.terminate()
+            netem.wait(15)
+    return figures(sent, reads)
+
+
+def _watch(prefix: str, end: float) -> list[tuple[float, float, np.ndarray]]:
+    """Read the sender's channel as the viewer does, about every millisecond, until ``end``."""
     reads: list[tuple[float, float, np.ndarray]] = []
-    time.sleep(1.0)
     with ViewerReader(prefix) as viewer:
-        end = start_at + seconds + 1.0
         while time.time() < end:
-            shown = viewer.read(SENDER)
+            try:
+                shown = viewer.read(SENDER)
+            except ShmBusy:  # the writer was mid-frame on every retry: read again
+                shown = None
             if shown is not None:
                 reads.append((time.monotonic(), float(shown.positions[0, 0]),
                               shown.rotations[1].copy()))  # fmt: skip
             time.sleep(0.001)
-    sent = results.get(timeout=60)
-    rstop.set()
-    stop.set()
-    for proc in (sender, receiver, relay):
-        proc.join(30)
-    netem.terminate()
-    netem.wait(15)
-    return figures(sent, reads)
+    return reads
 
 
 def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> dict:
