@@ -237,3 +237,12 @@ def test_the_command_runs_and_stops_on_sigterm(tmp_path):
             _, rest = proc.communicate(timeout=15)
         assert proc.returncode == 0, rest
         assert "stopped" in rest and '"received": 1' in rest and "Traceback" not in rest
+
+
+def test_help_defines_the_models(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["netem", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for fact in ("STANDARD DEVIATION", "KEEPS ORDER", "--jitter-reorders", "Gilbert-Elliott",
+                 "mean B", "tail drop", "--up-X and --down-X", "--seed"):
+        assert fact in text, fact
