@@ -51,7 +51,7 @@ RUN_SECTIONS: dict[str, tuple[str, ...]] = {
     "motion processing": ("filter", "window", "min_cutoff", "beta", "rotation_smoothing",
                           "bone_lengths", "confidence", "hold", "canceller", "limits",
                           "frame", "fps"),
-    "running": ("record", "record_names", "seconds", "quiet", "json_status", "shm_prefix",
+    "running": ("record", "record_names", "seconds", "quiet", "json_status", "engine", "shm_prefix",
                 "client_port", "keepalive", "max_kbps"),
 }  # fmt: skip
 

@@ -332,6 +332,10 @@ class RunConfig:
     json_status: str | None = _option(None, _optional(_output_file),
                                       "append the status figures as JSON lines to FILE",
                                       metavar="FILE")
+    engine: str = _option("auto", _choice(("auto", "c", "python")),
+                          "implementation of the solver, wire codec and receive path: auto (C "
+                          "where built), c, or python (the pure-Python reference: same results, "
+                          "slower)", metavar="auto|c|python")
     shm_prefix: str = _option("", _shm_prefix,
                               "shared-memory name prefix (empty = the viewer's names)",
                               metavar="PREFIX")

@@ -113,6 +113,7 @@ def make_solver(cfg: RunConfig, joint_set: str) -> Any:
         limits=joint_limits(cfg.limits),
         confidence=cfg.confidence,
         hold_time=cfg.hold,
+        engine=cfg.engine,
     )
 
 
@@ -406,7 +407,7 @@ def run(effective: Effective) -> int:
 def _network_client(cfg: RunConfig, shm: Any) -> Any:
     from rinions.net.client.network_client import NetworkClient
 
-    return NetworkClient(client_config(cfg), shm)
+    return NetworkClient(client_config(cfg), shm, engine=cfg.engine)
 
 
 def recording_summary(recorder: Any) -> str:

@@ -105,7 +105,11 @@ def stop(proc: subprocess.Popen) -> int:
 
 
 @pytest.mark.slow
-def test_two_runs_see_each_other_through_a_relay(tmp_path, shm_prefix):
+@pytest.mark.parametrize("engine", ["auto", "python"])
+def test_two_runs_see_each_other_through_a_relay(tmp_path, shm_prefix, engine):
+    """Real processes; with engine "python" every concern but shared memory (the solver with
+    its filters and limits, the wire codec, the client's receive path) runs its pure-Python
+    reference, end to end."""
     login, *data = free_udp_ports(4)
     relay_log, a_log, b_log = (tmp_path / n for n in ("relay.log", "a.log", "b.log"))
     logs = [relay_log, a_log, b_log]
@@ -116,7 +120,8 @@ def test_two_runs_see_each_other_through_a_relay(tmp_path, shm_prefix):
         time.sleep(0.5)
         prefix_a, prefix_b = shm_prefix + "a", shm_prefix + "b"
         common = ["run", "--driver", "synthetic", "--relay", f"127.0.0.1:{login}",
-                  "--group", GROUP, "--client-port", "0", "--quiet", "--seconds", "60"]
+                  "--group", GROUP, "--client-port", "0", "--quiet", "--seconds", "60",
+                  "--engine", engine]
         run_a = spawn(*common, "--uuid", UUID_A, prefix=prefix_a, log=a_log)
         run_b = spawn(*common, "--uuid", UUID_B, prefix=prefix_b, log=b_log)
         procs += [run_a, run_b]
