@@ -20,7 +20,7 @@ from rinions import __version__, config
 from rinions.errors import ConfigError, RinionsError
 
 PROG = "rinions"
-SUBCOMMANDS = ("run", "relay", "monitor", "drivers", "devices", "target-bvh", "config")
+SUBCOMMANDS = ("run", "relay", "monitor", "view", "drivers", "devices", "target-bvh", "config")
 OWN_LOGGING = ("relay",)  #: commands that set up logging themselves (log files, -d)
 
 DESCRIPTION = """\
@@ -34,6 +34,7 @@ EPILOG = """\
 first steps:
   rinions                         play the bundled demo motion into shared memory
   rinions monitor                 watch what the viewer would read (in another terminal)
+  rinions view --open             see every channel as a 3D skeleton in the browser
   rinions devices                 which sensors and SDKs this machine has
   rinions --driver openni2 --uuid YOUR-ANIMATION-UUID
                                   drive your avatar from an Xtion / Kinect via OpenNI2
@@ -204,6 +205,15 @@ def build_parser() -> argparse.ArgumentParser:
     monitor.add_argument("--window", type=float, default=0.3, metavar="S",
                          help="with --once: how long to watch for updates (default: 0.3)")
     monitor.set_defaults(handler=_cmd_monitor)
+
+    view = sub.add_parser(
+        "view",
+        help="a live 3D view of every channel in the browser",
+        description="Serve a page on this machine that draws every shared-memory channel as a "
+        "3D skeleton, live, with UUID, age, rate and (when a client publishes them) delay and "
+        "drops. Read-only; listens on 127.0.0.1 unless --host says otherwise.",
+    )
+    _attach_delegate(view, "rinions.view")
 
     drivers = sub.add_parser(
         "drivers", help="list input drivers (built-in and plugins) and whether each can run",

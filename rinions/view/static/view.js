@@ -1,0 +1,343 @@
+// rinions view: every shared-memory channel as the SL default skeleton, live.
+//
+// The server sends a "hello" (the skeleton: names, parents, rest offsets, metres, SL frame
+// +x forward, +y left, +z up) and then "frame" messages (per channel: UUID, the 19 viewer
+// joints' parent-relative quaternions x y z w, the root position offset). Forward kinematics
+// here is the viewer's and rinions.motion.skeleton's: world rotation W = W_parent * local,
+// position P = P_parent + W_parent * offset, root at its rest offset + the channel's position.
+// The scene keeps the SL frame (camera up = +z). For tests the page exposes what it drew:
+// window.__rinionsJoints[channel] = {names, positions (avatar frame, read back from the
+// rendered instance matrices), input}, window.__rinionsStats = {fps, messages, ...}.
+import * as THREE from 'three';
+import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
+
+const COLOURS = { left: 0x4da3ff, right: 0xff6a4d, centre: 0xd8d8d8 };
+const COLUMNS = 6, SPACING_Y = 1.1, SPACING_X = 1.8;
+const JOINT_RADIUS = 0.03, BONE_RADIUS = 0.016;
+
+const container = document.getElementById('scene');
+const tbody = document.querySelector('#channels tbody');
+const banner = document.getElementById('banner');
+const footer = document.getElementById('footer');
+const overlayBox = document.getElementById('overlay');
+
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+renderer.setSize(window.innerWidth, window.innerHeight);
+container.appendChild(renderer.domElement);
+
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x16181d);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 2.2));
+const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+sun.position.set(3, 2, 5);
+scene.add(sun);
+scene.add(floorGrid(20, 0.5));
+
+// The floor (z = 0) as lines in the XY plane: every metre brighter, the axes brightest.
+function floorGrid(half, step) {
+  const points = { axis: [], metre: [], minor: [] };
+  const n = Math.round(half / step);
+  for (let i = -n; i <= n; i++) {
+    const t = i * step;
+    const kind = i === 0 ? 'axis' : (i * step) % 1 === 0 ? 'metre' : 'minor';
+    points[kind].push(-half, t, 0, half, t, 0, t, -half, 0, t, half, 0);
+  }
+  const group = new THREE.Group();
+  const colours = { axis: 0x6a717e, metre: 0x3e434d, minor: 0x2a2e36 };
+  for (const kind of Object.keys(points)) {
+    const geometry = new THREE.BufferGeometry();
+    geometry.setAttribute('position', new THREE.Float32BufferAttribute(points[kind], 3));
+    group.add(new THREE.LineSegments(geometry, new THREE.LineBasicMaterial({ color: colours[kind] })));
+  }
+  return group;
+}
+
+const camera = new THREE.PerspectiveCamera(45, window.innerWidth / window.innerHeight, 0.05, 200);
+camera.up.set(0, 0, 1);
+const controls = new OrbitControls(camera, renderer.domElement);
+controls.enableDamping = true;
+let userMoved = false;
+controls.addEventListener('start', () => { userMoved = true; });
+renderer.domElement.addEventListener('dblclick', () => { userMoved = false; fitCamera(); });
+
+const jointGeometry = new THREE.SphereGeometry(JOINT_RADIUS, 12, 8);
+const boneGeometry = new THREE.CylinderGeometry(BONE_RADIUS, BONE_RADIUS, 1, 8); // along +y
+
+let skeleton = null; // from the hello message
+const avatars = new Map(); // channel -> Avatar
+let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0;
+let connected = false;
+window.__rinionsJoints = {};
+window.__rinionsStats = { fps: 0, frames: 0, messages: 0, channels: 0, connected: false };
+
+function side(name) {
+  if (name.includes('Left')) return 'left';
+  if (name.includes('Right')) return 'right';
+  return 'centre';
+}
+
+function setSkeleton(s, viewerJoints) {
+  const drawn = [];
+  for (const j of s.order) if (j === s.root || s.parents[j] >= 0) drawn.push(j);
+  const bones = drawn.filter((j) => s.parents[j] >= 0);
+  skeleton = {
+    ...s,
+    drawn,
+    bones,
+    viewerJoints,
+    offsets: s.offsets.map((o) => new THREE.Vector3(o[0], o[1], o[2])),
+  };
+  for (const avatar of avatars.values()) avatar.dispose();
+  avatars.clear();
+}
+
+class Avatar {
+  constructor(channel) {
+    this.channel = channel;
+    this.group = new THREE.Group();
+    const s = skeleton;
+    this.materials = [];
+    const material = () => {
+      const m = new THREE.MeshLambertMaterial({ color: 0xffffff, transparent: true, opacity: 1 });
+      this.materials.push(m);
+      return m;
+    };
+    this.joints = new THREE.InstancedMesh(jointGeometry, material(), s.drawn.length);
+    this.bones = new THREE.InstancedMesh(boneGeometry, material(), s.bones.length);
+    for (const mesh of [this.joints, this.bones]) {
+      mesh.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
+      mesh.frustumCulled = false;
+    }
+    const colour = new THREE.Color();
+    s.drawn.forEach((j, i) => this.joints.setColorAt(i, colour.setHex(COLOURS[side(s.names[j])])));
+    s.bones.forEach((j, i) => this.bones.setColorAt(i, colour.setHex(COLOURS[side(s.names[j])])));
+    this.group.add(this.joints, this.bones);
+    this.labelCanvas = document.createElement('canvas');
+    this.labelCanvas.width = 256;
+    this.labelCanvas.height = 64;
+    this.labelTexture = new THREE.CanvasTexture(this.labelCanvas);
+    this.label = new THREE.Sprite(new THREE.SpriteMaterial({ map: this.labelTexture, depthTest: false }));
+    this.label.scale.set(0.6, 0.15, 1);
+    this.group.add(this.label);
+    this.labelText = null;
+    this.worldPos = s.names.map(() => new THREE.Vector3());
+    this.worldRot = s.names.map(() => new THREE.Quaternion());
+    this.local = s.names.map(() => new THREE.Quaternion());
+    scene.add(this.group);
+  }
+
+  setLabel(text, hidden) {
+    const key = text + hidden;
+    if (key === this.labelText) return;
+    this.labelText = key;
+    const g = this.labelCanvas.getContext('2d');
+    g.clearRect(0, 0, 256, 64);
+    g.font = 'bold 34px system-ui, sans-serif';
+    g.textAlign = 'center';
+    g.fillStyle = hidden ? '#ffcf5a' : '#e6e6e6';
+    g.fillText(text, 128, 44);
+    this.labelTexture.needsUpdate = true;
+    for (const m of this.materials) m.opacity = hidden ? 0.35 : 1;
+  }
+
+  // Forward kinematics of one channel, then the instance matrices the GPU draws.
+  pose(ch) {
+    const s = skeleton;
+    for (const q of this.local) q.identity();
+    s.viewerJoints.forEach((j, k) => {
+      const r = ch.rot.slice(4 * k, 4 * k + 4).map((v) => (v === null ? 0 : v));
+      const q = this.local[j].set(r[0], r[1], r[2], r[3]);
+      if (q.lengthSq() === 0) q.identity(); else q.normalize();
+    });
+    const root = ch.root.map((v) => (v === null ? 0 : v));
+    for (const j of s.order) {
+      const p = s.parents[j];
+      if (p < 0) {
+        this.worldRot[j].copy(this.local[j]);
+        this.worldPos[j].copy(s.offsets[s.root]).add(new THREE.Vector3(root[0], root[1], root[2]));
+        continue;
+      }
+      this.worldRot[j].multiplyQuaternions(this.worldRot[p], this.local[j]);
+      this.worldPos[j].copy(s.offsets[j]).applyQuaternion(this.worldRot[p]).add(this.worldPos[p]);
+    }
+    const m = new THREE.Matrix4(), one = new THREE.Vector3(1, 1, 1);
+    s.drawn.forEach((j, i) => this.joints.setMatrixAt(i, m.compose(this.worldPos[j], this.worldRot[j], one)));
+    const dir = new THREE.Vector3(), mid = new THREE.Vector3(), q = new THREE.Quaternion();
+    const yAxis = new THREE.Vector3(0, 1, 0), scale = new THREE.Vector3();
+    s.bones.forEach((j, i) => {
+      const a = this.worldPos[s.parents[j]], b = this.worldPos[j];
+      dir.subVectors(b, a);
+      const length = dir.length();
+      mid.addVectors(a, b).multiplyScalar(0.5);
+      q.setFromUnitVectors(yAxis, length > 0 ? dir.divideScalar(length) : yAxis);
+      scale.set(1, Math.max(length, 1e-6), 1);
+      this.bones.setMatrixAt(i, m.compose(mid, q, scale));
+    });
+    this.joints.instanceMatrix.needsUpdate = true;
+    this.bones.instanceMatrix.needsUpdate = true;
+    this.label.position.copy(this.worldPos[s.names.indexOf('mHead')]).add(new THREE.Vector3(0, 0, 0.35));
+    this.input = { root: ch.root, rot: ch.rot };
+  }
+
+  // What was drawn: joint centres read back from the instance matrices (avatar frame).
+  drawnJoints() {
+    const m = new THREE.Matrix4(), v = new THREE.Vector3();
+    const positions = skeleton.drawn.map((j, i) => {
+      this.joints.getMatrixAt(i, m);
+      v.setFromMatrixPosition(m);
+      return [v.x, v.y, v.z];
+    });
+    return { names: skeleton.drawn.map((j) => skeleton.names[j]), positions, input: this.input };
+  }
+
+  dispose() {
+    scene.remove(this.group);
+    this.joints.dispose();
+    this.bones.dispose();
+    for (const m of this.materials) m.dispose();
+    this.label.material.dispose();
+    this.labelTexture.dispose();
+  }
+}
+
+function layout(channels) {
+  const overlay = overlayBox.checked;
+  const n = channels.length, cols = Math.min(COLUMNS, Math.max(n, 1));
+  channels.forEach((ch, i) => {
+    const avatar = avatars.get(ch.channel);
+    if (overlay) { avatar.group.position.set(0, 0, 0); return; }
+    const col = i % cols, row = Math.floor(i / cols);
+    avatar.group.position.set(-row * SPACING_X, (col - (cols - 1) / 2) * SPACING_Y, 0);
+  });
+}
+
+function fitCamera() {
+  const n = overlayBox.checked ? 1 : Math.max(avatars.size, 1);
+  const cols = Math.min(COLUMNS, n), rows = Math.ceil(n / cols);
+  const width = cols * SPACING_Y, depth = (rows - 1) * SPACING_X;
+  const distance = Math.max(3.2, width * 1.25 + depth * 0.6);
+  const target = new THREE.Vector3(-depth / 2, 0, 0.95);
+  camera.position.set(target.x + distance, target.y + distance * 0.35, 1.3 + distance * 0.18);
+  controls.target.copy(target);
+  controls.update();
+}
+
+function fmt(value, digits, unit) {
+  return value === null || value === undefined ? '–' : `${value.toFixed(digits)}${unit}`;
+}
+
+function updateTable(frame) {
+  const rows = frame.channels.map((ch) => {
+    const st = ch.status || {};
+    const tr = document.createElement('tr');
+    tr.dataset.channel = String(ch.channel);
+    if (!ch.visible) tr.className = 'hidden';
+    const cells = [
+      String(ch.channel),
+      ch.uuid,
+      fmt(ch.age_s, 2, ' s'),
+      fmt(ch.rate_hz, 0, ' Hz'),
+      fmt(st.delay_ms, 0, ' ms'),
+      fmt(st.jitter_ms, 1, ' ms'),
+      st.drops === null || st.drops === undefined ? '–' : String(st.drops),
+    ];
+    cells.forEach((text, k) => {
+      const td = document.createElement('td');
+      td.textContent = text;
+      if (k === 1) {
+        td.className = 'uuid';
+        if (ch.hidden) {
+          const note = document.createElement('div');
+          note.className = 'note';
+          note.textContent = ch.hidden;
+          td.appendChild(note);
+        }
+      }
+      tr.appendChild(td);
+    });
+    return tr;
+  });
+  tbody.replaceChildren(...rows);
+  let text = '';
+  if (!connected) text = 'Disconnected from rinions view: retrying…';
+  else if (frame.error) text = `Cannot read shared memory: ${frame.error}`;
+  else if (!frame.running) text = `No Rinions is running: no channel in use in shared memory (prefix '${frame.prefix}').`;
+  banner.textContent = text;
+  const source = frame.status_source;
+  footer.textContent = `prefix '${frame.prefix}' · status channel ${source.state} (${source.path}) · ${window.__rinionsStats.fps.toFixed(0)} fps`;
+}
+
+function applyFrame(frame) {
+  const seen = new Set();
+  let changed = false;
+  for (const ch of frame.channels) {
+    seen.add(ch.channel);
+    let avatar = avatars.get(ch.channel);
+    if (!avatar) { avatar = new Avatar(ch.channel); avatars.set(ch.channel, avatar); changed = true; }
+    avatar.pose(ch);
+    avatar.setLabel(`ch ${ch.channel}`, !ch.visible);
+  }
+  for (const [channel, avatar] of avatars) {
+    if (!seen.has(channel)) { avatar.dispose(); avatars.delete(channel); changed = true; }
+  }
+  if (changed || frame.channels.length !== window.__rinionsStats.channels) layout(frame.channels);
+  if (changed && !userMoved) fitCamera();
+  window.__rinionsStats.channels = frame.channels.length;
+}
+
+overlayBox.addEventListener('change', () => {
+  if (latest) layout(latest.channels);
+  if (!userMoved) fitCamera();
+});
+
+let lastTable = 0;
+const fpsWindow = [];
+function animate(now) {
+  requestAnimationFrame(animate);
+  if (latest && skeleton && appliedSeq !== latestSeq) {
+    applyFrame(latest);
+    appliedSeq = latestSeq;
+  }
+  controls.update();
+  renderer.render(scene, camera);
+  const joints = {};
+  for (const [channel, avatar] of avatars) joints[channel] = avatar.drawnJoints();
+  window.__rinionsJoints = joints;
+  fpsWindow.push(now);
+  while (fpsWindow.length && now - fpsWindow[0] > 1000) fpsWindow.shift();
+  const stats = window.__rinionsStats;
+  stats.fps = fpsWindow.length > 1 ? (1000 * (fpsWindow.length - 1)) / (now - fpsWindow[0]) : 0;
+  stats.frames += 1;
+  stats.messages = messages;
+  stats.applied = appliedSeq;
+  stats.connected = connected;
+  if (latest && now - lastTable > 250) { updateTable(latest); lastTable = now; }
+}
+
+function connect() {
+  const ws = new WebSocket(`ws://${location.host}/ws`);
+  ws.onopen = () => { connected = true; };
+  ws.onmessage = (event) => {
+    const message = JSON.parse(event.data);
+    if (message.type === 'hello') setSkeleton(message.skeleton, message.viewer_joints);
+    else if (message.type === 'frame') { latest = message; latestSeq += 1; messages += 1; }
+  };
+  ws.onclose = () => {
+    const was = connected;
+    connected = false;
+    if (latest || was) updateTable(latest || { channels: [], prefix: '?', status_source: { state: '?', path: '' } });
+    else banner.textContent = 'Disconnected from rinions view: retrying…';
+    setTimeout(connect, 1000);
+  };
+}
+
+window.addEventListener('resize', () => {
+  camera.aspect = window.innerWidth / window.innerHeight;
+  camera.updateProjectionMatrix();
+  renderer.setSize(window.innerWidth, window.innerHeight);
+});
+
+fitCamera();
+connect();
+requestAnimationFrame(animate);
