@@ -99,17 +99,31 @@ class Hub:
             self.changed.notify_all()
 
     async def stream(self, websocket: Any) -> None:
-        """Send the hello, then each newest frame when the page has taken the last one."""
+        """Send the hello, then each newest frame when the page has taken the last one; end
+        as soon as the page goes (a handler must not wait for a frame that may never come)."""
         from websockets.exceptions import ConnectionClosed
 
         seen = 0  # seq 0: no frame yet
-        with contextlib.suppress(ConnectionClosed):
+        closed = asyncio.ensure_future(websocket.wait_closed())
+        try:
             await websocket.send(self.hello)
             while True:
-                async with self.changed:
-                    await self.changed.wait_for(lambda last=seen: self.seq != last)
-                    seen, message = self.seq, self.latest
+                nxt = asyncio.ensure_future(self._after(seen))
+                await asyncio.wait((nxt, closed), return_when=asyncio.FIRST_COMPLETED)
+                if not nxt.done():
+                    nxt.cancel()
+                    return
+                seen, message = nxt.result()
                 await websocket.send(message)
+        except ConnectionClosed:
+            return
+        finally:
+            closed.cancel()
+
+    async def _after(self, seen: int) -> tuple[int, str]:
+        async with self.changed:
+            await self.changed.wait_for(lambda: self.seq != seen)
+            return self.seq, self.latest
 
 
 def _respond(connection: Any, status: int, body: bytes, kind: str, head: bool) -> Any:

@@ -21,7 +21,9 @@ const banner = document.getElementById('banner');
 const footer = document.getElementById('footer');
 const overlayBox = document.getElementById('overlay');
 
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+const params = new URLSearchParams(location.search);
+// ?aa=0 turns antialiasing off (software WebGL renders much faster without it)
+const renderer = new THREE.WebGLRenderer({ antialias: params.get('aa') !== '0', preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
 renderer.setSize(window.innerWidth, window.innerHeight);
 container.appendChild(renderer.domElement);
@@ -188,7 +190,17 @@ class Avatar {
       v.setFromMatrixPosition(m);
       return [v.x, v.y, v.z];
     });
-    return { names: skeleton.drawn.map((j) => skeleton.names[j]), positions, input: this.input };
+    // where it is on screen (CSS pixels), for tests that look at the avatar's area
+    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    const rect = renderer.domElement.getBoundingClientRect();
+    for (const p of positions) {
+      v.set(p[0], p[1], p[2]);
+      this.group.localToWorld(v).project(camera);
+      const x = rect.left + ((v.x + 1) / 2) * rect.width, y = rect.top + ((1 - v.y) / 2) * rect.height;
+      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+    }
+    const screen = { x: x0, y: y0, width: x1 - x0, height: y1 - y0 };
+    return { names: skeleton.drawn.map((j) => skeleton.names[j]), positions, input: this.input, screen };
   }
 
   dispose() {
