@@ -28,7 +28,8 @@ from rinions.view.sampler import Sampler, encode, hello_message
 
 THREE_VERSION = "0.187.0"  #: the vendored three.js (static/vendor/three/README.md)
 IDLE_RATE_HZ = 2.0  #: sampling rate while no page is connected (ages and rates stay current)
-_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".md": "text/plain"}
+_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".md": "text/plain",
+          ".svg": "image/svg+xml"}
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 
 

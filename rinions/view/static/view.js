@@ -34,16 +34,21 @@ scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 2.2));
 const sun = new THREE.DirectionalLight(0xffffff, 1.6);
 sun.position.set(3, 2, 5);
 scene.add(sun);
-scene.add(floorGrid(20, 0.5));
+scene.add(floorGrid(12, 0.5));
 
-// The floor (z = 0) as lines in the XY plane: every metre brighter, the axes brightest.
+// The floor (z = 0) as lines in the XY plane: every metre brighter, the axes brightest. Lines
+// are cut into short pieces: a long line with an end behind the camera may not be drawn at all
+// by software WebGL.
 function floorGrid(half, step) {
   const points = { axis: [], metre: [], minor: [] };
   const n = Math.round(half / step);
   for (let i = -n; i <= n; i++) {
     const t = i * step;
     const kind = i === 0 ? 'axis' : (i * step) % 1 === 0 ? 'metre' : 'minor';
-    points[kind].push(-half, t, 0, half, t, 0, t, -half, 0, t, half, 0);
+    for (let k = -n; k < n; k++) {
+      const a = k * step, b = (k + 1) * step;
+      points[kind].push(a, t, 0, b, t, 0, t, a, 0, t, b, 0);
+    }
   }
   const group = new THREE.Group();
   const colours = { axis: 0x6a717e, metre: 0x3e434d, minor: 0x2a2e36 };
@@ -71,6 +76,7 @@ const avatars = new Map(); // channel -> Avatar
 let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0;
 let connected = false;
 window.__rinionsJoints = {};
+window.__rinionsView = { THREE, scene, camera, controls, renderer }; // for debugging in the console
 window.__rinionsStats = { fps: 0, frames: 0, messages: 0, channels: 0, connected: false };
 
 function side(name) {
@@ -178,7 +184,7 @@ class Avatar {
     });
     this.joints.instanceMatrix.needsUpdate = true;
     this.bones.instanceMatrix.needsUpdate = true;
-    this.label.position.copy(this.worldPos[s.names.indexOf('mHead')]).add(new THREE.Vector3(0, 0, 0.35));
+    this.label.position.copy(this.worldPos[s.names.indexOf('mHead')]).add(new THREE.Vector3(0, 0, 0.24));
     this.input = { root: ch.root, rot: ch.rot };
   }
 
@@ -229,7 +235,7 @@ function fitCamera() {
   const cols = Math.min(COLUMNS, n), rows = Math.ceil(n / cols);
   const width = cols * SPACING_Y, depth = (rows - 1) * SPACING_X;
   const distance = Math.max(3.2, width * 1.25 + depth * 0.6);
-  const target = new THREE.Vector3(-depth / 2, 0, 0.95);
+  const target = new THREE.Vector3(-depth / 2, 0, 1.15); // avatars a little low: the panel is on top
   camera.position.set(target.x + distance, target.y + distance * 0.35, 1.3 + distance * 0.18);
   controls.target.copy(target);
   controls.update();
