@@ -197,8 +197,9 @@ def test_served_over_http_and_websocket(writer, tmp_path):
     """The real server in-process: page, module files with a JavaScript type, 405, 404, frames."""
     from websockets.asyncio.client import connect
 
+    frame = pose(4)
     writer.set_local_uuid(UUID_A)
-    writer.publish(0, pose(4))
+    writer.publish(0, frame)
 
     async def scenario() -> None:
         urls: list[str] = []
@@ -216,9 +217,15 @@ def test_served_over_http_and_websocket(writer, tmp_path):
             assert (await asyncio.to_thread(_get, url, "POST"))[0] == 405  # read-only
             async with connect(url.replace("http", "ws") + "ws") as ws:
                 hello = json.loads(await ws.recv())
-                frame = json.loads(await ws.recv())
-            assert hello["type"] == "hello" and frame["type"] == "frame"
-            assert frame["channels"][0]["uuid"] == UUID_A
+                meta = json.loads(await ws.recv())
+                poses = np.frombuffer(await ws.recv(), dtype="<f4")
+            assert hello["type"] == "hello" and meta["type"] == "meta"
+            assert meta["channels"][0]["uuid"] == UUID_A
+            assert poses[0] == 1 and len(poses) == 1 + view_sampler.POSE_FLOATS
+            assert poses[1] == 0  # channel 0
+            np.testing.assert_allclose(poses[2:5], frame.positions[0], atol=1e-6)
+            expected = frame.rotations[[JOINT[n] for n in VIEWER_JOINTS]].reshape(-1)
+            np.testing.assert_allclose(poses[5:], expected, atol=1e-6)
         finally:
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
@@ -273,3 +280,27 @@ def test_page_needs_no_cdn_and_its_import_map_resolves():
     assert imports["imports"]["three"] in files
     assert imports["imports"]["three/addons/"] + "controls/OrbitControls.js" in files
     assert "/static/view.js" in files and files["/"] == files["/static/index.html"]
+
+
+def test_reads_what_rinions_monitor_reads(writer, tmp_path):
+    """The sampler's lean read against the monitor's, on the same shared memory."""
+    from rinions.monitor import Monitor
+
+    writer.set_local_uuid(UUID_A)
+    writer.publish(0, pose(5))
+    writer.allocate_channel(UUID_B, pose(6))
+    writer.set_uuid(7, UUID_A)  # a shadowed echo, never written: all-zero records
+    writer.set_uuid(LAST_NETWORK_CHANNEL, "dddddddd-1111-2222-3333-444444444444")
+    message = view_sampler.Sampler(writer.prefix, tmp_path / "none.json").frame()
+    monitor = Monitor(writer.prefix)
+    try:
+        views = monitor.sample()
+    finally:
+        monitor.close()
+    assert [c["channel"] for c in message["channels"]] == [v.channel for v in views]
+    for entry, view in zip(message["channels"], views):
+        assert (entry["uuid"], entry["visible"], entry["tracking"]) == (
+            view.uuid, view.viewer_visible, view.tracking)
+        expected = [q for name in VIEWER_JOINTS for q in view.rotations[name]]
+        np.testing.assert_allclose(entry["rot"], expected, atol=2e-6)
+        np.testing.assert_allclose(entry["root"], view.root_position, atol=1e-4)

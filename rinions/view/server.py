@@ -3,8 +3,10 @@
 Built on the ``websockets`` package alone (pure Python, no dependencies of its own): the page and
 its few static files are answered from ``process_request`` during the HTTP handshake and ``/ws``
 becomes the WebSocket. Only GET is answered, and the page cannot send anything that changes
-state: it is read-only. One task samples shared memory at ``rate`` Hz; each page gets the newest
-frame when it is ready for one, so a slow page skips frames instead of queueing them.
+state: it is read-only. One task samples shared memory at ``rate`` Hz and sends the poses as one
+small binary message (float32, :data:`rinions.view.sampler.POSE_FLOATS`) and the table (UUIDs,
+ages, rates, status) as JSON a few times a second; each page gets the newest messages when it is
+ready for them, so a slow page skips frames instead of queueing them.
 
 Bound to loopback, the server answers only requests whose Host is a loopback name (no DNS
 rebinding), and a WebSocket only from its own page's origin (no other site can read the motion).
@@ -28,6 +30,7 @@ from rinions.view.sampler import Sampler, encode, hello_message
 
 THREE_VERSION = "0.187.0"  #: the vendored three.js (static/vendor/three/README.md)
 IDLE_RATE_HZ = 2.0  #: sampling rate while no page is connected (ages and rates stay current)
+META_PERIOD_S = 0.25  #: UUIDs, ages, rates, status: sent this often (and when channels change)
 _TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".md": "text/plain",
           ".svg": "image/svg+xml"}
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -87,24 +90,28 @@ def check_request(method: str, path: str, headers: Any, loopback: bool) -> tuple
 
 @dataclass
 class Hub:
-    """The newest frame, and a condition the pages wait on for the next one."""
+    """The newest meta (JSON) and pose (binary) messages, and a condition the pages wait on."""
 
     hello: str
-    latest: str | None = None
-    seq: int = 0
+    meta: str | None = None
+    poses: bytes | None = None
+    meta_seq: int = 0
+    pose_seq: int = 0
     changed: asyncio.Condition = field(default_factory=asyncio.Condition)
 
-    async def publish(self, message: str) -> None:
+    async def publish(self, poses: bytes, meta: str | None) -> None:
         async with self.changed:
-            self.latest, self.seq = message, self.seq + 1
+            if meta is not None:
+                self.meta, self.meta_seq = meta, self.meta_seq + 1
+            self.poses, self.pose_seq = poses, self.pose_seq + 1
             self.changed.notify_all()
 
     async def stream(self, websocket: Any) -> None:
-        """Send the hello, then each newest frame when the page has taken the last one; end
-        as soon as the page goes (a handler must not wait for a frame that may never come)."""
+        """Send the hello, then the newest messages whenever the page has taken the last ones;
+        end as soon as the page goes (a handler must not wait for a frame that may never come)."""
         from websockets.exceptions import ConnectionClosed
 
-        seen = 0  # seq 0: no frame yet
+        seen = (0, 0)  # (meta, pose) sequence numbers sent; 0: nothing yet
         closed = asyncio.ensure_future(websocket.wait_closed())
         try:
             await websocket.send(self.hello)
@@ -114,17 +121,20 @@ class Hub:
                 if not nxt.done():
                     nxt.cancel()
                     return
-                seen, message = nxt.result()
-                await websocket.send(message)
+                now_seen, meta, poses = nxt.result()
+                if now_seen[0] != seen[0]:
+                    await websocket.send(meta)
+                await websocket.send(poses)
+                seen = now_seen
         except ConnectionClosed:
             return
         finally:
             closed.cancel()
 
-    async def _after(self, seen: int) -> tuple[int, str]:
+    async def _after(self, seen: tuple[int, int]) -> tuple[tuple[int, int], str, bytes]:
         async with self.changed:
-            await self.changed.wait_for(lambda: self.seq != seen)
-            return self.seq, self.latest
+            await self.changed.wait_for(lambda: self.pose_seq != seen[1])
+            return (self.meta_seq, self.pose_seq), self.meta, self.poses
 
 
 def _respond(connection: Any, status: int, body: bytes, kind: str, head: bool) -> Any:
@@ -196,13 +206,17 @@ async def serve(
 async def _sample_loop(sampler: Sampler, hub: Hub, server: Any, rate: float) -> None:
     loop = asyncio.get_running_loop()
     due = loop.time()
+    meta_due, channels = 0.0, None
     while True:
         connected = bool(server.connections)
-        message = sampler.frame()
-        if connected:
-            await hub.publish(encode(message))
-        due += 1.0 / (rate if connected else IDLE_RATE_HZ)
+        in_use = sampler.sample()
         now = loop.time()
+        if connected:
+            meta = None
+            if in_use != channels or now >= meta_due:  # the table: on change, else 4 times/s
+                meta, channels, meta_due = encode(sampler.meta()), in_use, now + META_PERIOD_S
+            await hub.publish(sampler.poses(), meta)
+        due += 1.0 / (rate if connected else IDLE_RATE_HZ)
         if due < now - 1.0:  # fell far behind (suspended, overloaded): do not catch up in a burst
             due = now
         await asyncio.sleep(max(0.0, due - now))

@@ -1,8 +1,9 @@
 // rinions view: every shared-memory channel as the SL default skeleton, live.
 //
 // The server sends a "hello" (the skeleton: names, parents, rest offsets, metres, SL frame
-// +x forward, +y left, +z up) and then "frame" messages (per channel: UUID, the 19 viewer
-// joints' parent-relative quaternions x y z w, the root position offset). Forward kinematics
+// +x forward, +y left, +z up), then binary pose messages every frame (float32: count, then per
+// channel: channel number, root position offset xyz, the 19 viewer joints' parent-relative
+// quaternions x y z w) and JSON "meta" messages a few times a second (UUID, age, rate, status). Forward kinematics
 // here is the viewer's and rinions.motion.skeleton's: world rotation W = W_parent * local,
 // position P = P_parent + W_parent * offset, root at its rest offset + the channel's position.
 // The scene keeps the SL frame (camera up = +z). For tests the page exposes what it drew:
@@ -73,7 +74,9 @@ const boneGeometry = new THREE.CylinderGeometry(BONE_RADIUS, BONE_RADIUS, 1, 8);
 
 let skeleton = null; // from the hello message
 const avatars = new Map(); // channel -> Avatar
-let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0;
+let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0; // latest: decoded poses
+let meta = null; // the latest "meta" message
+const POSE_FLOATS = 80;
 let connected = false;
 window.__rinionsJoints = {};
 window.__rinionsView = { THREE, scene, camera, controls, renderer }; // for debugging in the console
@@ -286,15 +289,31 @@ function updateTable(frame) {
   footer.textContent = `prefix '${frame.prefix}' · status channel ${source.state} (${source.path}) · ${window.__rinionsStats.fps.toFixed(0)} fps`;
 }
 
+function decodePoses(buffer) {
+  const f = new Float32Array(buffer);
+  const channels = [];
+  for (let k = 0; k < f[0]; k++) {
+    const base = 1 + k * POSE_FLOATS;
+    channels.push({
+      channel: f[base],
+      root: Array.from(f.subarray(base + 1, base + 4)),
+      rot: Array.from(f.subarray(base + 4, base + POSE_FLOATS)),
+    });
+  }
+  return { channels };
+}
+
 function applyFrame(frame) {
   const seen = new Set();
   let changed = false;
+  const info = new Map((meta ? meta.channels : []).map((c) => [c.channel, c]));
   for (const ch of frame.channels) {
     seen.add(ch.channel);
     let avatar = avatars.get(ch.channel);
     if (!avatar) { avatar = new Avatar(ch.channel); avatars.set(ch.channel, avatar); changed = true; }
     avatar.pose(ch);
-    avatar.setLabel(`ch ${ch.channel}`, !ch.visible);
+    const about = info.get(ch.channel);
+    avatar.setLabel(`ch ${ch.channel}`, about !== undefined && !about.visible);
   }
   for (const [channel, avatar] of avatars) {
     if (!seen.has(channel)) { avatar.dispose(); avatars.delete(channel); changed = true; }
@@ -330,21 +349,28 @@ function animate(now) {
   stats.messages = messages;
   stats.applied = appliedSeq;
   stats.connected = connected;
-  if (latest && now - lastTable > 250) { updateTable(latest); lastTable = now; }
+  if (meta && now - lastTable > 250) { updateTable(meta); lastTable = now; }
 }
 
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws`);
+  ws.binaryType = 'arraybuffer';
   ws.onopen = () => { connected = true; };
   ws.onmessage = (event) => {
+    if (typeof event.data !== 'string') {
+      latest = decodePoses(event.data);
+      latestSeq += 1;
+      messages += 1;
+      return;
+    }
     const message = JSON.parse(event.data);
     if (message.type === 'hello') setSkeleton(message.skeleton, message.viewer_joints);
-    else if (message.type === 'frame') { latest = message; latestSeq += 1; messages += 1; }
+    else if (message.type === 'meta') { meta = message; lastTable = -Infinity; }
   };
   ws.onclose = () => {
     const was = connected;
     connected = false;
-    if (latest || was) updateTable(latest || { channels: [], prefix: '?', status_source: { state: '?', path: '' } });
+    if (meta || was) updateTable(meta || { channels: [], prefix: '?', status_source: { state: '?', path: '' } });
     else banner.textContent = 'Disconnected from rinions view: retrying…';
     setTimeout(connect, 1000);
   };
