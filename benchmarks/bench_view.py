@@ -3,7 +3,8 @@
 A writer thread publishes 22 moving channels (0 local, 1..21 as a client's receive path would)
 at ``--fps``; ``rinions view`` runs as its own process; headless Chromium (Debian's, software
 WebGL: no GPU here) shows the page. Over ``--seconds`` it reports the page's render rate
-(requestAnimationFrame frames drawn per second), the frames it received and applied per second,
+(requestAnimationFrame frames rendered per second), the pose messages it received and drew per
+second (a page slower than the server skips to the newest),
 the server's CPU (user + system time of its process over wall time, from /proc); then the
 server's own cost per frame and per meta message, in-process, and the messages' sizes.
 
@@ -160,7 +161,7 @@ def main() -> int:
 
     print(f"rinions view, 22 channels live at {args.fps:.0f} fps, server --rate "
           f"{args.rate:.0f}, {args.seconds:.0f} s per row, headless Chromium (SwiftShader)")
-    print(f"{'page':24s} {'render fps':>10s} {'frames/s in':>11s} {'applied/s':>9s} "
+    print(f"{'page':24s} {'render fps':>10s} {'frames/s in':>11s} {'drawn/s':>9s} "
           f"{'server CPU':>10s}")
     for label, r in rows:
         print(f"{label:24s} {r['render_fps']:10.1f} {r['received_per_s']:11.1f} "

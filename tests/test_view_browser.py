@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = os.environ.get("RINIONS_CHROMIUM", "/usr/bin/chromium")
 #: No GPU here: WebGL through ANGLE's software renderer.
 CHROMIUM_ARGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist")
-VIEWPORT = {"width": 1000, "height": 560}
+VIEWPORT = {"width": 1200, "height": 600}
 BACKGROUND = np.array([0x16, 0x18, 0x1D])
 LEFT, RIGHT = np.array([0x4D, 0xA3, 0xFF]), np.array([0xFF, 0x6A, 0x4D])
 UUID_A = "aaaaaaaa-0000-4000-8000-0000000000a1"

@@ -26,7 +26,7 @@ const params = new URLSearchParams(location.search);
 // ?aa=0 turns antialiasing off (software WebGL renders much faster without it)
 const renderer = new THREE.WebGLRenderer({ antialias: params.get('aa') !== '0', preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
-renderer.setSize(window.innerWidth, window.innerHeight);
+renderer.setSize(container.clientWidth, container.clientHeight);
 container.appendChild(renderer.domElement);
 
 const scene = new THREE.Scene();
@@ -61,7 +61,7 @@ function floorGrid(half, step) {
   return group;
 }
 
-const camera = new THREE.PerspectiveCamera(45, window.innerWidth / window.innerHeight, 0.05, 200);
+const camera = new THREE.PerspectiveCamera(45, container.clientWidth / container.clientHeight, 0.05, 200);
 camera.up.set(0, 0, 1);
 const controls = new OrbitControls(camera, renderer.domElement);
 controls.enableDamping = true;
@@ -76,6 +76,7 @@ let skeleton = null; // from the hello message
 const avatars = new Map(); // channel -> Avatar
 let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0; // latest: decoded poses
 let meta = null; // the latest "meta" message
+let appliedFrames = 0; // pose messages drawn (a slow page skips some)
 const POSE_FLOATS = 80;
 let connected = false;
 window.__rinionsJoints = {};
@@ -237,8 +238,10 @@ function fitCamera() {
   const n = overlayBox.checked ? 1 : Math.max(avatars.size, 1);
   const cols = Math.min(COLUMNS, n), rows = Math.ceil(n / cols);
   const width = cols * SPACING_Y, depth = (rows - 1) * SPACING_X;
-  const distance = Math.max(3.2, width * 1.25 + depth * 0.6);
-  const target = new THREE.Vector3(-depth / 2, 0, 1.15); // avatars a little low: the panel is on top
+  const halfFov = Math.tan(THREE.MathUtils.degToRad(camera.fov / 2));
+  const across = (width / 2 + 0.4) / (halfFov * Math.min(camera.aspect, 1.6)); // all columns in view
+  const distance = Math.max(3.2, 1.1 * across + depth * 0.6);
+  const target = new THREE.Vector3(-depth / 2, 0, 0.95);
   camera.position.set(target.x + distance, target.y + distance * 0.35, 1.3 + distance * 0.18);
   controls.target.copy(target);
   controls.update();
@@ -335,6 +338,7 @@ function animate(now) {
   if (latest && skeleton && appliedSeq !== latestSeq) {
     applyFrame(latest);
     appliedSeq = latestSeq;
+    appliedFrames += 1;
   }
   controls.update();
   renderer.render(scene, camera);
@@ -347,7 +351,7 @@ function animate(now) {
   stats.fps = fpsWindow.length > 1 ? (1000 * (fpsWindow.length - 1)) / (now - fpsWindow[0]) : 0;
   stats.frames += 1;
   stats.messages = messages;
-  stats.applied = appliedSeq;
+  stats.applied = appliedFrames;
   stats.connected = connected;
   if (meta && now - lastTable > 250) { updateTable(meta); lastTable = now; }
 }
@@ -377,9 +381,10 @@ function connect() {
 }
 
 window.addEventListener('resize', () => {
-  camera.aspect = window.innerWidth / window.innerHeight;
+  camera.aspect = container.clientWidth / container.clientHeight;
   camera.updateProjectionMatrix();
-  renderer.setSize(window.innerWidth, window.innerHeight);
+  renderer.setSize(container.clientWidth, container.clientHeight);
+  if (!userMoved) fitCamera();
 });
 
 fitCamera();
