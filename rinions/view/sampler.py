@@ -150,6 +150,9 @@ class Sampler:
                 if track.rot is None:
                     del self._tracks[channel]
                 continue
+            except ShmError:  # e.g. a segment too small for this channel: the viewer sees none
+                del self._tracks[channel]
+                continue
             key = track.rot.tobytes() + track.root.tobytes()
             if track.key and key != track.key:
                 track.changed_at = now

@@ -24,7 +24,13 @@ const overlayBox = document.getElementById('overlay');
 
 const params = new URLSearchParams(location.search);
 // ?aa=0 turns antialiasing off (software WebGL renders much faster without it)
-const renderer = new THREE.WebGLRenderer({ antialias: params.get('aa') !== '0', preserveDrawingBuffer: true });
+let renderer;
+try {
+  renderer = new THREE.WebGLRenderer({ antialias: params.get('aa') !== '0', preserveDrawingBuffer: true });
+} catch (exc) {
+  banner.textContent = `This browser cannot draw 3D (WebGL is off or missing): ${exc.message}`;
+  throw exc;
+}
 renderer.setPixelRatio(window.devicePixelRatio);
 renderer.setSize(container.clientWidth, container.clientHeight);
 container.appendChild(renderer.domElement);
