@@ -1,12 +1,13 @@
 """``rinions view`` with all 22 channels live: browser frame rate and server CPU.
 
-A writer thread publishes 22 moving channels (0 local, 1..21 as a client's receive path would)
-at ``--fps``; ``rinions view`` runs as its own process; headless Chromium (Debian's, software
-WebGL: no GPU here) shows the page. Over ``--seconds`` it reports the page's render rate
-(requestAnimationFrame frames rendered per second), the pose messages it received and drew per
-second (a page slower than the server skips to the newest),
-the server's CPU (user + system time of its process over wall time, from /proc); then the
-server's own cost per frame and per meta message, in-process, and the messages' sizes.
+A writer process publishes 22 moving channels (0 local, 1..21 as a client's receive path
+would) at ``--fps``; ``rinions view`` runs as its own process; headless Chromium (Debian's,
+software WebGL: no GPU here) shows the page. Over ``--seconds`` it reports the page's render
+rate (the page renders when a pose message arrived or the camera moved), the pose messages it
+received and drew per second (a page slower than the server skips to the newest), the server's
+CPU (user + system time of its process over wall time, from /proc) and the update rate the
+server saw per channel (what the writer achieved); then the server's own cost per frame and per
+meta message, in-process, and the messages' sizes.
 
     python benchmarks/bench_view.py [--seconds 10] [--fps 30] [--rate 60]
 """
@@ -14,12 +15,13 @@ server's own cost per frame and per meta message, in-process, and the messages' 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,30 +58,42 @@ def moving_pose(channel: int, t: float, out: PoseFrame) -> PoseFrame:
     return out
 
 
-class Writer(threading.Thread):
-    """All 22 channels, moving, at ``fps``."""
+def write_channels(prefix: str, fps: float, ready: Any, stopping: Any) -> None:
+    """All 22 channels, moving, at ``fps`` (run in its own process: no GIL shared with the
+    browser driver or the measurement)."""
+    frames = [PoseFrame() for _ in range(CHANNEL_COUNT)]
+    with SegmentSet(prefix) as shm:
+        shm.set_local_uuid(uuid_of(0))
+        shm.publish(0, moving_pose(0, 0.0, frames[0]))
+        for ch in range(1, CHANNEL_COUNT):
+            shm.allocate_channel(uuid_of(ch), moving_pose(ch, 0.0, frames[ch]))
+        ready.set()
+        start = time.monotonic()
+        due = start
+        while not stopping.is_set():
+            t = time.monotonic() - start
+            for ch in range(CHANNEL_COUNT):
+                shm.publish(ch, moving_pose(ch, t, frames[ch]))
+            due += 1.0 / fps
+            time.sleep(max(0.0, due - time.monotonic()))
+
+
+class Writer:
+    """:func:`write_channels` in a child process."""
 
     def __init__(self, prefix: str, fps: float) -> None:
-        super().__init__(daemon=True)
-        self.prefix, self.fps, self.stopping = prefix, fps, threading.Event()
-        self.ready = threading.Event()
+        self.ready, self.stopping = mp.Event(), mp.Event()
+        self.process = mp.Process(target=write_channels,
+                                  args=(prefix, fps, self.ready, self.stopping), daemon=True)
 
-    def run(self) -> None:
-        frames = [PoseFrame() for _ in range(CHANNEL_COUNT)]
-        with SegmentSet(self.prefix) as shm:
-            shm.set_local_uuid(uuid_of(0))
-            shm.publish(0, moving_pose(0, 0.0, frames[0]))
-            for ch in range(1, CHANNEL_COUNT):
-                shm.allocate_channel(uuid_of(ch), moving_pose(ch, 0.0, frames[ch]))
-            self.ready.set()
-            start = time.monotonic()
-            due = start
-            while not self.stopping.is_set():
-                t = time.monotonic() - start
-                for ch in range(CHANNEL_COUNT):
-                    shm.publish(ch, moving_pose(ch, t, frames[ch]))
-                due += 1.0 / self.fps
-                time.sleep(max(0.0, due - time.monotonic()))
+    def start(self) -> None:
+        self.process.start()
+        if not self.ready.wait(30):
+            raise SystemExit("the writer process did not start")
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self.process.join(10)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -97,13 +111,15 @@ def measure_page(browser, url: str, pid: int, seconds: float) -> dict:  # noqa: 
     time.sleep(seconds)
     stats_1, cpu_1, t_1 = page.evaluate("({...window.__rinionsStats})"), cpu_seconds(pid), \
         time.monotonic()
+    rates = page.evaluate("window.__rinionsMeta.channels.map(c => c.rate_hz)")
     wall = t_1 - t_0
     page.close()
     return {
-        "render_fps": (stats_1["frames"] - stats_0["frames"]) / wall,
+        "render_fps": (stats_1["renders"] - stats_0["renders"]) / wall,
         "received_per_s": (stats_1["messages"] - stats_0["messages"]) / wall,
         "applied_per_s": (stats_1["applied"] - stats_0["applied"]) / wall,
         "server_cpu_pct": 100.0 * (cpu_1 - cpu_0) / wall,
+        "channel_rate_hz": sum(rates) / len(rates),
         "errors": errors,
     }
 
@@ -139,7 +155,6 @@ def main() -> int:
     prefix = f"bview{os.getpid()}_"
     writer = Writer(prefix, args.fps)
     writer.start()
-    writer.ready.wait(10)
     with tempfile.TemporaryDirectory() as tmp:
         view, url = start_view(prefix, Path(tmp) / "status.json", "--rate", str(args.rate))
         try:
@@ -149,23 +164,23 @@ def main() -> int:
             rows = []
             with sync_playwright() as playwright:
                 browser = launch_browser(playwright)
-                for label, query in (("antialias on (default)", ""), ("antialias off", "?aa=0")):
+                for label, query in (("default (no AA: software)", ""),
+                                     ("antialias forced on", "?aa=1")):
                     rows.append((label, measure_page(browser, url + query, view.pid,
                                                      args.seconds)))
                 browser.close()
         finally:
             stop(view)
     frame_us, meta_us, pose_bytes, meta_bytes = server_cost(prefix)
-    writer.stopping.set()
-    writer.join(5)
+    writer.stop()
 
     print(f"rinions view, 22 channels live at {args.fps:.0f} fps, server --rate "
           f"{args.rate:.0f}, {args.seconds:.0f} s per row, headless Chromium (SwiftShader)")
     print(f"{'page':24s} {'render fps':>10s} {'frames/s in':>11s} {'drawn/s':>9s} "
-          f"{'server CPU':>10s}")
+          f"{'server CPU':>10s} {'channel Hz':>10s}")
     for label, r in rows:
         print(f"{label:24s} {r['render_fps']:10.1f} {r['received_per_s']:11.1f} "
-              f"{r['applied_per_s']:9.1f} {r['server_cpu_pct']:9.1f}%")
+              f"{r['applied_per_s']:9.1f} {r['server_cpu_pct']:9.1f}% {r['channel_rate_hz']:10.1f}")
         if r["errors"]:
             print(f"  JavaScript errors: {r['errors']}")
     print(f"server with no page connected (samples at 2 Hz): {idle:.1f}% CPU")

@@ -208,6 +208,7 @@ def test_served_over_http_and_websocket(writer, tmp_path):
         while not urls:
             await asyncio.sleep(0.01)
         url = urls[0]
+        assert url.startswith("http://127.0.0.1:")  # loopback unless --host says otherwise
         try:
             page = await asyncio.to_thread(_get, url)
             assert page[0] == 200 and b'type="importmap"' in page[2]

@@ -13,7 +13,7 @@ import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
 const COLOURS = { left: 0x4da3ff, right: 0xff6a4d, centre: 0xd8d8d8 };
-const COLUMNS = 6, SPACING_Y = 1.1, SPACING_X = 1.8;
+const COLUMNS = 8, SPACING_Y = 1.1, SPACING_X = 2.4;
 const JOINT_RADIUS = 0.03, BONE_RADIUS = 0.016;
 
 const container = document.getElementById('scene');
@@ -23,10 +23,19 @@ const footer = document.getElementById('footer');
 const overlayBox = document.getElementById('overlay');
 
 const params = new URLSearchParams(location.search);
-// ?aa=0 turns antialiasing off (software WebGL renders much faster without it)
+// Antialiasing triples the cost of software WebGL (no GPU): off there unless ?aa=1, on
+// elsewhere unless ?aa=0.
+function softwareWebGL() {
+  const gl = document.createElement('canvas').getContext('webgl2');
+  const info = gl && gl.getExtension('WEBGL_debug_renderer_info');
+  const name = info ? String(gl.getParameter(info.UNMASKED_RENDERER_WEBGL)) : '';
+  gl?.getExtension('WEBGL_lose_context')?.loseContext();
+  return /swiftshader|llvmpipe|software/i.test(name);
+}
+const antialias = params.has('aa') ? params.get('aa') !== '0' : !softwareWebGL();
 let renderer;
 try {
-  renderer = new THREE.WebGLRenderer({ antialias: params.get('aa') !== '0', preserveDrawingBuffer: true });
+  renderer = new THREE.WebGLRenderer({ antialias, preserveDrawingBuffer: true });
 } catch (exc) {
   banner.textContent = `This browser cannot draw 3D (WebGL is off or missing): ${exc.message}`;
   throw exc;
@@ -41,30 +50,30 @@ scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 2.2));
 const sun = new THREE.DirectionalLight(0xffffff, 1.6);
 sun.position.set(3, 2, 5);
 scene.add(sun);
-scene.add(floorGrid(12, 0.5));
+scene.add(floorGrid(10));
 
-// The floor (z = 0) as lines in the XY plane: every metre brighter, the axes brightest. Lines
-// are cut into short pieces: a long line with an end behind the camera may not be drawn at all
-// by software WebGL.
-function floorGrid(half, step) {
-  const points = { axis: [], metre: [], minor: [] };
-  const n = Math.round(half / step);
-  for (let i = -n; i <= n; i++) {
-    const t = i * step;
-    const kind = i === 0 ? 'axis' : (i * step) % 1 === 0 ? 'metre' : 'minor';
-    for (let k = -n; k < n; k++) {
-      const a = k * step, b = (k + 1) * step;
-      points[kind].push(a, t, 0, b, t, 0, t, a, 0, t, b, 0);
-    }
-  }
-  const group = new THREE.Group();
-  const colours = { axis: 0x6a717e, metre: 0x3e434d, minor: 0x2a2e36 };
-  for (const kind of Object.keys(points)) {
-    const geometry = new THREE.BufferGeometry();
-    geometry.setAttribute('position', new THREE.Float32BufferAttribute(points[kind], 3));
-    group.add(new THREE.LineSegments(geometry, new THREE.LineBasicMaterial({ color: colours[kind] })));
-  }
-  return group;
+// The floor (z = 0): one square with a grid texture, 1 m cells with a fainter half-metre line.
+// (Thousands of grid lines cost software WebGL more than all the avatars together.)
+function floorGrid(half) {
+  const canvas = document.createElement('canvas');
+  canvas.width = canvas.height = 256;
+  const g = canvas.getContext('2d');
+  g.fillStyle = '#16181d';
+  g.fillRect(0, 0, 256, 256);
+  g.fillStyle = '#22262d';
+  g.fillRect(127, 0, 2, 256);
+  g.fillRect(0, 127, 256, 2);
+  g.fillStyle = '#353a44';
+  g.fillRect(0, 0, 256, 3);
+  g.fillRect(0, 0, 3, 256);
+  const texture = new THREE.CanvasTexture(canvas);
+  texture.wrapS = texture.wrapT = THREE.RepeatWrapping;
+  texture.repeat.set(2 * half, 2 * half);
+  texture.colorSpace = THREE.SRGBColorSpace;
+  const floor = new THREE.Mesh(new THREE.PlaneGeometry(2 * half, 2 * half),
+    new THREE.MeshBasicMaterial({ map: texture })); // PlaneGeometry lies in XY: the SL floor
+  floor.position.set(-half / 2, 0, 0);
+  return floor;
 }
 
 const camera = new THREE.PerspectiveCamera(45, container.clientWidth / container.clientHeight, 0.05, 200);
@@ -73,16 +82,19 @@ const controls = new OrbitControls(camera, renderer.domElement);
 controls.enableDamping = true;
 let userMoved = false;
 controls.addEventListener('start', () => { userMoved = true; });
+controls.addEventListener('change', () => { needsRender = true; });
 renderer.domElement.addEventListener('dblclick', () => { userMoved = false; fitCamera(); });
 
-const jointGeometry = new THREE.SphereGeometry(JOINT_RADIUS, 12, 8);
-const boneGeometry = new THREE.CylinderGeometry(BONE_RADIUS, BONE_RADIUS, 1, 8); // along +y
+// Few triangles: software WebGL (no GPU) draws 22 avatars of these at a usable rate.
+const jointGeometry = new THREE.IcosahedronGeometry(JOINT_RADIUS, 1);
+const boneGeometry = new THREE.CylinderGeometry(BONE_RADIUS, BONE_RADIUS, 1, 6, 1, true); // along +y
 
 let skeleton = null; // from the hello message
 const avatars = new Map(); // channel -> Avatar
 let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0; // latest: decoded poses
 let meta = null; // the latest "meta" message
 let appliedFrames = 0; // pose messages drawn (a slow page skips some)
+let renders = 0, needsRender = true;
 const POSE_FLOATS = 80;
 let connected = false;
 window.__rinionsJoints = {};
@@ -248,7 +260,8 @@ function fitCamera() {
   const across = (width / 2 + 0.4) / (halfFov * Math.min(camera.aspect, 1.6)); // all columns in view
   const distance = Math.max(3.2, 1.1 * across + depth * 0.6);
   const target = new THREE.Vector3(-depth / 2, 0, 0.95);
-  camera.position.set(target.x + distance, target.y + distance * 0.35, 1.3 + distance * 0.18);
+  const lift = rows > 1 ? 0.5 : 0.18; // several rows: look down on them so they do not hide each other
+  camera.position.set(target.x + distance, target.y + distance * 0.3, 1.3 + distance * lift);
   controls.target.copy(target);
   controls.update();
 }
@@ -333,29 +346,37 @@ function applyFrame(frame) {
 }
 
 overlayBox.addEventListener('change', () => {
+  needsRender = true;
   if (latest) layout(latest.channels);
   if (!userMoved) fitCamera();
+  needsRender = true;
 });
 
 let lastTable = 0;
 const fpsWindow = [];
 function animate(now) {
   requestAnimationFrame(animate);
+  let dirty = controls.update() || needsRender; // drawn only when something changed
   if (latest && skeleton && appliedSeq !== latestSeq) {
     applyFrame(latest);
     appliedSeq = latestSeq;
     appliedFrames += 1;
+    dirty = true;
   }
-  controls.update();
-  renderer.render(scene, camera);
-  const joints = {};
-  for (const [channel, avatar] of avatars) joints[channel] = avatar.drawnJoints();
-  window.__rinionsJoints = joints;
+  if (dirty) {
+    renderer.render(scene, camera);
+    renders += 1;
+    const joints = {};
+    for (const [channel, avatar] of avatars) joints[channel] = avatar.drawnJoints();
+    window.__rinionsJoints = joints;
+  }
+  needsRender = false;
   fpsWindow.push(now);
   while (fpsWindow.length && now - fpsWindow[0] > 1000) fpsWindow.shift();
   const stats = window.__rinionsStats;
   stats.fps = fpsWindow.length > 1 ? (1000 * (fpsWindow.length - 1)) / (now - fpsWindow[0]) : 0;
-  stats.frames += 1;
+  stats.frames += 1; // animation frames
+  stats.renders = renders;
   stats.messages = messages;
   stats.applied = appliedFrames;
   stats.connected = connected;
@@ -375,7 +396,7 @@ function connect() {
     }
     const message = JSON.parse(event.data);
     if (message.type === 'hello') setSkeleton(message.skeleton, message.viewer_joints);
-    else if (message.type === 'meta') { meta = message; lastTable = -Infinity; }
+    else if (message.type === 'meta') { meta = message; window.__rinionsMeta = message; lastTable = -Infinity; }
   };
   ws.onclose = () => {
     const was = connected;
@@ -391,6 +412,7 @@ window.addEventListener('resize', () => {
   camera.updateProjectionMatrix();
   renderer.setSize(container.clientWidth, container.clientHeight);
   if (!userMoved) fitCamera();
+  needsRender = true;
 });
 
 fitCamera();
