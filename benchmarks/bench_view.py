@@ -6,8 +6,9 @@ software WebGL: no GPU here) shows the page. Over ``--seconds`` it reports the p
 rate (the page renders when a pose message arrived or the camera moved), the pose messages it
 received and drew per second (a page slower than the server skips to the newest), the server's
 CPU (user + system time of its process over wall time, from /proc) and the update rate the
-server saw per channel (what the writer achieved); then the server's own cost per frame and per
-meta message, in-process, and the messages' sizes.
+server saw per channel (what the writer achieved), and the page's own time per frame: posing
+22 skeletons in JavaScript and the WebGL render call (where software WebGL spends it); then
+the server's own cost per frame and per meta message, in-process, and the messages' sizes.
 
     python benchmarks/bench_view.py [--seconds 10] [--fps 30] [--rate 60]
 """
@@ -120,6 +121,10 @@ def measure_page(browser, url: str, pid: int, seconds: float) -> dict:  # noqa: 
         "applied_per_s": (stats_1["applied"] - stats_0["applied"]) / wall,
         "server_cpu_pct": 100.0 * (cpu_1 - cpu_0) / wall,
         "channel_rate_hz": sum(rates) / len(rates),
+        "pose_ms": (stats_1["apply_ms"] - stats_0["apply_ms"])
+        / max(1, stats_1["applied"] - stats_0["applied"]),
+        "render_ms": (stats_1["render_ms"] - stats_0["render_ms"])
+        / max(1, stats_1["renders"] - stats_0["renders"]),
         "errors": errors,
     }
 
@@ -177,10 +182,11 @@ def main() -> int:
     print(f"rinions view, 22 channels live at {args.fps:.0f} fps, server --rate "
           f"{args.rate:.0f}, {args.seconds:.0f} s per row, headless Chromium (SwiftShader)")
     print(f"{'page':24s} {'render fps':>10s} {'frames/s in':>11s} {'drawn/s':>9s} "
-          f"{'server CPU':>10s} {'channel Hz':>10s}")
+          f"{'server CPU':>10s} {'channel Hz':>10s} {'JS pose ms':>10s} {'render() ms':>11s}")
     for label, r in rows:
         print(f"{label:24s} {r['render_fps']:10.1f} {r['received_per_s']:11.1f} "
-              f"{r['applied_per_s']:9.1f} {r['server_cpu_pct']:9.1f}% {r['channel_rate_hz']:10.1f}")
+              f"{r['applied_per_s']:9.1f} {r['server_cpu_pct']:9.1f}% {r['channel_rate_hz']:10.1f} "
+              f"{r['pose_ms']:10.1f} {r['render_ms']:11.1f}")
         if r["errors"]:
             print(f"  JavaScript errors: {r['errors']}")
     print(f"server with no page connected (samples at 2 Hz): {idle:.1f}% CPU")

@@ -95,6 +95,7 @@ let latest = null, latestSeq = 0, appliedSeq = 0, messages = 0; // latest: decod
 let meta = null; // the latest "meta" message
 let appliedFrames = 0; // pose messages drawn (a slow page skips some)
 let renders = 0, needsRender = true;
+let applyMs = 0, renderMs = 0; // time spent posing and in render() (WebGL calls), summed
 const POSE_FLOATS = 80;
 let connected = false;
 window.__rinionsJoints = {};
@@ -106,6 +107,17 @@ function side(name) {
   if (name.includes('Right')) return 'right';
   return 'centre';
 }
+
+// Every avatar's joints and bones live in two instanced meshes shared by all channels: three
+// draw calls for the whole scene (software WebGL pays dearly per draw call).
+const MAX_AVATARS = 22;
+const jointMaterial = new THREE.MeshLambertMaterial({ color: 0xffffff });
+const boneMaterial = new THREE.MeshLambertMaterial({ color: 0xffffff });
+const HIDDEN_FADE = 0.62; // a channel the viewer does not show: its colours faded into the background
+let jointsMesh = null, bonesMesh = null;
+const labels = document.createElement('div');
+labels.id = 'labels';
+container.appendChild(labels);
 
 function setSkeleton(s, viewerJoints) {
   const drawn = [];
@@ -120,124 +132,136 @@ function setSkeleton(s, viewerJoints) {
   };
   for (const avatar of avatars.values()) avatar.dispose();
   avatars.clear();
+  for (const mesh of [jointsMesh, bonesMesh]) if (mesh) { scene.remove(mesh); mesh.dispose(); }
+  jointsMesh = new THREE.InstancedMesh(jointGeometry, jointMaterial, MAX_AVATARS * drawn.length);
+  bonesMesh = new THREE.InstancedMesh(boneGeometry, boneMaterial, MAX_AVATARS * bones.length);
+  for (const mesh of [jointsMesh, bonesMesh]) {
+    mesh.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
+    mesh.frustumCulled = false;
+    mesh.count = 0;
+    mesh.setColorAt(0, new THREE.Color()); // allocates the colour buffer
+    scene.add(mesh);
+  }
 }
+
+const background = new THREE.Color(0x16181d);
+const _m = new THREE.Matrix4(), _v = new THREE.Vector3(), _w = new THREE.Vector3();
+const _q = new THREE.Quaternion(), _one = new THREE.Vector3(1, 1, 1), _scale = new THREE.Vector3();
+const _yAxis = new THREE.Vector3(0, 1, 0), _colour = new THREE.Color();
 
 class Avatar {
   constructor(channel) {
     this.channel = channel;
-    this.group = new THREE.Group();
-    const s = skeleton;
-    this.materials = [];
-    const material = () => {
-      const m = new THREE.MeshLambertMaterial({ color: 0xffffff, transparent: true, opacity: 1 });
-      this.materials.push(m);
-      return m;
-    };
-    this.joints = new THREE.InstancedMesh(jointGeometry, material(), s.drawn.length);
-    this.bones = new THREE.InstancedMesh(boneGeometry, material(), s.bones.length);
-    for (const mesh of [this.joints, this.bones]) {
-      mesh.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
-      mesh.frustumCulled = false;
-    }
-    const colour = new THREE.Color();
-    s.drawn.forEach((j, i) => this.joints.setColorAt(i, colour.setHex(COLOURS[side(s.names[j])])));
-    s.bones.forEach((j, i) => this.bones.setColorAt(i, colour.setHex(COLOURS[side(s.names[j])])));
-    this.group.add(this.joints, this.bones);
-    this.labelCanvas = document.createElement('canvas');
-    this.labelCanvas.width = 256;
-    this.labelCanvas.height = 64;
-    this.labelTexture = new THREE.CanvasTexture(this.labelCanvas);
-    this.label = new THREE.Sprite(new THREE.SpriteMaterial({ map: this.labelTexture, depthTest: false }));
-    this.label.scale.set(0.6, 0.15, 1);
-    this.group.add(this.label);
+    this.offset = new THREE.Vector3(); // where the layout puts it
+    this.slot = 0; // its place in the instanced meshes
+    this.hidden = false;
+    this.label = document.createElement('div');
+    this.label.className = 'label';
+    labels.appendChild(this.label);
     this.labelText = null;
-    this.worldPos = s.names.map(() => new THREE.Vector3());
-    this.worldRot = s.names.map(() => new THREE.Quaternion());
-    this.local = s.names.map(() => new THREE.Quaternion());
-    scene.add(this.group);
+    this.worldPos = skeleton.names.map(() => new THREE.Vector3());
+    this.worldRot = skeleton.names.map(() => new THREE.Quaternion());
+    this.local = skeleton.names.map(() => new THREE.Quaternion());
   }
 
   setLabel(text, hidden) {
-    const key = text + hidden;
-    if (key === this.labelText) return;
-    this.labelText = key;
-    const g = this.labelCanvas.getContext('2d');
-    g.clearRect(0, 0, 256, 64);
-    g.font = 'bold 34px system-ui, sans-serif';
-    g.textAlign = 'center';
-    g.fillStyle = hidden ? '#ffcf5a' : '#e6e6e6';
-    g.fillText(text, 128, 44);
-    this.labelTexture.needsUpdate = true;
-    for (const m of this.materials) m.opacity = hidden ? 0.35 : 1;
+    this.hidden = hidden;
+    if (text + hidden === this.labelText) return;
+    this.labelText = text + hidden;
+    this.label.textContent = text;
+    this.label.classList.toggle('hidden', hidden);
   }
 
-  // Forward kinematics of one channel, then the instance matrices the GPU draws.
+  // Forward kinematics of one channel, in the avatar's own frame (SL frame, metres).
   pose(ch) {
     const s = skeleton;
     for (const q of this.local) q.identity();
     s.viewerJoints.forEach((j, k) => {
-      const r = ch.rot.slice(4 * k, 4 * k + 4).map((v) => (v === null ? 0 : v));
-      const q = this.local[j].set(r[0], r[1], r[2], r[3]);
-      if (q.lengthSq() === 0) q.identity(); else q.normalize();
+      const q = this.local[j].set(ch.rot[4 * k], ch.rot[4 * k + 1], ch.rot[4 * k + 2], ch.rot[4 * k + 3]);
+      if (!(q.lengthSq() > 0)) q.identity(); else q.normalize(); // all-zero (never written): identity
     });
-    const root = ch.root.map((v) => (v === null ? 0 : v));
     for (const j of s.order) {
       const p = s.parents[j];
       if (p < 0) {
         this.worldRot[j].copy(this.local[j]);
-        this.worldPos[j].copy(s.offsets[s.root]).add(new THREE.Vector3(root[0], root[1], root[2]));
+        this.worldPos[j].copy(s.offsets[s.root]).add(_v.set(ch.root[0], ch.root[1], ch.root[2]));
         continue;
       }
       this.worldRot[j].multiplyQuaternions(this.worldRot[p], this.local[j]);
       this.worldPos[j].copy(s.offsets[j]).applyQuaternion(this.worldRot[p]).add(this.worldPos[p]);
     }
-    const m = new THREE.Matrix4(), one = new THREE.Vector3(1, 1, 1);
-    s.drawn.forEach((j, i) => this.joints.setMatrixAt(i, m.compose(this.worldPos[j], this.worldRot[j], one)));
-    const dir = new THREE.Vector3(), mid = new THREE.Vector3(), q = new THREE.Quaternion();
-    const yAxis = new THREE.Vector3(0, 1, 0), scale = new THREE.Vector3();
-    s.bones.forEach((j, i) => {
-      const a = this.worldPos[s.parents[j]], b = this.worldPos[j];
-      dir.subVectors(b, a);
-      const length = dir.length();
-      mid.addVectors(a, b).multiplyScalar(0.5);
-      q.setFromUnitVectors(yAxis, length > 0 ? dir.divideScalar(length) : yAxis);
-      scale.set(1, Math.max(length, 1e-6), 1);
-      this.bones.setMatrixAt(i, m.compose(mid, q, scale));
-    });
-    this.joints.instanceMatrix.needsUpdate = true;
-    this.bones.instanceMatrix.needsUpdate = true;
-    this.label.position.copy(this.worldPos[s.names.indexOf('mHead')]).add(new THREE.Vector3(0, 0, 0.24));
     this.input = { root: ch.root, rot: ch.rot };
   }
 
-  // What was drawn: joint centres read back from the instance matrices (avatar frame).
-  drawnJoints() {
-    const m = new THREE.Matrix4(), v = new THREE.Vector3();
-    const positions = skeleton.drawn.map((j, i) => {
-      this.joints.getMatrixAt(i, m);
-      v.setFromMatrixPosition(m);
-      return [v.x, v.y, v.z];
+  // Its joints and bones into the shared instanced meshes, at its slot and layout offset.
+  write(slot) {
+    const s = skeleton;
+    this.slot = slot;
+    const fade = this.hidden ? HIDDEN_FADE : 0;
+    let base = slot * s.drawn.length;
+    s.drawn.forEach((j, i) => {
+      _w.copy(this.worldPos[j]).add(this.offset);
+      jointsMesh.setMatrixAt(base + i, _m.compose(_w, this.worldRot[j], _one));
+      jointsMesh.setColorAt(base + i, _colour.setHex(COLOURS[side(s.names[j])]).lerp(background, fade));
     });
-    // where it is on screen (CSS pixels), for tests that look at the avatar's area
-    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    base = slot * s.bones.length;
+    s.bones.forEach((j, i) => {
+      const a = this.worldPos[s.parents[j]], b = this.worldPos[j];
+      _v.subVectors(b, a);
+      const length = _v.length();
+      _w.addVectors(a, b).multiplyScalar(0.5).add(this.offset);
+      _q.setFromUnitVectors(_yAxis, length > 0 ? _v.divideScalar(length) : _yAxis);
+      _scale.set(1, Math.max(length, 1e-6), 1);
+      bonesMesh.setMatrixAt(base + i, _m.compose(_w, _q, _scale));
+      bonesMesh.setColorAt(base + i, _colour.setHex(COLOURS[side(s.names[j])]).lerp(background, fade));
+    });
+  }
+
+  // The label above the head, in CSS pixels over the canvas.
+  placeLabel(width, height) {
+    _v.copy(this.worldPos[skeleton.names.indexOf('mHead')]).add(this.offset);
+    _v.z += 0.24;
+    _v.project(camera);
+    const visible = _v.z < 1 && Math.abs(_v.x) < 1.2 && Math.abs(_v.y) < 1.2;
+    this.label.style.display = visible ? '' : 'none';
+    this.label.style.left = `${((_v.x + 1) / 2) * width}px`;
+    this.label.style.top = `${((1 - _v.y) / 2) * height}px`;
+  }
+
+  // What was drawn: joint centres read back from the rendered instance matrices, in the
+  // avatar's frame, and where the avatar is on the page (CSS pixels).
+  drawnJoints() {
+    const s = skeleton, base = this.slot * s.drawn.length;
     const rect = renderer.domElement.getBoundingClientRect();
-    for (const p of positions) {
-      v.set(p[0], p[1], p[2]);
-      this.group.localToWorld(v).project(camera);
-      const x = rect.left + ((v.x + 1) / 2) * rect.width, y = rect.top + ((1 - v.y) / 2) * rect.height;
+    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    const positions = s.drawn.map((j, i) => {
+      jointsMesh.getMatrixAt(base + i, _m);
+      _w.setFromMatrixPosition(_m);
+      _v.copy(_w).project(camera);
+      const x = rect.left + ((_v.x + 1) / 2) * rect.width, y = rect.top + ((1 - _v.y) / 2) * rect.height;
       x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
-    }
+      _w.sub(this.offset);
+      return [_w.x, _w.y, _w.z];
+    });
     const screen = { x: x0, y: y0, width: x1 - x0, height: y1 - y0 };
-    return { names: skeleton.drawn.map((j) => skeleton.names[j]), positions, input: this.input, screen };
+    return { names: s.drawn.map((j) => s.names[j]), positions, input: this.input, screen };
   }
 
   dispose() {
-    scene.remove(this.group);
-    this.joints.dispose();
-    this.bones.dispose();
-    for (const m of this.materials) m.dispose();
-    this.label.material.dispose();
-    this.labelTexture.dispose();
+    this.label.remove();
+  }
+}
+
+// Writes every avatar into the instanced meshes, in channel order.
+function drawAll() {
+  if (!jointsMesh) return;
+  const order = [...avatars.values()].sort((a, b) => a.channel - b.channel);
+  order.forEach((avatar, slot) => avatar.write(slot));
+  jointsMesh.count = order.length * skeleton.drawn.length;
+  bonesMesh.count = order.length * skeleton.bones.length;
+  for (const mesh of [jointsMesh, bonesMesh]) {
+    mesh.instanceMatrix.needsUpdate = true;
+    mesh.instanceColor.needsUpdate = true;
   }
 }
 
@@ -246,9 +270,9 @@ function layout(channels) {
   const n = channels.length, cols = Math.min(COLUMNS, Math.max(n, 1));
   channels.forEach((ch, i) => {
     const avatar = avatars.get(ch.channel);
-    if (overlay) { avatar.group.position.set(0, 0, 0); return; }
+    if (overlay) { avatar.offset.set(0, 0, 0); return; }
     const col = i % cols, row = Math.floor(i / cols);
-    avatar.group.position.set(-row * SPACING_X, (col - (cols - 1) / 2) * SPACING_Y, 0);
+    avatar.offset.set(-row * SPACING_X, (col - (cols - 1) / 2) * SPACING_Y, 0);
   });
 }
 
@@ -342,12 +366,13 @@ function applyFrame(frame) {
   }
   if (changed || frame.channels.length !== window.__rinionsStats.channels) layout(frame.channels);
   if (changed && !userMoved) fitCamera();
+  drawAll();
   window.__rinionsStats.channels = frame.channels.length;
 }
 
 overlayBox.addEventListener('change', () => {
-  needsRender = true;
   if (latest) layout(latest.channels);
+  drawAll();
   if (!userMoved) fitCamera();
   needsRender = true;
 });
@@ -358,16 +383,24 @@ function animate(now) {
   requestAnimationFrame(animate);
   let dirty = controls.update() || needsRender; // drawn only when something changed
   if (latest && skeleton && appliedSeq !== latestSeq) {
+    const t0 = performance.now();
     applyFrame(latest);
+    applyMs += performance.now() - t0;
     appliedSeq = latestSeq;
     appliedFrames += 1;
     dirty = true;
   }
   if (dirty) {
+    const t0 = performance.now();
     renderer.render(scene, camera);
+    renderMs += performance.now() - t0;
     renders += 1;
     const joints = {};
-    for (const [channel, avatar] of avatars) joints[channel] = avatar.drawnJoints();
+    const width = container.clientWidth, height = container.clientHeight;
+    for (const [channel, avatar] of avatars) {
+      joints[channel] = avatar.drawnJoints();
+      avatar.placeLabel(width, height);
+    }
     window.__rinionsJoints = joints;
   }
   needsRender = false;
@@ -377,6 +410,8 @@ function animate(now) {
   stats.fps = fpsWindow.length > 1 ? (1000 * (fpsWindow.length - 1)) / (now - fpsWindow[0]) : 0;
   stats.frames += 1; // animation frames
   stats.renders = renders;
+  stats.apply_ms = applyMs;
+  stats.render_ms = renderMs;
   stats.messages = messages;
   stats.applied = appliedFrames;
   stats.connected = connected;
