@@ -203,15 +203,28 @@ def test_demo_and_a_second_group_member(browser, tmp_path, shm_prefix):
         procs.append(spawn("run", "--driver", "synthetic", "--uuid", UUID_B, *common,
                            prefix=shm_prefix + "b", log=logs[2]))
 
-        # channel 0 listed with its UUID, drawn, moving
+        # channel 0 listed with its UUID and drawn; the other member: another skeleton
         wait_until(lambda: UUID_A in rows(page).get(0, ""), 30, "channel 0 in the list", logs)
         wait_until(lambda: "0" in drawn(page), 10, "channel 0 drawn", logs)
         assert page.inner_text("#banner") == ""
-        first = drawn(page)["0"]
-        box = avatar_box(first)
-        shot_1 = crop(page, box)
-        time.sleep(1.0)
-        shot_2 = crop(page, box)
+
+        def member_b() -> int | None:
+            return next((ch for ch, text in rows(page).items() if UUID_B in text), None)
+
+        channel_b = wait_until(member_b, 30, "the second member in the list", logs)
+        wait_until(lambda: str(channel_b) in drawn(page), 10, "the second member drawn", logs)
+        assert len(drawn(page)) >= 2
+
+        # channel 0 moves: two screenshots a second apart differ inside its area. A channel
+        # that appears in between (A's echo) moves the camera: then look again.
+        for _attempt in range(5):
+            before = drawn(page)
+            box = avatar_box(before["0"])
+            shot_1 = crop(page, box)
+            time.sleep(1.0)
+            shot_2 = crop(page, box)
+            if drawn(page).keys() == before.keys():
+                break
         for shot in (shot_1, shot_2):
             assert np.sum(np.abs(shot - BACKGROUND).sum(axis=-1) > 40) > 400, "blank"
             assert near(shot, LEFT) > 30 and near(shot, RIGHT) > 30, "left/right colours"
@@ -223,14 +236,6 @@ def test_demo_and_a_second_group_member(browser, tmp_path, shm_prefix):
         rotations = np.zeros((JOINT_COUNT, 4))
         rotations[list(VIEWER_JOINT_NUMBERS)] = np.reshape(entry["input"]["rot"], (-1, 4))
         assert fk_error_m(entry, rotations, np.array(entry["input"]["root"])) < 1e-3
-
-        # the other member of the group: another skeleton
-        def member_b() -> int | None:
-            return next((ch for ch, text in rows(page).items() if UUID_B in text), None)
-
-        channel_b = wait_until(member_b, 30, "the second member in the list", logs)
-        wait_until(lambda: str(channel_b) in drawn(page), 10, "the second member drawn", logs)
-        assert len(drawn(page)) >= 2
         time.sleep(0.5)
         if os.environ.get("RINIONS_VIEW_SCREENSHOT"):
             page.screenshot(path=os.environ["RINIONS_VIEW_SCREENSHOT"])
