@@ -181,7 +181,7 @@ def browser():
 
 
 def test_demo_and_a_second_group_member(browser, tmp_path, shm_prefix):
-    from tests.test_e2e import free_udp_ports
+    from test_e2e import free_udp_ports  # tests/ is on sys.path (pytest, no __init__.py)
 
     view, url = start_view(shm_prefix, tmp_path / "status.json")
     procs = [view]
