@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import random
 import re
 
 import numpy as np
 import pytest
 
-from rinions.formats import Command, Reply
+from rinions.formats import HDR_OFF_UUID, Command, Reply
 from rinions.net import codec as p
 from rinions.net.relay.config import AllowList, RelayConfig, ip_to_int
 from rinions.net.relay.state import Group, RelayCore, new_relay_key
@@ -25,6 +26,7 @@ class Recorder:
         self.port = port
         self.sent: list[tuple[bytes, tuple[str, int]]] = []
         self.closed = False
+        self.held = 0
 
     def fanout(self, data, dests, idx):
         targets = dests.addresses if idx is None else [dests.addresses[i] for i in idx]
@@ -35,6 +37,10 @@ class Recorder:
         self.sent.append(
             (bytes(data), (f"{ip >> 24}.{(ip >> 16) & 255}.{(ip >> 8) & 255}.{ip & 255}", port))
         )
+
+    def hold(self):
+        self.held += 1
+        return contextlib.nullcontext()
 
     def close(self):
         self.closed = True
@@ -169,6 +175,22 @@ def test_bad_datagrams_dropped_and_counted(mutate, reason):
     assert g.stats.drops == {reason: 1}
 
 
+@pytest.mark.parametrize("command", [Command.TRANSFER, Command.TRANSFER_LOG, Command.ALIVE,
+                                     Command.DELETE, Command.LOGOUT])  # fmt: skip
+@pytest.mark.parametrize("uuid", [UB, UB.upper(), UC, b"\0" * 36], ids=["other", "OTHER",
+                                                                      "unknown", "empty"])
+def test_a_member_address_with_another_uuid_is_dropped(command, uuid):
+    """Source IP and header port of member A, UUID of member B (or of nobody): not A."""
+    w, g = joined()
+    head = p.encode_header(p.Header(command, key=g.key, uuid=UA, port=5001, num=0, tsz=96))
+    data = head[:HDR_OFF_UUID] + uuid + head[HDR_OFF_UUID + len(uuid) :] + bytes(32)
+    g.handle(data, A, 5001, w.now + 5)
+    assert g.transport.take() == []
+    assert g.stats.drops == {"uuid_mismatch": 1}
+    assert [m.uuid for m in g.members] == [UA, UB]
+    assert g.last_seen.tolist() == [w.now, w.now] and g.last_activity == w.now
+
+
 def test_transfer_log_cut_to_tsz_after_checking_it():
     w, g = joined()
     head = p.encode_header(p.Header(Command.TRANSFER_LOG, key=g.key, uuid=UA, port=5001, tsz=96))
@@ -220,7 +242,9 @@ def test_expiry_by_time_announced_with_server_delete():
     g.handle(p.alive(g.key, UB, 5002, 30), B, 5002, w.now + 50)
     w.core.housekeeping(w.now + 59)
     assert len(g.members) == 2
+    held = g.transport.held
     w.core.housekeeping(w.now + 61)
+    assert g.transport.held == held + 1  # the group is changed only while its port holds it
     assert [m.uuid for m in g.members] == [UB]
     announce = p.server_delete(g.key, UA)
     assert g.transport.take() == [(announce, ("10.0.0.1", 5001)), (announce, ("10.0.0.2", 5002))]

@@ -1,9 +1,12 @@
 """Sans-I/O core of the animation relay: groups, registrants, throttles, expiry.
 
 Facts: ``RINIONS_SPEC.md`` 5.5 and 5.7; none of the bugs of 9.3. Nothing here touches a
-socket or a clock: datagrams come in with the sender's address and a ``now`` (seconds,
-monotonic), and every send goes through a :class:`Transport` the I/O layer provides, so
-the whole protocol is tested without the network.
+socket, a clock or a thread: datagrams come in with the sender's address and a ``now``
+(seconds, monotonic), and every send goes through a :class:`Transport` the I/O layer
+provides, so the whole protocol is tested without the network. The I/O layer (the Python
+ports or the C engine, ``relay_native``) decides how datagrams reach :meth:`Group.handle`;
+where it runs a group on a thread of its own, :meth:`Transport.hold` keeps everything else
+out while the core changes the group from outside (housekeeping, snapshots, close).
 
 Hot path (TRANSFER): one key compare, one dict lookup, one numpy scalar store, then one
 ``Transport.fanout`` call with a prebuilt destination table (vectorised per-receiver
@@ -16,12 +19,9 @@ import base64
 import logging
 import random
 import secrets
-import socket
-import threading
-import time
-from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -39,6 +39,7 @@ from rinions.formats import (
 )
 from rinions.net import codec as protocol
 from rinions.net.relay.config import RelayConfig
+from rinions.net.relay.stats import DROP_REASONS, DropLog, Stats, TokenBucket, int_to_ip
 
 log = logging.getLogger("rinions.relay")
 
@@ -50,26 +51,6 @@ _TRANSFER = int(Command.TRANSFER)
 _TRANSFER_LOG = int(Command.TRANSFER_LOG)
 _LOG_FAMILY = frozenset({int(Command.LOG), int(Command.LOG_START), int(Command.LOG_STOP)})
 
-#: Drop reasons the relay counts (plus every ``protocol.REASONS`` name).
-DROP_REASONS: tuple[str, ...] = (
-    "runt",
-    "bad_key",
-    "not_registered",
-    "uuid_mismatch",
-    "bad_tsz",
-    "unknown_command",
-    "no_data_log",
-    "forbidden",
-    "bad_prefix",
-    "not_login",
-    "no_free_port",
-    "group_full",
-    "oversize",
-    "send_failed",
-    "internal_error",
-)
-
-
 class Transport(Protocol):
     """What the I/O layer provides for one data port."""
 
@@ -80,6 +61,10 @@ class Transport(Protocol):
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         """Send one datagram (replies, server DELETE)."""
 
+    def hold(self) -> AbstractContextManager[object]:
+        """A context in which nothing else touches the group: the I/O layer may run its
+        datagrams on another thread (entered for housekeeping, snapshots and close)."""
+
     def close(self) -> None: ...
 
 
@@ -87,101 +72,21 @@ class DataLogSink(Protocol):
     def handle(self, group: bytes, data: bytes, ip: str) -> None: ...
 
 
-def int_to_ip(ip: int) -> str:
-    return socket.inet_ntoa(ip.to_bytes(4, "big"))
-
-
-@dataclass
-class Stats:
-    """Relay counters; ``snapshot()`` for printing."""
-
-    datagrams_in: int = 0
-    bytes_in: int = 0
-    datagrams_out: int = 0
-    bytes_out: int = 0
-    logins: int = 0
-    groups_opened: int = 0
-    groups_closed: int = 0
-    registrations: int = 0
-    expired: int = 0
-    replies_suppressed: int = 0
-    drops: Counter = field(default_factory=Counter)
-
-    def add(self, other: Stats) -> None:
-        """Accumulate ``other`` into these counters (a closed group's totals)."""
-        for name in (
-            "datagrams_in", "bytes_in", "datagrams_out", "bytes_out", "logins",
-            "groups_opened", "groups_closed", "registrations", "expired", "replies_suppressed",
-        ):  # fmt: skip
-            setattr(self, name, getattr(self, name) + getattr(other, name))
-        self.drops.update(dict(other.drops))  # one C-level copy: safe against a writer thread
-
-    def snapshot(self, groups: int = 0, registrants: int = 0) -> dict[str, object]:
-        return {
-            "datagrams_in": self.datagrams_in,
-            "bytes_in": self.bytes_in,
-            "datagrams_out": self.datagrams_out,
-            "bytes_out": self.bytes_out,
-            "logins": self.logins,
-            "groups": groups,
-            "groups_opened": self.groups_opened,
-            "groups_closed": self.groups_closed,
-            "registrants": registrants,
-            "registrations": self.registrations,
-            "expired": self.expired,
-            "replies_suppressed": self.replies_suppressed,
-            "drops": dict(self.drops),
-            "dropped": sum(self.drops.values()),
-        }
-
-
-class DropLog:
-    """Counts drops and logs them rate-limited: the first of each reason, then a summary
-    at most every ``interval`` seconds (garbage floods never flood the log)."""
-
-    def __init__(self, stats: Stats, interval: float = 10.0) -> None:
-        self._stats = stats
-        self._interval = interval
-        self._next = 0.0
-        self._since: Counter = Counter()
-
-    def __call__(self, reason: str, ip: int = 0) -> None:
-        self._stats.drops[reason] += 1
-        self._since[reason] += 1
-        now = time.monotonic()
-        if now >= self._next:
-            summary = ", ".join(f"{k}={v}" for k, v in self._since.items())
-            log.warning("dropped datagrams (last from %s): %s", int_to_ip(ip), summary)
-            self._since.clear()
-            self._next = now + self._interval
-
-
 class Destinations:
-    """The fan-out table of a group: parallel arrays the C fast path reads directly."""
+    """The fan-out table of a group, rebuilt on every membership change: ``version`` tells a
+    cache (the C engine's tables) that it is stale."""
 
     def __init__(self) -> None:
-        self.ip_be = np.zeros(0, np.uint32)  #: network-order IPv4 (as the C sockaddr wants)
-        self.port_be = np.zeros(0, np.uint16)  #: network-order ports
-        self.addresses: list[tuple[str, int]] = []  #: for the pure-Python path
-        #: members x 36 bytes: UUID fields as registered, and their keys (_uuid_key, NUL
-        #: padded), for the C TRANSFER fast path's sender check
-        self.uuid_fields = b""
-        self.uuid_keys = b""
+        self.members: tuple[Registrant, ...] = ()
+        self.addresses: list[tuple[str, int]] = []  #: (dotted quad, NAT port) per member
         self.count = 0
-        self.native: object = None  #: the I/O layer's cached view of the arrays
+        self.version = 0
 
     def rebuild(self, members: list[Registrant]) -> None:
-        ips = np.array([m.ip for m in members], np.uint32)
-        ports = np.array([m.nat_port for m in members], np.uint16)
-        self.ip_be = ips.byteswap() if np.little_endian else ips
-        self.port_be = ports.byteswap() if np.little_endian else ports
-        self.uuid_fields = b"".join(m.uuid_field.ljust(UUID_LENGTH, b"\0") for m in members)
-        self.uuid_keys = b"".join(
-            _uuid_key(m.uuid_field).ljust(UUID_LENGTH, b"\0") for m in members
-        )
+        self.members = tuple(members)
         self.addresses = [(m.ip_text, m.nat_port) for m in members]
         self.count = len(members)
-        self.native = None
+        self.version += 1
 
 
 @dataclass(eq=False)
@@ -229,9 +134,6 @@ class Group:
         self.due = np.zeros(0)  #: next time a forward to the receiver is allowed
         self.throttled = False
         self.dests = Destinations()
-        #: held while handling datagrams and during housekeeping: the I/O layer may run
-        #: each group's datagrams on its own thread
-        self.lock = threading.Lock()
 
     # -- datagrams ---------------------------------------------------------------------
 
@@ -242,12 +144,12 @@ class Group:
         n = len(data)
         stats.bytes_in += n
         if n < HEADER_SIZE:
-            return self.drop("runt", ip)
+            return self.drop("runt", ip, now)
         if data[HDR_OFF_KEY:_KEY_END] != self.key:
-            return self.drop("bad_key", ip)
+            return self.drop("bad_key", ip, now)
         command = data[0]
         if command in (_TRANSFER, _TRANSFER_LOG):
-            member = self._sender(data, ip)
+            member = self._sender(data, ip, now)
             if member is None:
                 return None
             self.last_seen[member.index] = now
@@ -255,7 +157,7 @@ class Group:
             if command == _TRANSFER_LOG:
                 tsz = (data[_TSZ_HI] << 8) | data[_TSZ_LO]
                 if not HEADER_SIZE <= tsz <= n:
-                    return self.drop("bad_tsz", ip)
+                    return self.drop("bad_tsz", ip, now)
                 if self.datalog is not None:
                     self._to_datalog(data, member)
                 data = data[:tsz]
@@ -265,35 +167,35 @@ class Group:
         if command == Command.REGIST:
             return self._regist(data, ip, sport, now)
         if command == Command.DELETE:
-            member = self._sender(data, ip)
+            member = self._sender(data, ip, now)
             if member is not None:
                 self.last_activity = now
                 self._count_out(self.transport.fanout(data, self.dests, None), len(data))
             return None
         if command == Command.LOGOUT:
-            member = self._sender(data, ip)
+            member = self._sender(data, ip, now)
             if member is not None:
                 self.last_activity = now
                 self._remove(member, "logout")
             return None
         if command in _LOG_FAMILY:
             if self.datalog is None:
-                return self.drop("no_data_log", ip)
-            member = self._sender(data, ip)
+                return self.drop("no_data_log", ip, now)
+            member = self._sender(data, ip, now)
             if member is not None:
                 self._to_datalog(data, member)
             return None
-        return self.drop("unknown_command", ip)
+        return self.drop("unknown_command", ip, now)
 
-    def _sender(self, data: bytes | memoryview, ip: int) -> Registrant | None:
+    def _sender(self, data: bytes | memoryview, ip: int, now: float) -> Registrant | None:
         """The registrant (source IP, header port) whose UUID matches, else drop."""
         member = self.by_ident.get((ip, (data[_PORT_HI] << 8) | data[_PORT_LO]))
         if member is None:
-            self.drop("not_registered", ip)
+            self.drop("not_registered", ip, now)
             return None
         uuid = data[HDR_OFF_UUID:_UUID_END]
-        if uuid != member.uuid_field and _uuid_key(uuid) != _uuid_key(member.uuid_field):
-            self.drop("uuid_mismatch", ip)
+        if uuid != member.uuid_field and uuid_key(uuid) != uuid_key(member.uuid_field):
+            self.drop("uuid_mismatch", ip, now)
             return None
         return member
 
@@ -314,7 +216,7 @@ class Group:
         self._count_out(sent, len(data))
 
     def _alive(self, data: bytes | memoryview, ip: int, now: float) -> None:
-        member = self._sender(data, ip)
+        member = self._sender(data, ip, now)
         if member is None:
             return
         self.last_seen[member.index] = now
@@ -329,17 +231,17 @@ class Group:
         if allow is not None and not allow.allows(ip):
             # silently, as the original; later packets need a registrant, so checking the
             # allow list here covers every data-port command
-            return self.drop("forbidden", ip)
+            return self.drop("forbidden", ip, now)
         self.last_activity = now
         uuid_field = bytes(data[HDR_OFF_UUID:_UUID_END])
-        existing = self.by_uuid.get(_uuid_key(uuid_field))
+        existing = self.by_uuid.get(uuid_key(uuid_field))
         same_sender = self.by_ident.get((ip, sport))
         if same_sender is not None:
             code = Reply.REGIST_ALRDY  # a repeated REGIST from the same socket
         elif existing is not None:
             code = Reply.REGIST_DUPLI
         elif len(self.members) >= self.config.max_registrants:
-            self.drop("group_full", ip)
+            self.drop("group_full", ip, now)
             code = Reply.NG
         else:
             member = Registrant(ip, sport, uuid_field, int_to_ip(ip))
@@ -364,7 +266,7 @@ class Group:
         member.index = len(self.members)
         self.members.append(member)
         self.by_ident[(member.ip, member.nat_port)] = member
-        self.by_uuid[_uuid_key(member.uuid_field)] = member
+        self.by_uuid[uuid_key(member.uuid_field)] = member
         self.last_seen = np.append(self.last_seen, now)
         self.period = np.append(self.period, 0.0)
         self.due = np.append(self.due, now)
@@ -376,7 +278,7 @@ class Group:
         for i, m in enumerate(self.members):
             m.index = i
         self.by_ident.pop((member.ip, member.nat_port), None)
-        self.by_uuid.pop(_uuid_key(member.uuid_field), None)
+        self.by_uuid.pop(uuid_key(member.uuid_field), None)
         self.last_seen = self.last_seen[keep]
         self.period = self.period[keep]
         self.due = self.due[keep]
@@ -404,8 +306,9 @@ class Group:
         return not self.members and now - self.last_activity > self.config.max_idle_time
 
 
-def _uuid_key(field: bytes | memoryview) -> bytes:
-    """A UUID field compared as the original does: up to the NUL, case-insensitive."""
+def uuid_key(field: bytes | memoryview) -> bytes:
+    """A UUID field compared as the original does: up to the NUL, case-insensitive
+    (ASCII letters only, as the C engine folds them)."""
     raw = bytes(field)
     nul = raw.find(b"\0")
     return (raw if nul < 0 else raw[:nul]).lower()
@@ -421,24 +324,6 @@ def new_relay_key() -> str:
     ``/`` -> ``x`` and ``+`` -> ``X``)."""
     raw = base64.b64encode(secrets.token_bytes(KEY_LENGTH * 3 // 4)).decode("ascii")
     return raw.replace("/", "x").replace("+", "X")
-
-
-class TokenBucket:
-    """Bounds error replies to spoofable sources (reflection, 9.3.7)."""
-
-    def __init__(self, rate: float, burst: float | None = None) -> None:
-        self.rate = rate
-        self.burst = burst if burst is not None else max(rate, 1.0)
-        self.tokens = self.burst
-        self.stamp = 0.0
-
-    def take(self, now: float) -> bool:
-        self.tokens = min(self.burst, self.tokens + (now - self.stamp) * self.rate)
-        self.stamp = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
 
 
 #: Opens a data port for a new group: the I/O layer binds it and returns its Transport,
@@ -473,24 +358,24 @@ class RelayCore:
         stats.datagrams_in += 1
         stats.bytes_in += len(data)
         if len(data) < HEADER_SIZE:
-            self.drop("runt", ip)
+            self.drop("runt", ip, now)
             return None
         allow = self.config.allow
         if allow is not None and not allow.allows(ip):
-            self.drop("forbidden", ip)
+            self.drop("forbidden", ip, now)
             return self._refuse(data, Reply.FORBIDDEN, now)
         name_field = bytes(data[HDR_OFF_KEY:_KEY_END])
         if not name_field.startswith(self.config.group_key_prefix):
-            self.drop("bad_prefix", ip)
+            self.drop("bad_prefix", ip, now)
             return self._refuse(data, Reply.FORBIDDEN, now)
         if data[0] != Command.LOGIN:
-            self.drop("not_login", ip)
+            self.drop("not_login", ip, now)
             return self._refuse(data, Reply.ERROR, now)
         nul = name_field.find(b"\0")
         name = name_field if nul < 0 else name_field[:nul]
         group = self.groups.get(name) or self._open_group(name, ip, now)
         if group is None:
-            self.drop("no_free_port", ip)
+            self.drop("no_free_port", ip, now)
             return self._refuse(data, Reply.NG, now)
         stats.logins += 1
         log.info("login group=%s from=%s port=%d", _text(name), int_to_ip(ip), group.port)
@@ -530,7 +415,7 @@ class RelayCore:
     def housekeeping(self, now: float) -> None:
         """Expire silent registrants and close idle groups (call about once a second)."""
         for group in list(self.groups.values()):
-            with group.lock:
+            with group.transport.hold():
                 group.expire(now)
                 idle = group.idle(now)
             if idle:
@@ -540,7 +425,7 @@ class RelayCore:
         self.groups.pop(group.name, None)
         self.by_port.pop(group.port, None)
         group.transport.close()
-        with group.lock:  # the I/O layer's last counts are in
+        with group.transport.hold():  # the I/O layer's last counts are in
             self.stats.add(group.stats)
         self.stats.groups_closed += 1
         log.info("group %s name=%s port=%d", why, _text(group.name), group.port)
@@ -553,7 +438,7 @@ class RelayCore:
         total = Stats()
         total.add(self.stats)
         for group in list(self.groups.values()):
-            with group.lock:  # the I/O layer may keep counts of its own until then
+            with group.transport.hold():  # the I/O layer may keep counts of its own until then
                 total.add(group.stats)
         members = sum(len(g.members) for g in list(self.groups.values()))
         return total.snapshot(len(self.groups), members)
@@ -567,5 +452,7 @@ __all__ = [
     "Registrant",
     "Stats",
     "Transport",
+    "int_to_ip",
     "new_relay_key",
+    "uuid_key",
 ]
