@@ -1,18 +1,20 @@
-"""The relay's C TRANSFER fast path (csrc/relay_path.c) against the Python relay logic.
+"""The relay's C engine (csrc/net/relay_path.c through relay_native) against the Python relay
+logic, datagram by datagram.
 
-One receive batch is put straight into a data port's buffers, so the test decides what
-arrives together: TRANSFERs (good and bad), REGISTs, ALIVEs and LOGOUTs mixed. The same
-batch goes through a twin group whose transport only records; every member socket must
-receive exactly what the twin says it was sent, in the same order, and both groups must
-end with the same counters and tables.
+One receive batch goes into a data port through its public test seam (``feed``), so the test
+decides what arrives together: TRANSFERs (good and bad, including a member's address carrying
+another member's UUID), REGISTs, ALIVEs and LOGOUTs mixed. The same batch goes through a twin
+group whose transport only records; every member socket must receive exactly what the twin
+says it was sent, in the same order, and both groups must end with the same counters and
+tables. The Python engine's data port runs the same tests (its sockets against the same twin).
 """
 
 from __future__ import annotations
 
+import os
 import socket
 import struct
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -24,14 +26,17 @@ from rinions.formats import HDR_OFF_PORT, Command
 from rinions.frame import PoseFrame
 from rinions.net import codec as p
 from rinions.net.relay.config import RelayConfig
+from rinions.net.relay.ports import PythonDataPort, data_socket
+from rinions.net.relay.relay_native import NativeDataPort
 from rinions.net.relay.state import Group, Stats
-
-pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 
 HOST = "127.0.0.1"
 IP = struct.unpack("!I", socket.inet_aton(HOST))[0]
 KEY = b"FastPathKey12345"
 MEMBERS = 4  #: sockets; member k registers with UUID uuid(k)
+#: (engine, split_min): C sending each datagram at once, C collecting every batch and
+#: splitting its sends with the helper thread, and the Python engine
+PORTS = [("c", 0), ("c", 2), ("python", 0)]
 
 
 def uuid(k: int) -> str:
@@ -53,61 +58,85 @@ class Recorder:
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         self.sent.setdefault((socket.inet_ntoa(struct.pack("!I", ip)), port), []).append(data)
 
+    def hold(self):
+        raise AssertionError("the twin is never touched from outside")
 
-@pytest.fixture(params=[0, 2], ids=["direct", "split"])
-def rig(request):
-    """A data port that sends each datagram at once (split_min 0) or collects every batch
-    and splits its sends with the helper thread (split_min 2), and member sockets."""
-    from rinions.relay import NativeDataPort
 
-    members = []
+def new_port(engine: str, split_min: int):
+    if engine == "c" and not _native.available("relay"):
+        if os.environ.get("CI") == "true":
+            pytest.fail("the C relay engine is not built (CI needs it)")
+        pytest.skip("C core not built (python csrc/build_ffi.py)")
+    sock = data_socket(HOST, 0)
+    assert sock is not None
+    port = sock.getsockname()[1]
+    if engine == "c":
+        return NativeDataPort(sock, port, split_min=split_min)
+    return PythonDataPort(sock, port)
+
+
+@pytest.fixture(params=PORTS, ids=["c-direct", "c-split", "python"])
+def kind(request):
+    return request.param
+
+
+@pytest.fixture
+def members():
+    socks = []
     for _ in range(MEMBERS):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind((HOST, 0))
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         s.settimeout(0.2)
-        members.append(s)
-    data_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    data_sock.bind((HOST, 0))
-    server = SimpleNamespace(spin_us=0, split_min=request.param)
-    port = NativeDataPort(server, data_sock, data_sock.getsockname()[1])
-    yield port, members
-    port._stop_helper()
-    data_sock.close()
-    for s in members:
+        socks.append(s)
+    yield socks
+    for s in socks:
         s.close()
 
 
-def _groups(port):
-    config = RelayConfig()
-    native = Group(b"G", KEY, port.port, port, config, 0.0)
-    twin = Group(b"G", KEY, port.port, Recorder(), config, 0.0)
-    return native, twin
+class Rig:
+    """A data port of one engine fed by the test (no serving thread), its group, and the
+    twin group of the Python logic with a recording transport."""
+
+    def __init__(self, kind) -> None:
+        self.port = new_port(*kind)
+        config = RelayConfig()
+        self.group = Group(b"G", KEY, self.port.port, self.port, config, 0.0)
+        self.twin = Group(b"G", KEY, self.port.port, Recorder(), config, 0.0)
+        self.port.attach(self.group, serve=False)
+
+    def feed(self, batch, now: float, twin: bool = True) -> None:
+        """(data, source port) datagrams from HOST as one receive batch, to both groups."""
+        self.port.feed([(data, (HOST, sport)) for data, sport in batch], now)
+        if twin:
+            for data, sport in batch:
+                self.twin.handle(data, IP, sport, now)
+
+    def close(self) -> None:
+        self.port.close()
+        self.port.join()
 
 
-def _fill(port, batch) -> int:
-    """Put (data, source port) datagrams into the port's receive buffers."""
-    ip_be = struct.unpack("=I", socket.inet_aton(HOST))[0]
-    for i, (data, sport) in enumerate(batch):
-        at = i * port._slot
-        port._view[at : at + len(data)] = data
-        port._lens[i] = len(data)
-        port._ips[i] = ip_be
-        port._ports[i] = socket.htons(sport)
-    return len(batch)
+@pytest.fixture
+def rig(kind):
+    r = Rig(kind)
+    yield r
+    r.close()
 
 
-def _transfer(k: int, seq: int, members, *, upper=False, key=KEY, header_port=None) -> bytes:
+def _transfer(k: int, seq: int, members, *, upper=False, key=KEY, header_port=None,
+              text=None) -> bytes:  # fmt: skip
     frame = PoseFrame()
     frame.flags[[0, 4]] = 0x0003
     frame.positions[0] = (seq, k, 0.5)
-    text = uuid(k).upper() if upper else uuid(k)
+    text = text or uuid(k)
+    text = text.upper() if upper else text
     port = members[k].getsockname()[1] if header_port is None else header_port
     return p.encode_transfer(key, text, port, seq % 60000, frame)
 
 
 def _datagram(op, members, seq):
-    kind, k, arg = op
+    kind, k, arg, shift = op
     sport = members[k].getsockname()[1]
     if kind == "transfer":
         return _transfer(k, seq, members), sport
@@ -117,6 +146,10 @@ def _datagram(op, members, seq):
         return _transfer(k, seq, members, key=b"WrongKeyWrongKey"), sport
     if kind == "unknown_port":
         return _transfer(k, seq, members, header_port=9), sport
+    if kind == "other_uuid":  # member k's address and header port, another member's UUID
+        return _transfer(k, seq, members, text=uuid((k + 1 + shift) % MEMBERS)), sport
+    if kind == "unknown_uuid":
+        return _transfer(k, seq, members, text=uuid(0x77)), sport
     if kind == "runt":
         return _transfer(k, seq, members)[:40], sport
     if kind == "regist":
@@ -160,102 +193,140 @@ def _same_state(native: Group, twin: Group) -> None:
 OPS = st.lists(
     st.tuples(
         st.sampled_from(["transfer"] * 6 + ["transfer_upper", "bad_key", "unknown_port",
+                                            "other_uuid", "other_uuid", "unknown_uuid",
                                             "runt", "regist", "alive", "logout", "delete"]),
         st.integers(0, MEMBERS - 1),
         st.sampled_from([10, 30, 1000]),  # ALIVE rate requests: throttle some receivers
+        st.integers(0, MEMBERS - 2),  # which other member's UUID an "other_uuid" carries
     ),  # fmt: skip
     min_size=1,
     max_size=40,
 )
 
 
-# the rig's sockets are reused on purpose: each example drains them first
+# the member sockets are reused on purpose: each example drains them first
 @settings(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(ops=OPS, steps=st.lists(st.sampled_from([0.0, 0.02, 0.05, 0.2]), min_size=1, max_size=3))
-def test_a_mixed_batch_is_relayed_exactly_as_the_python_logic_relays_it(rig, ops, steps):
-    port, members = rig
+def test_a_mixed_batch_is_relayed_exactly_as_the_python_logic_relays_it(kind, members, ops,
+                                                                        steps):  # fmt: skip
     _received(members)  # nothing left from an earlier example
-    port._g = port._g_arrays = None  # a fresh C view for the fresh groups
-    native, twin = _groups(port)
-    first = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(MEMBERS - 1)]
-    n = _fill(port, first)
-    port._handle_batch(native, n, 0.0)
-    for data, sport in first:
-        twin.handle(data, IP, sport, 0.0)
-    now, seq = 0.0, 0
-    chunks = np.array_split(np.arange(len(ops)), len(steps))
-    for step, chunk in zip(steps, chunks):
-        now += step
-        batch = []
-        for i in chunk:
-            seq += 1
-            batch.append(_datagram(ops[i], members, seq))
-        if not batch:
-            continue
-        port._handle_batch(native, _fill(port, batch), now)
-        for data, sport in batch:
-            twin.handle(data, IP, sport, now)
-    got = _received(members)
-    for s in members:
-        assert got[s.getsockname()] == twin.transport.sent.get(s.getsockname(), [])
-    _same_state(native, twin)
+    rig = Rig(kind)
+    try:
+        first = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(MEMBERS - 1)]
+        rig.feed(first, 0.0)
+        now, seq = 0.0, 0
+        chunks = np.array_split(np.arange(len(ops)), len(steps))
+        for step, chunk in zip(steps, chunks):
+            now += step
+            batch = []
+            for i in chunk:
+                seq += 1
+                batch.append(_datagram(ops[i], members, seq))
+            if batch:
+                rig.feed(batch, now)
+        got = _received(members)
+        for s in members:
+            assert got[s.getsockname()] == rig.twin.transport.sent.get(s.getsockname(), [])
+        _same_state(rig.group, rig.twin)
+    finally:
+        rig.close()
 
 
-def test_transfers_after_a_regist_in_the_same_batch_reach_the_new_member(rig):
-    port, members = rig
-    native, _ = _groups(port)
+def test_a_member_address_with_another_members_uuid_is_dropped(rig, members):
+    """Source IP and header port of member 0 but the UUID of member 1 (any case), or of
+    nobody: the sender is not member 0, so nothing is forwarded and nobody's time moves
+    (mutation check: relay_path.c accepting on address and port alone fails this)."""
+    setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
+    rig.feed(setup, 0.0)
+    _received(members)
+    sport = members[0].getsockname()[1]
+    batch = [(_transfer(0, 1, members, text=uuid(1)), sport),
+             (_transfer(0, 2, members, text=uuid(1), upper=True), sport),
+             (_transfer(0, 3, members, text=uuid(0x77)), sport),
+             (_transfer(0, 4, members, text=uuid(2)), 40000)]  # fmt: skip
+    before = Stats()
+    before.add(rig.group.stats)
+    rig.feed(batch, 5.0)
+    assert all(got == [] for got in _received(members).values())
+    assert rig.group.stats.drops["uuid_mismatch"] - before.drops["uuid_mismatch"] == 4
+    assert rig.group.stats.datagrams_out == before.datagrams_out
+    assert rig.group.last_seen.tolist() == [0.0, 0.0, 0.0] and rig.group.last_activity == 0.0
+    _same_state(rig.group, rig.twin)
+    rig.feed([(_transfer(0, 5, members), sport)], 6.0)  # its own UUID still goes through
+    assert all(len(got) == 1 for got in list(_received(members).values())[:3])
+
+
+def test_transfers_after_a_regist_in_the_same_batch_reach_the_new_member(rig, members):
     batch = [(p.regist(KEY, uuid(0)), members[0].getsockname()[1]),
              (_transfer(0, 1, members), members[0].getsockname()[1]),
              (p.regist(KEY, uuid(1)), members[1].getsockname()[1]),
              (_transfer(0, 2, members), members[0].getsockname()[1])]  # fmt: skip
-    port._handle_batch(native, _fill(port, batch), 0.0)
+    rig.feed(batch, 0.0)
     got = _received(members)
     seqs = {addr: [p.decode_header(d).msec for d in data if d[0] == Command.TRANSFER]
             for addr, data in got.items()}  # fmt: skip
     assert seqs[members[0].getsockname()] == [1, 2]
     assert seqs[members[1].getsockname()] == [2]
-    assert native.stats.datagrams_in == 4 and native.stats.datagrams_out == 2 + 3
-    assert native.last_seen[0] == 0.0
+    assert rig.group.stats.datagrams_in == 4 and rig.group.stats.datagrams_out == 2 + 3
+    assert rig.group.last_seen[0] == 0.0
+    _same_state(rig.group, rig.twin)
 
 
-def test_the_fast_path_follows_membership_changes(rig):
-    """A LOGOUT replaces the group's arrays: the C view must not keep the old ones."""
-    port, members = rig
-    native, _ = _groups(port)
+def test_the_fast_path_follows_membership_changes(rig, members):
+    """A LOGOUT replaces the group's tables: the C engine must not keep the old ones."""
     setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
-    port._handle_batch(native, _fill(port, setup), 0.0)
+    rig.feed(setup, 0.0)
     _received(members)
     sport = members[2].getsockname()[1]
     batch = [(_transfer(0, 1, members), members[0].getsockname()[1]),
              (p.logout(KEY, uuid(2), sport), sport),
              (_transfer(0, 2, members), members[0].getsockname()[1]),
              (_transfer(2, 3, members), sport)]  # fmt: skip
-    port._handle_batch(native, _fill(port, batch), 1.0)
+    rig.feed(batch, 1.0)
     got = _received(members)
     assert [p.decode_header(d).msec for d in got[members[2].getsockname()]] == [1]
     assert [p.decode_header(d).msec for d in got[members[1].getsockname()]] == [1, 2]
-    assert native.stats.drops["not_registered"] == 1  # the logged-out sender
+    assert rig.group.stats.drops["not_registered"] == 1  # the logged-out sender
     header_port = struct.unpack_from("!H", _transfer(0, 1, members), HDR_OFF_PORT)[0]
     assert header_port == members[0].getsockname()[1]
+    _same_state(rig.group, rig.twin)
 
 
-def test_fast_path_counters_fold_into_the_group_stats(rig):
-    port, members = rig
-    native, _ = _groups(port)
+def test_fast_path_counters_fold_into_the_group_stats(rig, members):
     setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(2)]
-    port._handle_batch(native, _fill(port, setup), 0.0)
+    rig.feed(setup, 0.0)
     before = Stats()
-    before.add(native.stats)
+    before.add(rig.group.stats)
     datagram = _transfer(1, 5, members)
-    batch = [(datagram, members[1].getsockname()[1])] * 10
-    port._handle_batch(native, _fill(port, batch), 2.0)
-    assert native.stats.datagrams_in - before.datagrams_in == 10
-    assert native.stats.bytes_in - before.bytes_in == 10 * len(datagram)
-    assert native.stats.datagrams_out - before.datagrams_out == 20
-    assert native.stats.bytes_out - before.bytes_out == 20 * len(datagram)
-    assert native.last_activity == 2.0 and native.last_seen[1] == 2.0
+    rig.feed([(datagram, members[1].getsockname()[1])] * 10, 2.0)
+    stats = rig.group.stats
+    assert stats.datagrams_in - before.datagrams_in == 10
+    assert stats.bytes_in - before.bytes_in == 10 * len(datagram)
+    assert stats.datagrams_out - before.datagrams_out == 20
+    assert stats.bytes_out - before.bytes_out == 20 * len(datagram)
+    assert rig.group.last_activity == 2.0 and rig.group.last_seen[1] == 2.0
+    _same_state(rig.group, rig.twin)
+
+
+def test_the_throttle_and_alive_times_cross_between_c_and_the_logic(rig, members):
+    """An ALIVE (the logic) sets a rate, TRANSFERs (C) then follow it, an ALIVE after them
+    sees the times C wrote: both groups agree after every batch."""
+    setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
+    rig.feed(setup, 0.0)
+    s0, s1 = members[0].getsockname()[1], members[1].getsockname()[1]
+    rig.feed([(p.alive(KEY, uuid(1), s1, 10), s1)], 0.5)
+    _same_state(rig.group, rig.twin)
+    for i in range(12):
+        rig.feed([(_transfer(0, i, members), s0)] * 2, 1.0 + i * 0.04)
+        _same_state(rig.group, rig.twin)
+    rig.feed([(p.alive(KEY, uuid(2), members[2].getsockname()[1], 0),
+               members[2].getsockname()[1])], 2.0)  # fmt: skip
+    _same_state(rig.group, rig.twin)
+    got = _received(members)
+    for s in members:
+        assert got[s.getsockname()] == rig.twin.transport.sent.get(s.getsockname(), [])
 
 
 def test_the_serving_loop_keeps_expiry_stats_and_membership_right():
@@ -264,7 +335,9 @@ def test_the_serving_loop_keeps_expiry_stats_and_membership_right():
     more datagrams, and the counters are current at every snapshot."""
     from test_relay import group_of
 
-    relay, (a, b) = group_of(True, 2, registrant_timeout=0.5)  # housekeeping every 50 ms
+    if not _native.available("relay"):
+        pytest.skip("C core not built (python csrc/build_ffi.py)")
+    relay, (a, b) = group_of("c", 2, registrant_timeout=0.5)  # housekeeping every 50 ms
     try:
         sent, echoes = 0, []
         deadline = time.monotonic() + 1.5
