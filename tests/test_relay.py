@@ -1,21 +1,51 @@
-"""End-to-end relay tests on loopback with real sockets, C fan-out and pure Python."""
+"""End-to-end relay tests on loopback with real sockets, for both engines (C and pure Python)."""
 
 from __future__ import annotations
 
+import argparse
+import os
 import random
 import socket
 import time
+from collections.abc import Callable
 
 import pytest
 
 from rinions import _native
+from rinions.errors import ConfigError
 from rinions.formats import Command, Reply
 from rinions.net import codec as p
 from rinions.net.relay.config import AllowList, RelayConfig
-from rinions.relay import RelayThread
+from rinions.relay import RelayThread, add_arguments, engine_from_args
 
 HOST = "127.0.0.1"
-MODES = [False] + ([True] if _native.lib is not None else [])
+ENGINES = ["c", "python"]
+
+
+def need_engine(engine: str) -> None:
+    """Skip the C engine where the C core is not built, except in CI (there it fails)."""
+    if engine == "c" and not _native.available("relay"):
+        if os.environ.get("CI") == "true":
+            pytest.fail("the C relay engine is not built (CI needs it)")
+        pytest.skip("C core not built (python csrc/build_ffi.py)")
+
+
+def port_is_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((HOST, port))
+        except OSError:
+            return False
+    return True
+
+
+def wait_until(predicate: Callable[[], object], timeout: float = 5.0) -> None:
+    """Poll ``predicate`` until it holds; fail after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout} s: {predicate.__doc__ or predicate}")
+        time.sleep(0.005)
 
 
 def port_range(size: int) -> tuple[int, int]:
@@ -73,17 +103,18 @@ class Client:
         self.sock.close()
 
 
-@pytest.fixture(params=MODES, ids=lambda native: "native" if native else "python")
-def native(request):
+@pytest.fixture(params=ENGINES)
+def engine(request) -> str:
+    need_engine(request.param)
     return request.param
 
 
-def start(native: bool, **kw) -> RelayThread:
-    return RelayThread(config=make_config(**kw), native=native).start()
+def start(engine: str, split_min: int | None = None, **kw) -> RelayThread:
+    return RelayThread(config=make_config(**kw), engine=engine, split_min=split_min).start()
 
 
-def group_of(native, n, **kw):
-    relay = start(native, **kw)
+def group_of(engine: str, n: int, **kw):
+    relay = start(engine, **kw)
     clients = [Client(relay, bytes([ord("a") + i]) * 36) for i in range(n)]
     for c in clients:
         assert c.login().reply == Reply.OK
@@ -91,8 +122,8 @@ def group_of(native, n, **kw):
     return relay, clients
 
 
-def test_login_same_group_and_refusals(native):
-    relay = start(native, size=1, group_key_prefix=b"NSL_")
+def test_login_same_group_and_refusals(engine):
+    relay = start(engine, size=1, group_key_prefix=b"NSL_")
     try:
         a, b = Client(relay, b"a" * 36), Client(relay, b"b" * 36)
         first = a.login()
@@ -109,16 +140,16 @@ def test_login_same_group_and_refusals(native):
         relay.stop()
 
 
-def test_allow_list_forbidden(native):
-    relay = start(native, allow=AllowList.parse("10.0.0.0/8"))
+def test_allow_list_forbidden(engine):
+    relay = start(engine, allow=AllowList.parse("10.0.0.0/8"))
     try:
         assert Client(relay, b"a" * 36).login().reply == Reply.FORBIDDEN
     finally:
         relay.stop()
 
 
-def test_regist_ok_dupli_and_forwarding_unchanged_to_all(native):
-    relay, (a, b, c) = group_of(native, 3)
+def test_regist_ok_dupli_and_forwarding_unchanged_to_all(engine):
+    relay, (a, b, c) = group_of(engine, 3)
     try:
         dup = Client(relay, b.uuid)
         dup.login()
@@ -132,11 +163,12 @@ def test_regist_ok_dupli_and_forwarding_unchanged_to_all(native):
         relay.stop()
 
 
-def test_rate_limit_per_receiver(native):
-    relay, (a, b) = group_of(native, 2)
+def test_rate_limit_per_receiver(engine):
+    relay, (a, b) = group_of(engine, 2)
     try:
+        handled = relay.stats()["datagrams_in"] + 1
         b.send(p.alive(b.key, b.uuid, b.port, 10))
-        time.sleep(0.1)
+        wait_until(lambda: relay.stats()["datagrams_in"] >= handled)
         t0 = time.monotonic()
         for i in range(60):  # 2 s of a 30 fps stream
             a.send(a.transfer(i))
@@ -148,15 +180,14 @@ def test_rate_limit_per_receiver(native):
         relay.stop()
 
 
-def test_delete_fan_out_and_logout(native):
-    relay, (a, b) = group_of(native, 2)
+def test_delete_fan_out_and_logout(engine):
+    relay, (a, b) = group_of(engine, 2)
     try:
         delete = p.delete(a.key, a.uuid, a.port)
         a.send(delete)
         assert a.recv() == delete and b.recv() == delete
         a.send(p.logout(a.key, a.uuid, a.port))
-        time.sleep(0.1)
-        assert relay.stats()["registrants"] == 1
+        wait_until(lambda: relay.stats()["registrants"] == 1)
         b.send(b.transfer())
         assert b.recv() == b.transfer()
         assert a.recv_all(0.2) == []
@@ -164,13 +195,14 @@ def test_delete_fan_out_and_logout(native):
         relay.stop()
 
 
-def test_expiry_by_time_announced_with_delete(native):
-    relay, (a, b) = group_of(native, 2, registrant_timeout=0.6)
+def test_expiry_by_time_announced_with_delete(engine):
+    relay, (a, b) = group_of(engine, 2, registrant_timeout=0.6)
     try:
-        deadline = time.monotonic() + 1.2
-        while time.monotonic() < deadline:  # a keeps alive, b stays silent
+        deadline = time.monotonic() + 5.0
+        while relay.stats()["expired"] < 1:  # a keeps alive, b stays silent
+            assert time.monotonic() < deadline, "b did not expire"
             a.send(p.alive(a.key, a.uuid, a.port, 0))
-            time.sleep(0.1)
+            time.sleep(0.05)
         announce = p.server_delete(a.key, b.uuid)
         assert announce in a.recv_all(0.2)
         assert announce in b.recv_all(0.2)
@@ -180,13 +212,13 @@ def test_expiry_by_time_announced_with_delete(native):
         relay.stop()
 
 
-def test_idle_group_closed_and_port_reused(native):
-    relay = start(native, size=1, max_idle_time=0.3)
+def test_idle_group_closed_and_port_reused(engine):
+    relay = start(engine, size=1, max_idle_time=0.3)
     try:
         c = Client(relay, b"a" * 36)
         first = c.login()
-        time.sleep(0.7)
-        assert relay.stats()["groups"] == 0
+        wait_until(lambda: relay.stats()["groups"] == 0)
+        wait_until(lambda: port_is_free(first.port))  # the C engine's thread lets go of it
         second = c.login(b"NSL_OTHER")
         assert second.reply == Reply.OK and second.port == first.port
         assert c.regist().reply == Reply.OK  # the port really is open again
@@ -194,12 +226,12 @@ def test_idle_group_closed_and_port_reused(native):
         relay.stop()
 
 
-def test_restart_on_same_login_port(native):
+def test_restart_on_same_login_port(engine):
     config = make_config()
-    relay = RelayThread(config=config, native=native).start()
+    relay = RelayThread(config=config, engine=engine).start()
     port = relay.login_port
     relay.stop()
-    relay = RelayThread(login_port=port, config=config, native=native).start()
+    relay = RelayThread(login_port=port, config=config, engine=engine).start()
     try:
         assert relay.login_port == port
         assert Client(relay, b"a" * 36).login().reply == Reply.OK
@@ -207,7 +239,31 @@ def test_restart_on_same_login_port(native):
         relay.stop()
 
 
-def test_command_line_relay_stats_signal_and_clean_stop(tmp_path):
+def test_the_engine_is_chosen_once_and_native_is_its_deprecated_spelling(engine):
+    with RelayThread(config=make_config(), engine=engine) as relay:
+        assert relay.server.engine == engine
+    with pytest.warns(DeprecationWarning, match="engine="):
+        old = RelayThread(config=make_config(), native=engine == "c")
+    with old:
+        assert old.server.engine == engine
+    with pytest.raises(ConfigError, match="engine must be one of"):
+        RelayThread(config=make_config(), engine="numpy").start()
+
+
+def test_engine_options_and_the_deprecated_no_native():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert engine_from_args(parser.parse_args([])) == "auto"
+    assert engine_from_args(parser.parse_args(["--engine", "c"])) == "c"
+    assert engine_from_args(parser.parse_args(["--no-native"])) == "python"
+    with pytest.raises(ConfigError, match="--no-native"):
+        engine_from_args(parser.parse_args(["--no-native", "--engine", "c"]))
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--engine", "numpy"])
+    assert "--no-native" not in parser.format_help()
+
+
+def test_command_line_relay_stats_signal_and_clean_stop(tmp_path, engine):
     import json
     import signal
     import subprocess
@@ -222,7 +278,7 @@ def test_command_line_relay_stats_signal_and_clean_stop(tmp_path):
     pid_file = tmp_path / "relay.pid"
     proc = subprocess.Popen(
         [sys.executable, "-m", "rinions.relay", "-f", str(conf), "-p", str(login_port),
-         "--bind", HOST, "--pid-file", str(pid_file)],
+         "--bind", HOST, "--pid-file", str(pid_file), "--engine", engine],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:

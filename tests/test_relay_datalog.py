@@ -74,12 +74,14 @@ def test_broken_datagrams_counted_not_fatal(tmp_path):
     assert dl.errors == 2 and not list(tmp_path.rglob("*"))
 
 
-def test_relay_writes_data_log_for_registrants(tmp_path):
-    from test_relay import Client, make_config
+@pytest.mark.parametrize("engine", ["c", "python"])
+def test_relay_writes_data_log_for_registrants(tmp_path, engine):
+    from test_relay import Client, make_config, need_engine, wait_until
 
     from rinions.relay import RelayThread
 
-    relay = RelayThread(config=make_config(datalog_dir=str(tmp_path))).start()
+    need_engine(engine)
+    relay = RelayThread(config=make_config(datalog_dir=str(tmp_path)), engine=engine).start()
     try:
         c = Client(relay, UUID)
         c.login()
@@ -95,7 +97,7 @@ def test_relay_writes_data_log_for_registrants(tmp_path):
         c.send(frame)
         assert c.recv() == frame[: p.decode_header(frame).tsz]  # forwarded cut to tsz
         c.send(mine(log_stop(b"alice")))
-        c.recv_all(0.2)
+        wait_until(lambda: relay.stats()["datagrams_in"] == 5)  # login, regist, 3 log datagrams
     finally:
         relay.stop()
     (path,) = tmp_path.rglob("*.txt")

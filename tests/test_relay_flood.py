@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from test_relay import HOST, MODES, Client, make_config
+from test_relay import ENGINES, HOST, Client, make_config, need_engine
 
 from rinions.formats import Command, Reply
 from rinions.relay import RelayThread
@@ -47,9 +47,10 @@ def wait_for(relay: RelayThread, count: int, timeout: float = 5.0) -> dict:
         time.sleep(0.005)
 
 
-@pytest.mark.parametrize("native", MODES, ids=lambda native: "native" if native else "python")
-def test_flood_keeps_group_relaying_and_counts_garbage(native):
-    relay = RelayThread(config=make_config(group_key_prefix=b"NSL_"), native=native).start()
+@pytest.mark.parametrize("engine", ENGINES)
+def test_flood_keeps_group_relaying_and_counts_garbage(engine):
+    need_engine(engine)
+    relay = RelayThread(config=make_config(group_key_prefix=b"NSL_"), engine=engine).start()
     try:
         a, b = Client(relay, b"a" * 36), Client(relay, b"b" * 36)
         for c in (a, b):

@@ -1,26 +1,30 @@
-"""A big group's fan-out split by receiver between the group thread and a helper sender."""
+"""A big group's fan-out split by receiver between the group thread and a helper sender (C
+engine), and the same streams through the Python engine: every receiver gets every datagram,
+in order, across rate limits and membership changes."""
 
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
-from test_relay import Client, group_of
+from test_relay import ENGINES, Client, group_of, need_engine, wait_until
 
-from rinions import _native, relay
 from rinions.net import codec as p
-
-pytestmark = pytest.mark.skipif(_native.lib is None, reason="C core not built")
 
 RECEIVERS = 24
 BURST = 16  #: datagrams sent back to back: receive batches of several datagrams
+SPLIT_ALWAYS = 2  #: split every receive batch with at least 2 sends (the path under test)
 
 
-@pytest.fixture
-def split_always(monkeypatch):
-    """Split every receive batch with at least 2 sends (the path under test)."""
-    monkeypatch.setattr(relay, "SPLIT_MIN_SENDS", 2)
+@pytest.fixture(params=ENGINES)
+def engine(request) -> str:
+    need_engine(request.param)
+    return request.param
+
+
+def big_group(engine: str, extra: int = 0):
+    return group_of(engine, RECEIVERS, size=2, max_registrants=RECEIVERS + extra,
+                    split_min=SPLIT_ALWAYS)  # fmt: skip
 
 
 def helpers() -> list[str]:
@@ -57,12 +61,12 @@ def stream(sender: Client, clients: list[Client], bursts: int, start: int = 0,
     return sent, got
 
 
-def test_split_forwards_every_datagram_to_every_receiver_in_order(split_always):
-    group, clients = group_of(True, RECEIVERS, size=2, max_registrants=RECEIVERS)
+def test_split_forwards_every_datagram_to_every_receiver_in_order(engine):
+    group, clients = big_group(engine)
     try:
         a = clients[0]
         sent, got = stream(a, clients, bursts=25)
-        assert helpers(), "the split path was not taken"
+        assert bool(helpers()) == (engine == "c"), "the split path was not taken"
         for i in range(RECEIVERS):
             assert got[i] == sent, f"receiver {i}: {len(got[i])}/{len(sent)} or out of order"
         stats = group.stats()
@@ -70,24 +74,22 @@ def test_split_forwards_every_datagram_to_every_receiver_in_order(split_always):
         assert stats["drops"].get("send_failed", 0) == 0
     finally:
         group.stop()
-    deadline = time.monotonic() + 2.0
-    while helpers() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not helpers(), "the helper sender thread outlived the relay"
+    wait_until(lambda: not helpers(), 2.0)  # the helper sender thread ends with the relay
 
 
-def test_split_keeps_rate_limit_order_and_membership_changes(split_always):
-    group, clients = group_of(True, RECEIVERS, size=2, max_registrants=RECEIVERS + 1)
+def test_split_keeps_rate_limit_order_and_membership_changes(engine):
+    group, clients = big_group(engine, extra=1)
     try:
         a, slow, last = clients[0], clients[5], clients[-1]
+        handled = group.stats()["datagrams_in"] + 1
         slow.send(p.alive(slow.key, slow.uuid, slow.port, 10))  # 10 fps for this one only
-        time.sleep(0.1)
+        wait_until(lambda: group.stats()["datagrams_in"] >= handled)
         sent, got = stream(a, clients, bursts=4, partial=frozenset({5}))
         late = Client(group, b"z" * 36)  # joins, then one receiver leaves, mid-stream
         late.login()
         assert late.regist().reply == 1
         last.send(p.logout(last.key, last.uuid, last.port))
-        time.sleep(0.1)
+        wait_until(lambda: group.stats()["registrants"] == RECEIVERS)
         more, got2 = stream(a, [*clients[:-1], late], bursts=4, start=1000, partial=frozenset({5}))
         for i in range(RECEIVERS - 1):
             if i != 5:
@@ -102,8 +104,8 @@ def test_split_keeps_rate_limit_order_and_membership_changes(split_always):
         group.stop()
 
 
-def test_split_membership_change_inside_one_batch(split_always):
-    group, clients = group_of(True, RECEIVERS, size=2, max_registrants=RECEIVERS + 1)
+def test_split_membership_change_inside_one_batch(engine):
+    group, clients = big_group(engine, extra=1)
     try:
         a, leaving = clients[0], clients[-1]
         late = Client(group, b"z" * 36)
