@@ -12,7 +12,7 @@ and the forwarding delay p50/p99 (feeder send -> last receiver) at half that rat
 Receivers other than the timed one are not drained (their kernel queues drop once full);
 that costs the forwarder the same as delivery and is the same for both forwarders.
 
-Usage: python benchmarks/bench_relay.py [--quick] [--compare OPTIONS] [--delay-at RATE]
+Usage: python benchmarks/bench_relay.py [--quick] [--engine c|python] [--compare OPTIONS] [--delay-at RATE]
 
 ``--compare '--split-min 42'`` runs a second relay with those options side by side (same
 ramp, same delay runs, alternating), e.g. to choose the split threshold or spin window.
@@ -162,14 +162,12 @@ def drain(sock: socket.socket) -> None:
 class Relay:
     """``python -m rinions.relay`` in a child process; counters via SIGUSR1."""
 
-    def __init__(self, native: bool, extra: list[str] | None = None) -> None:
+    def __init__(self, engine: str, extra: list[str] | None = None) -> None:
         self.login_port = free_port()
         low = 30000 + os.getpid() % 20000
         args = [sys.executable, "-m", "rinions.relay", "-p", str(self.login_port),
                 "--bind", HOST, "--min-port", str(low), "--max-port", str(low + 50)]  # fmt: skip
-        if not native:
-            args.append("--no-native")
-        args += extra or []
+        args += ["--engine", engine, *(extra or [])]
         self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)  # fmt: skip
         pin(self.proc.pid, FORWARDER_CPUS)
@@ -352,7 +350,8 @@ def confirm(steps: dict, best: dict, seconds: float = CONFIRM_SECONDS) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short steps")
-    parser.add_argument("--no-native", action="store_true", help="relay without the C core")
+    parser.add_argument("--engine", choices=("auto", "c", "python"), default="auto",
+                        help="the relay's engine (default auto: C when built)")
     parser.add_argument("--delay-at", type=float, metavar="RATE",
                         help="skip the ramp: only the delays at RATE TRANSFERs/s in")
     parser.add_argument("--repeats", type=int, default=REPEATS, help="delay runs per forwarder")
@@ -369,9 +368,9 @@ def main() -> int:
     print(f"{RECEIVERS} receivers, 504-byte TRANSFERs, {seconds} s per rate step")
 
     cpkts = packets(b"K" * 16, b"0" * 36, dests[0][1])
-    relays = {"relay": Relay(native=not args.no_native)}
+    relays = {"relay": Relay(args.engine)}
     for options in args.compare:
-        relays[options.strip("- ")] = Relay(native=not args.no_native, extra=options.split())
+        relays[options.strip("- ")] = Relay(args.engine, extra=options.split())
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         targets = {}
@@ -402,7 +401,7 @@ def main() -> int:
 
         steps = {name: relay_step(name) for name in relays}
         steps["C"] = c_step
-        print(f"relay: {'sendmmsg' if not args.no_native else 'python'} fan-out;"
+        print(f"relay: engine {args.engine} fan-out;"
               " C: rn_forward_loop (recvmmsg + sendmmsg)")  # fmt: skip
         if args.delay_at:  # warm up every forwarder (an idle VM's cores start slow), no ramp
             for _ in range(3):
