@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -13,7 +14,11 @@ import pytest
 from rinions import _native
 
 CSRC = Path(__file__).resolve().parents[1] / "csrc"
-needs_native = pytest.mark.skipif(_native.lib is None, reason="C core not built")
+#: the C units under test (skipped without the C core, except in CI: there it must be built)
+needs_native = pytest.mark.skipif(
+    not _native.available("fanout") and os.environ.get("CI") != "true",
+    reason="C core not built",
+)
 
 
 def receivers(n: int) -> list[socket.socket]:
@@ -27,7 +32,7 @@ def receivers(n: int) -> list[socket.socket]:
 
 
 def tables(socks):
-    ffi = _native.ffi
+    ffi, _ = _native.require("fanout")
     ips = np.array([int.from_bytes(socket.inet_aton("127.0.0.1"), "little")] * len(socks),
                    np.uint32)  # fmt: skip
     ports = np.array([socket.htons(s.getsockname()[1]) for s in socks], np.uint16)
@@ -36,7 +41,7 @@ def tables(socks):
 
 @needs_native
 def test_fanout_to_all_and_to_picked_destinations():
-    ffi, lib = _native.ffi, _native.lib
+    ffi, lib = _native.require("fanout")
     socks = receivers(70)  # more than one sendmmsg chunk
     _, _, ip_c, port_c = tables(socks)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
@@ -57,7 +62,7 @@ def test_fanout_to_all_and_to_picked_destinations():
 
 @needs_native
 def test_recv_batch_reports_sources_and_truncation():
-    ffi, lib = _native.ffi, _native.lib
+    ffi, lib = _native.require("fanout")
     (rx,) = receivers(1)
     rx.setblocking(False)
     slot, batch = lib.RN_FANOUT_SLOT, lib.RN_FANOUT_BATCH
@@ -95,6 +100,8 @@ def test_network_c_cores_compile_cleanly_everywhere(compiler, flags, source, tmp
     warning-free on every platform branch."""
     tool = shutil.which(compiler) or (shutil.which("gcc") if compiler == "cc" else None)
     if tool is None:
+        if os.environ.get("CI") == "true":  # .ci/run installs mingw-w64: a skip would hide it
+            pytest.fail(f"{compiler} not installed")
         pytest.skip(f"{compiler} not installed")
     cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
            "-I", str(CSRC / "net"), "-c", str(CSRC / "net" / source),

@@ -1,13 +1,14 @@
-/* The relay's TRANSFER fast path (rinions/relay.py), without Python.
+/* The relay's TRANSFER fast path (the C engine of rinions/relay.py), without Python.
  *
- * Plain C99, no Python. The relay logic lives in rinions/relay_state.py (sans-I/O); this
- * file repeats only its rule for the one datagram that is nearly all traffic: a TRANSFER
- * with the group's key from a registrant (source address and header port) whose UUID
- * matches is forwarded unchanged to every registrant whose rate limit allows it, and the
- * sender's last-seen time is refreshed. Anything else stops the fast path and goes to the
- * Python logic, in arrival order, so a REGIST or LOGOUT takes effect for the datagrams
- * after it exactly as there. The tables are the group's own arrays (numpy); the caller
- * holds the group's lock while the fast path runs.
+ * Plain C99, no Python. The relay logic lives in rinions/net/relay/state.py (sans-I/O);
+ * this file repeats only its rule for the one datagram that is nearly all traffic: a
+ * TRANSFER with the group's key from a registrant (source address and header port) whose
+ * UUID matches is forwarded unchanged to every registrant whose rate limit allows it, and
+ * the sender's last-seen time is refreshed. Anything else stops the fast path and goes to
+ * the Python logic, in arrival order, so a REGIST or LOGOUT takes effect for the datagrams
+ * after it exactly as there. The tables are the C engine's copies of the group's
+ * (rinions/net/relay/relay_native.py, the only caller); the caller holds the group's lock
+ * while the fast path runs.
  */
 #ifndef RINIONS_RELAY_PATH_H
 #define RINIONS_RELAY_PATH_H
