@@ -12,7 +12,8 @@ and the forwarding delay p50/p99 (feeder send -> last receiver) at half that rat
 Receivers other than the timed one are not drained (their kernel queues drop once full);
 that costs the forwarder the same as delivery and is the same for both forwarders.
 
-Usage: python benchmarks/bench_relay.py [--quick] [--engine c|python] [--compare OPTIONS] [--delay-at RATE]
+Usage: python benchmarks/bench_relay.py [--quick] [--engine c|python] [--compare OPTIONS]
+       [--delay-at RATE]
 
 ``--compare '--split-min 42'`` runs a second relay with those options side by side (same
 ramp, same delay runs, alternating), e.g. to choose the split threshold or spin window.

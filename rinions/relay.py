@@ -162,8 +162,13 @@ class RelayThread:
         asyncio.set_event_loop(loop)
         try:
             self.server = loop.run_until_complete(
-                serve(self.host, self.requested_port, config=self.config, engine=self.engine,
-                      **self._options)  # fmt: skip
+                serve(
+                    self.host,
+                    self.requested_port,
+                    config=self.config,
+                    engine=self.engine,
+                    **self._options,
+                )  # fmt: skip
             )
         except BaseException as exc:
             self._error = exc

@@ -113,7 +113,8 @@ def test_two_runs_see_each_other_through_a_relay(tmp_path, shm_prefix):
                   "--min-port", str(data[0]), "--max-port", str(data[-1]), log=relay_log)
     procs = [relay]
     try:
-        time.sleep(0.5)
+        wait_for(lambda: "relay listening" in relay_log.read_text(), 30, "the relay to listen",
+                 logs)  # fmt: skip
         prefix_a, prefix_b = shm_prefix + "a", shm_prefix + "b"
         common = ["run", "--driver", "synthetic", "--relay", f"127.0.0.1:{login}",
                   "--group", GROUP, "--client-port", "0", "--quiet", "--seconds", "60"]

@@ -108,9 +108,7 @@ class RelayServer:
         if sock is None:
             return None
         if self.engine == "c":
-            handle: Any = NativeDataPort(
-                sock, port, split_min=self.split_min, spin_us=self.spin_us
-            )
+            handle: Any = NativeDataPort(sock, port, split_min=self.split_min, spin_us=self.spin_us)
         else:
             handle = PythonDataPort(sock, port)
         self._ports.append(handle)

@@ -51,6 +51,7 @@ _TRANSFER = int(Command.TRANSFER)
 _TRANSFER_LOG = int(Command.TRANSFER_LOG)
 _LOG_FAMILY = frozenset({int(Command.LOG), int(Command.LOG_START), int(Command.LOG_STOP)})
 
+
 class Transport(Protocol):
     """What the I/O layer provides for one data port."""
 
