@@ -8,6 +8,7 @@ import random
 import socket
 import time
 from collections.abc import Callable
+from types import SimpleNamespace
 
 import pytest
 
@@ -59,7 +60,9 @@ def make_config(size: int = 5, **kw) -> RelayConfig:
 
 
 class Client:
-    def __init__(self, relay: RelayThread, uuid: bytes) -> None:
+    """A member's socket; ``relay`` is anything with the relay's ``login_port``."""
+
+    def __init__(self, relay: RelayThread | SimpleNamespace, uuid: bytes) -> None:
         self.relay = relay
         self.uuid = uuid
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -282,10 +285,8 @@ def test_command_line_relay_stats_signal_and_clean_stop(tmp_path, engine):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        c = Client.__new__(Client)
-        c.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        c = Client(SimpleNamespace(login_port=login_port), b"a" * 36)
         c.sock.settimeout(0.5)
-        c.relay = type("R", (), {"login_port": login_port})()
         for _ in range(20):  # wait for the relay to come up
             try:
                 h = c.login()

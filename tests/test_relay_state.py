@@ -51,11 +51,11 @@ class Recorder:
 
 
 class World:
-    def __init__(self, **config):
+    def __init__(self, taken=(), datalog=None, **config):
         self.config = RelayConfig(**{"min_data_port": 9001, "max_data_port": 9003, **config})
         self.ports: dict[int, Recorder] = {}
-        self.taken: set[int] = set()
-        self.core = RelayCore(self.config, self.open_port, rng=random.Random(1))
+        self.taken = set(taken)  #: ports another program holds
+        self.core = RelayCore(self.config, self.open_port, datalog=datalog, rng=random.Random(1))
         self.now = 100.0
 
     def open_port(self, port):
@@ -116,8 +116,7 @@ def test_login_refusals():
 
 
 def test_login_ng_when_range_exhausted_and_bind_failures_skipped():
-    w = World()
-    w.taken = {9002}
+    w = World(taken={9002})
     assert w.login(b"G1").reply == Reply.OK
     assert w.login(b"G2").reply == Reply.OK
     assert {g.port for g in w.core.groups.values()} == {9001, 9003}
@@ -297,9 +296,8 @@ def test_data_log_sink_gets_log_family():
         def handle(self, group, data, ip):
             self.got.append((group, data[0], ip))
 
-    w = World()
     sink = Sink()
-    w.core.datalog = sink
+    w = World(datalog=sink)
     h = w.login()
     g = w.group()
     g.handle(p.regist(h.key, UA), A, 5001, w.now)
