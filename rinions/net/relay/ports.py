@@ -13,12 +13,12 @@ import logging
 import socket
 import time
 from collections.abc import Iterable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from rinions.net.relay.config import ip_to_int
-from rinions.net.relay.state import Destinations, Group, RelayCore, Stats, int_to_ip
+from rinions.net.relay.state import Destinations, Group, RelayCore, Stats, Transport, int_to_ip
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -26,6 +26,24 @@ if TYPE_CHECKING:
 log = logging.getLogger("rinions.relay")
 
 SOCKET_BUFFER = 4 * 1024 * 1024  #: receive/send buffer asked for on data ports
+
+
+class DataPort(Transport, Protocol):
+    """What either engine's data port offers the server, beyond the core's Transport."""
+
+    port: int
+
+    def attach(self, group: Group, *, serve: bool = True) -> None:
+        """Wire the port's group; ``serve`` starts receiving (else only :meth:`feed`)."""
+
+    def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
+        """Handle ``(datagram, (source ip, source port))`` pairs as one receive batch."""
+
+    def join(self, timeout: float = 2.0) -> None:
+        """Wait until the port has let go of its socket (after :meth:`close`)."""
+
+    @property
+    def finished(self) -> bool: ...
 
 
 def data_socket(host: str, port: int) -> socket.socket | None:
@@ -155,5 +173,5 @@ class LoginProtocol(asyncio.DatagramProtocol):
         log.debug("login port: %s", exc)
 
 
-__all__ = ["SOCKET_BUFFER", "LoginProtocol", "PythonDataPort", "count_internal_error",
+__all__ = ["SOCKET_BUFFER", "DataPort", "LoginProtocol", "PythonDataPort", "count_internal_error",
            "data_socket"]  # fmt: skip

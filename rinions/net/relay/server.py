@@ -19,7 +19,13 @@ from typing import Any
 from rinions import _native
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.datalog import DataLog
-from rinions.net.relay.ports import SOCKET_BUFFER, LoginProtocol, PythonDataPort, data_socket
+from rinions.net.relay.ports import (
+    SOCKET_BUFFER,
+    DataPort,
+    LoginProtocol,
+    PythonDataPort,
+    data_socket,
+)
 from rinions.net.relay.relay_native import NativeDataPort
 from rinions.net.relay.state import RelayCore
 
@@ -72,7 +78,7 @@ class RelayServer:
         self.login_port = 0
         self._login_transport: asyncio.DatagramTransport | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._ports: list[Any] = []
+        self._ports: list[DataPort] = []
         self._closed = asyncio.Event()
 
     @property
@@ -103,19 +109,20 @@ class RelayServer:
             "sendmmsg" if self.engine == "c" else "python",
         )  # fmt: skip
 
-    def _open_port(self, port: int) -> Any:
+    def _open_port(self, port: int) -> DataPort | None:
         sock = data_socket(self.config.bind, port)
         if sock is None:
             return None
         if self.engine == "c":
-            handle: Any = NativeDataPort(sock, port, split_min=self.split_min, spin_us=self.spin_us)
+            split, spin = self.split_min, self.spin_us
+            handle: DataPort = NativeDataPort(sock, port, split_min=split, spin_us=spin)
         else:
             handle = PythonDataPort(sock, port)
         self._ports.append(handle)
         self.loop.call_soon(self._attach, port, handle)
         return handle
 
-    def _attach(self, port: int, handle: Any) -> None:
+    def _attach(self, port: int, handle: DataPort) -> None:
         group = self.core.by_port.get(port)
         if group is not None and group.transport is handle:
             handle.attach(group)
