@@ -17,7 +17,13 @@ from rinions.errors import ConfigError
 from rinions.formats import Command, Reply
 from rinions.net import codec as p
 from rinions.net.relay.config import AllowList, RelayConfig
-from rinions.relay import RelayThread, add_arguments, engine_from_args
+from rinions.relay import (
+    NativeDataPort,
+    PythonDataPort,
+    RelayThread,
+    add_arguments,
+    engine_from_args,
+)
 
 HOST = "127.0.0.1"
 ENGINES = ["c", "python"]
@@ -245,6 +251,10 @@ def test_restart_on_same_login_port(engine):
 def test_the_engine_is_chosen_once_and_native_is_its_deprecated_spelling(engine):
     with RelayThread(config=make_config(), engine=engine) as relay:
         assert relay.server.engine == engine
+        Client(relay, b"a" * 36).login()
+        (group,) = relay.server.core.groups.values()
+        kind = NativeDataPort if engine == "c" else PythonDataPort
+        assert type(group.transport) is kind  # every data port of the engine chosen
     with pytest.warns(DeprecationWarning, match="engine="):
         old = RelayThread(config=make_config(), native=engine == "c")
     with old:
