@@ -28,7 +28,6 @@ import signal
 import sys
 import threading
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -40,7 +39,12 @@ from rinions.errors import ConfigError, RinionsError
 from rinions.net.relay.config import DEFAULT_CONFIG_FILE, RelayConfig
 from rinions.net.relay.ports import SOCKET_BUFFER, PythonDataPort
 from rinions.net.relay.relay_native import WAIT_MS, NativeDataPort
-from rinions.net.relay.server import DEFAULT_SPIN_US, SPLIT_MIN_SENDS, RelayServer
+from rinions.net.relay.server import (
+    DEFAULT_SPIN_US,
+    SPLIT_MIN_SENDS,
+    RelayServer,
+    legacy_engine,
+)
 
 log = logging.getLogger("rinions.relay")
 
@@ -128,14 +132,7 @@ class RelayThread:
         self.host = host
         self.requested_port = login_port
         self.config = config
-        if native is not None:
-            warnings.warn(
-                "native= is deprecated: pass engine='c' or engine='python'",
-                DeprecationWarning,
-                stacklevel=2,
-            )
-            engine = "c" if native else "python"
-        self.engine = engine
+        self.engine = legacy_engine(engine, native)
         self._options = {"spin_us": spin_us, "split_min": split_min}
         self.server: RelayServer | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -168,7 +165,7 @@ class RelayThread:
                     config=self.config,
                     engine=self.engine,
                     **self._options,
-                )  # fmt: skip
+                )
             )
         except BaseException as exc:
             self._error = exc

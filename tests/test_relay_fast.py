@@ -163,12 +163,31 @@ def _datagram(op, members, seq):
     raise AssertionError(kind)
 
 
-def _received(members) -> dict[tuple[str, int], list[bytes]]:
-    """Everything that reaches each member socket (loopback delivers within microseconds,
-    later only when the kernel defers it to ksoftirqd: 5 ms of quiet ends the wait)."""
+def _sent(rig) -> dict[tuple[str, int], int]:
+    """How many datagrams the twin has sent to each address so far."""
+    return {addr: len(data) for addr, data in rig.twin.transport.sent.items()}
+
+
+def _since(rig, before: dict[tuple[str, int], int]) -> dict[tuple[str, int], int]:
+    return {addr: n - before.get(addr, 0) for addr, n in _sent(rig).items()}
+
+
+def _received(members, expect=None) -> dict[tuple[str, int], list[bytes]]:
+    """Everything that reaches each member socket. With ``expect`` (address -> how many
+    datagrams the twin sent there, see _sent) each socket is first read until that many
+    arrived (2 s at most: the kernel may defer loopback delivery to ksoftirqd on a busy
+    machine); then 5 ms of quiet ends the wait for anything more."""
     got = {}
     for s in members:
         out = []
+        want = (expect or {}).get(s.getsockname(), 0)
+        deadline = time.monotonic() + 2.0
+        while len(out) < want and time.monotonic() < deadline:
+            s.settimeout(max(0.001, deadline - time.monotonic()))
+            try:
+                out.append(s.recv(4096))
+            except (TimeoutError, socket.timeout):
+                break
         s.settimeout(0.005)
         while True:
             try:
@@ -226,7 +245,7 @@ def test_a_mixed_batch_is_relayed_exactly_as_the_python_logic_relays_it(kind, me
                 batch.append(_datagram(ops[i], members, seq))
             if batch:
                 rig.feed(batch, now)
-        got = _received(members)
+        got = _received(members, _sent(rig))
         for s in members:
             assert got[s.getsockname()] == rig.twin.transport.sent.get(s.getsockname(), [])
         _same_state(rig.group, rig.twin)
@@ -240,7 +259,7 @@ def test_a_member_address_with_another_members_uuid_is_dropped(rig, members):
     (mutation check: relay_path.c accepting on address and port alone fails this)."""
     setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
     rig.feed(setup, 0.0)
-    _received(members)
+    _received(members, _sent(rig))
     sport = members[0].getsockname()[1]
     batch = [(_transfer(0, 1, members, text=uuid(1)), sport),
              (_transfer(0, 2, members, text=uuid(1), upper=True), sport),
@@ -254,8 +273,10 @@ def test_a_member_address_with_another_members_uuid_is_dropped(rig, members):
     assert rig.group.stats.datagrams_out == before.datagrams_out
     assert rig.group.last_seen.tolist() == [0.0, 0.0, 0.0] and rig.group.last_activity == 0.0
     _same_state(rig.group, rig.twin)
+    before = _sent(rig)
     rig.feed([(_transfer(0, 5, members), sport)], 6.0)  # its own UUID still goes through
-    assert all(len(got) == 1 for got in list(_received(members).values())[:3])
+    got = _received(members, _since(rig, before))
+    assert [len(got[m.getsockname()]) for m in members] == [1, 1, 1, 0]
 
 
 def test_transfers_after_a_regist_in_the_same_batch_reach_the_new_member(rig, members):
@@ -264,7 +285,7 @@ def test_transfers_after_a_regist_in_the_same_batch_reach_the_new_member(rig, me
              (p.regist(KEY, uuid(1)), members[1].getsockname()[1]),
              (_transfer(0, 2, members), members[0].getsockname()[1])]  # fmt: skip
     rig.feed(batch, 0.0)
-    got = _received(members)
+    got = _received(members, _sent(rig))
     seqs = {addr: [p.decode_header(d).msec for d in data if d[0] == Command.TRANSFER]
             for addr, data in got.items()}  # fmt: skip
     assert seqs[members[0].getsockname()] == [1, 2]
@@ -278,14 +299,15 @@ def test_the_fast_path_follows_membership_changes(rig, members):
     """A LOGOUT replaces the group's tables: the C engine must not keep the old ones."""
     setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
     rig.feed(setup, 0.0)
-    _received(members)
+    _received(members, _sent(rig))
     sport = members[2].getsockname()[1]
     batch = [(_transfer(0, 1, members), members[0].getsockname()[1]),
              (p.logout(KEY, uuid(2), sport), sport),
              (_transfer(0, 2, members), members[0].getsockname()[1]),
              (_transfer(2, 3, members), sport)]  # fmt: skip
+    before = _sent(rig)
     rig.feed(batch, 1.0)
-    got = _received(members)
+    got = _received(members, _since(rig, before))
     assert [p.decode_header(d).msec for d in got[members[2].getsockname()]] == [1]
     assert [p.decode_header(d).msec for d in got[members[1].getsockname()]] == [1, 2]
     assert rig.group.stats.drops["not_registered"] == 1  # the logged-out sender
@@ -324,7 +346,7 @@ def test_the_throttle_and_alive_times_cross_between_c_and_the_logic(rig, members
     rig.feed([(p.alive(KEY, uuid(2), members[2].getsockname()[1], 0),
                members[2].getsockname()[1])], 2.0)  # fmt: skip
     _same_state(rig.group, rig.twin)
-    got = _received(members)
+    got = _received(members, _sent(rig))
     for s in members:
         assert got[s.getsockname()] == rig.twin.transport.sent.get(s.getsockname(), [])
 

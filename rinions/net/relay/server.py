@@ -43,16 +43,16 @@ DEFAULT_SPIN_US = 0  #: busy-poll window after traffic (lower latency for CPU), 
 SPLIT_MIN_SENDS = 336
 
 
-def resolve_engine(engine: str = "auto", native: bool | None = None) -> str:
-    """``engine`` as "c" or "python"; ``native`` is the deprecated spelling (True: "c")."""
-    if native is not None:
-        warnings.warn(
-            "native= is deprecated: pass engine='c' or engine='python'",
-            DeprecationWarning,
-            stacklevel=3,
-        )
-        engine = "c" if native else "python"
-    return _native.choose_engine(engine, "relay")
+def legacy_engine(engine: str, native: bool | None, stacklevel: int = 3) -> str:
+    """``engine``, or what the deprecated ``native`` keyword meant (True: "c", False: "python")."""
+    if native is None:
+        return engine
+    warnings.warn(
+        "native= is deprecated: pass engine='c' or engine='python'",
+        DeprecationWarning,
+        stacklevel=stacklevel,
+    )
+    return "c" if native else "python"
 
 
 class RelayServer:
@@ -68,7 +68,8 @@ class RelayServer:
         split_min: int | None = None,
     ) -> None:
         self.config = config
-        self.engine = resolve_engine(engine, native)
+        #: "c" or "python", chosen once (NativeUnavailable when "c" is asked for but not built)
+        self.engine = _native.choose_engine(legacy_engine(engine, native), "relay")
         self.spin_us = spin_us
         self.split_min = max(0, SPLIT_MIN_SENDS if split_min is None else split_min)
         self.loop = asyncio.get_running_loop()
@@ -166,4 +167,4 @@ class RelayServer:
         await self._closed.wait()
 
 
-__all__ = ["DEFAULT_SPIN_US", "SPLIT_MIN_SENDS", "RelayServer", "resolve_engine"]
+__all__ = ["DEFAULT_SPIN_US", "SPLIT_MIN_SENDS", "RelayServer", "legacy_engine"]
