@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import random
 import socket
 import time
@@ -30,10 +29,8 @@ ENGINES = ["c", "python"]
 
 
 def need_engine(engine: str) -> None:
-    """Skip the C engine where the C core is not built, except in CI (there it fails)."""
+    """Skip the C engine where the C core is not built (in CI the conftest fails that skip)."""
     if engine == "c" and not _native.available("relay"):
-        if os.environ.get("CI") == "true":
-            pytest.fail("the C relay engine is not built (CI needs it)")
         pytest.skip("C core not built (python csrc/build_ffi.py)")
 
 

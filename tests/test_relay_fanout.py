@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 import socket
 import subprocess
@@ -14,11 +13,8 @@ import pytest
 from rinions import _native
 
 CSRC = Path(__file__).resolve().parents[1] / "csrc"
-#: the C units under test (skipped without the C core, except in CI: there it must be built)
-needs_native = pytest.mark.skipif(
-    not _native.available("fanout") and os.environ.get("CI") != "true",
-    reason="C core not built",
-)
+#: the C units under test (skipped without the C core; in CI the conftest fails that skip)
+needs_native = pytest.mark.skipif(not _native.available("fanout"), reason="C core not built")
 
 
 def receivers(n: int) -> list[socket.socket]:
@@ -99,9 +95,7 @@ def test_network_c_cores_compile_cleanly_everywhere(compiler, flags, source, tmp
     """The relay's fan-out and fast path and the client's receive path: no Python, and
     warning-free on every platform branch."""
     tool = shutil.which(compiler) or (shutil.which("gcc") if compiler == "cc" else None)
-    if tool is None:
-        if os.environ.get("CI") == "true":  # .ci/run installs mingw-w64: a skip would hide it
-            pytest.fail(f"{compiler} not installed")
+    if tool is None:  # .ci/run installs mingw-w64: in CI the conftest fails this skip
         pytest.skip(f"{compiler} not installed")
     cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
            "-I", str(CSRC / "net"), "-c", str(CSRC / "net" / source),

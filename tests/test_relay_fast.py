@@ -11,7 +11,6 @@ tables. The Python engine's data port runs the same tests (its sockets against t
 
 from __future__ import annotations
 
-import os
 import socket
 import struct
 import time
@@ -63,9 +62,7 @@ class Recorder:
 
 
 def new_port(engine: str, split_min: int):
-    if engine == "c" and not _native.available("relay"):
-        if os.environ.get("CI") == "true":
-            pytest.fail("the C relay engine is not built (CI needs it)")
+    if engine == "c" and not _native.available("relay"):  # in CI the conftest fails this skip
         pytest.skip("C core not built (python csrc/build_ffi.py)")
     sock = data_socket(HOST, 0)
     assert sock is not None
