@@ -348,15 +348,15 @@ def test_the_throttle_and_alive_times_cross_between_c_and_the_logic(rig, members
         assert got[s.getsockname()] == rig.twin.transport.sent.get(s.getsockname(), [])
 
 
-def test_the_serving_loop_keeps_expiry_stats_and_membership_right():
-    """The real data-port thread (rn_relay_serve) with housekeeping on the other thread:
-    TRANSFERs forwarded in C keep their sender alive, a silent member expires and gets no
+@pytest.mark.parametrize("engine", ["c", "python"])
+def test_the_serving_loop_keeps_expiry_stats_and_membership_right(engine):
+    """The real data port (C: its thread in rn_relay_serve) with housekeeping on the loop's
+    thread: forwarded TRANSFERs keep their sender alive, a silent member expires and gets no
     more datagrams, and the counters are current at every snapshot."""
-    from test_relay import group_of
+    from test_relay import group_of, need_engine
 
-    if not _native.available("relay"):
-        pytest.skip("C core not built (python csrc/build_ffi.py)")
-    relay, (a, b) = group_of("c", 2, registrant_timeout=0.5)  # housekeeping every 50 ms
+    need_engine(engine)
+    relay, (a, b) = group_of(engine, 2, registrant_timeout=0.5)  # housekeeping every 50 ms
     try:
         sent, echoes = 0, []
         deadline = time.monotonic() + 1.5
