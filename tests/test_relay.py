@@ -315,3 +315,27 @@ def test_command_line_relay_stats_signal_and_clean_stop(tmp_path, engine):
         if proc.poll() is None:
             proc.kill()
         c.sock.close()
+
+
+def test_engine_c_without_the_c_core_is_one_line_naming_the_build():
+    import subprocess
+    import sys
+
+    hide_the_core = (
+        "import sys\n"
+        "class Hide:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'rinions._shm':\n"
+        "            raise ImportError('hidden by the test')\n"
+        "sys.meta_path.insert(0, Hide())\n"
+        "from rinions.relay import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", hide_the_core, "--engine", "c", "-p", "0", "--bind", HOST],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr
+    assert lines[0].startswith("rinions relay: ") and "pip install" in lines[0]
