@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import random
 import re
 
 import numpy as np
 import pytest
 
-from rinions.formats import Command, Reply
+from rinions.formats import HDR_OFF_UUID, Command, Reply
 from rinions.net import codec as p
 from rinions.net.relay.config import AllowList, RelayConfig, ip_to_int
 from rinions.net.relay.state import Group, RelayCore, new_relay_key
@@ -25,6 +26,7 @@ class Recorder:
         self.port = port
         self.sent: list[tuple[bytes, tuple[str, int]]] = []
         self.closed = False
+        self.held = 0
 
     def fanout(self, data, dests, idx):
         targets = dests.addresses if idx is None else [dests.addresses[i] for i in idx]
@@ -36,6 +38,10 @@ class Recorder:
             (bytes(data), (f"{ip >> 24}.{(ip >> 16) & 255}.{(ip >> 8) & 255}.{ip & 255}", port))
         )
 
+    def hold(self):
+        self.held += 1
+        return contextlib.nullcontext()
+
     def close(self):
         self.closed = True
 
@@ -45,11 +51,11 @@ class Recorder:
 
 
 class World:
-    def __init__(self, **config):
+    def __init__(self, taken=(), datalog=None, **config):
         self.config = RelayConfig(**{"min_data_port": 9001, "max_data_port": 9003, **config})
         self.ports: dict[int, Recorder] = {}
-        self.taken: set[int] = set()
-        self.core = RelayCore(self.config, self.open_port, rng=random.Random(1))
+        self.taken = set(taken)  #: ports another program holds
+        self.core = RelayCore(self.config, self.open_port, datalog=datalog, rng=random.Random(1))
         self.now = 100.0
 
     def open_port(self, port):
@@ -110,8 +116,7 @@ def test_login_refusals():
 
 
 def test_login_ng_when_range_exhausted_and_bind_failures_skipped():
-    w = World()
-    w.taken = {9002}
+    w = World(taken={9002})
     assert w.login(b"G1").reply == Reply.OK
     assert w.login(b"G2").reply == Reply.OK
     assert {g.port for g in w.core.groups.values()} == {9001, 9003}
@@ -169,6 +174,22 @@ def test_bad_datagrams_dropped_and_counted(mutate, reason):
     assert g.stats.drops == {reason: 1}
 
 
+@pytest.mark.parametrize("command", [Command.TRANSFER, Command.TRANSFER_LOG, Command.ALIVE,
+                                     Command.DELETE, Command.LOGOUT])  # fmt: skip
+@pytest.mark.parametrize("uuid", [UB, UB.upper(), UC, b"\0" * 36], ids=["other", "OTHER",
+                                                                      "unknown", "empty"])
+def test_a_member_address_with_another_uuid_is_dropped(command, uuid):
+    """Source IP and header port of member A, UUID of member B (or of nobody): not A."""
+    w, g = joined()
+    head = p.encode_header(p.Header(command, key=g.key, uuid=UA, port=5001, num=0, tsz=96))
+    data = head[:HDR_OFF_UUID] + uuid + head[HDR_OFF_UUID + len(uuid) :] + bytes(32)
+    g.handle(data, A, 5001, w.now + 5)
+    assert g.transport.take() == []
+    assert g.stats.drops == {"uuid_mismatch": 1}
+    assert [m.uuid for m in g.members] == [UA, UB]
+    assert g.last_seen.tolist() == [w.now, w.now] and g.last_activity == w.now
+
+
 def test_transfer_log_cut_to_tsz_after_checking_it():
     w, g = joined()
     head = p.encode_header(p.Header(Command.TRANSFER_LOG, key=g.key, uuid=UA, port=5001, tsz=96))
@@ -220,7 +241,9 @@ def test_expiry_by_time_announced_with_server_delete():
     g.handle(p.alive(g.key, UB, 5002, 30), B, 5002, w.now + 50)
     w.core.housekeeping(w.now + 59)
     assert len(g.members) == 2
+    held = g.transport.held
     w.core.housekeeping(w.now + 61)
+    assert g.transport.held == held + 1  # the group is changed only while its port holds it
     assert [m.uuid for m in g.members] == [UB]
     announce = p.server_delete(g.key, UA)
     assert g.transport.take() == [(announce, ("10.0.0.1", 5001)), (announce, ("10.0.0.2", 5002))]
@@ -273,9 +296,8 @@ def test_data_log_sink_gets_log_family():
         def handle(self, group, data, ip):
             self.got.append((group, data[0], ip))
 
-    w = World()
     sink = Sink()
-    w.core.datalog = sink
+    w = World(datalog=sink)
     h = w.login()
     g = w.group()
     g.handle(p.regist(h.key, UA), A, 5001, w.now)
