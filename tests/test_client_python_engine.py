@@ -1,5 +1,5 @@
 """``engine="python"`` runs no C in the client: with the compiled library made unusable, two
-clients still log in at the relay (its pure-Python path, ``native=False``), stream, and
+clients still log in at the relay (its pure-Python engine, ``engine="python"``), stream, and
 receive each other's frames, decoded by the Python codec, into a channel store in Python."""
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ def no_c(monkeypatch):
 def test_python_engine_logs_in_streams_and_receives_without_c(no_c):
     relay = RelayThread(
         "127.0.0.1", 0, config=RelayConfig(min_data_port=_BASE, max_data_port=_BASE + 19),
-        native=False,
+        engine="python",
     ).start()  # fmt: skip
     stores = {"a": DictStore(), "b": DictStore()}
     configs = {name: quick_config(relay.login_port, uuid=make_uuid(), silence_timeout=30.0)

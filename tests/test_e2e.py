@@ -114,7 +114,8 @@ def test_two_runs_see_each_other_through_a_relay(tmp_path, shm_prefix, engine):
     relay_log, a_log, b_log = (tmp_path / n for n in ("relay.log", "a.log", "b.log"))
     logs = [relay_log, a_log, b_log]
     relay = spawn("relay", "--bind", "127.0.0.1", "--port", str(login),
-                  "--min-port", str(data[0]), "--max-port", str(data[-1]), log=relay_log)
+                  "--min-port", str(data[0]), "--max-port", str(data[-1]),
+                  "--engine", engine, log=relay_log)  # fmt: skip
     procs = [relay]
     try:
         wait_for(lambda: "relay listening" in relay_log.read_text(), 30, "the relay to listen",
