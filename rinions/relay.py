@@ -21,10 +21,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import errno
 import json
 import logging
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -35,8 +37,9 @@ from typing import Any
 
 from rinions import __version__
 from rinions._native import ENGINES
-from rinions.errors import ConfigError, RinionsError
-from rinions.net.relay.config import DEFAULT_CONFIG_FILE, RelayConfig
+from rinions.errors import ConfigError, RelayError, RinionsError
+from rinions.formats import DEFAULT_DATA_PORT_MAX, DEFAULT_DATA_PORT_MIN, DEFAULT_MAX_IDLE_TIME
+from rinions.net.relay.config import DEFAULT_CONFIG_FILE, DEFAULT_REGISTRANT_TIMEOUT, RelayConfig
 from rinions.net.relay.ports import SOCKET_BUFFER, PythonDataPort
 from rinions.net.relay.relay_native import WAIT_MS, NativeDataPort
 from rinions.net.relay.server import (
@@ -220,12 +223,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "-f", "--config", metavar="FILE", help=f"config file (default {DEFAULT_CONFIG_FILE})"
     )
     parser.add_argument("--bind", metavar="ADDR", help="address to bind (default all)")
-    parser.add_argument("--min-port", type=int, help="first data port (MinUdpDataPort)")
-    parser.add_argument("--max-port", type=int, help="last data port (MaxUdpDataPort)")
-    parser.add_argument("--max-idle-time", type=float, help="seconds an empty group lives")
+    parser.add_argument("--min-port", type=int,
+                        help=f"first data port (MinUdpDataPort, default {DEFAULT_DATA_PORT_MIN})")
+    parser.add_argument("--max-port", type=int,
+                        help=f"last data port (MaxUdpDataPort, default {DEFAULT_DATA_PORT_MAX})")
+    parser.add_argument("--max-idle-time", type=float, metavar="SECONDS",
+                        help=f"seconds an empty group lives (MaxIdleTime, default "
+                             f"{DEFAULT_MAX_IDLE_TIME})")
     parser.add_argument(
-        "--registrant-timeout", type=float, help="seconds without TRANSFER/ALIVE before expiry"
-    )
+        "--registrant-timeout", type=float, metavar="SECONDS",
+        help=f"seconds without TRANSFER/ALIVE before expiry (default "
+             f"{DEFAULT_REGISTRANT_TIMEOUT:g})",
+    )  # fmt: skip
     parser.add_argument("--prefix", help="required group name prefix (GroupKeyPrefix)")
     parser.add_argument("--allow-file", help="hosts allow list (Hosts_Allow_File)")
     parser.add_argument("--max-registrants", type=int, help="members per group (default 64)")
@@ -360,10 +369,63 @@ def _setup_logging(args: argparse.Namespace, config: RelayConfig) -> None:
         relay_log.addHandler(handler)
 
 
+def _check_options(args: argparse.Namespace) -> None:
+    """Usage errors (exit 2) before anything is bound or written."""
+    if args.stats is not None and not args.stats > 0:
+        raise ConfigError(f"--stats {args.stats:g}: give the seconds between counters, above 0")
+    if args.spin_us < 0:
+        raise ConfigError(f"--spin-us {args.spin_us}: give 0 (no busy poll) or more")
+    if args.split_min < 0:
+        raise ConfigError(f"--split-min {args.split_min}: give 0 (never split) or more")
+    if args.user:
+        try:
+            import pwd
+        except ImportError:
+            raise ConfigError("-u/--user: dropping privileges needs a POSIX system") from None
+        try:
+            pwd.getpwnam(args.user)
+        except KeyError:
+            raise ConfigError(f"-u/--user {args.user!r}: no such user on this system") from None
+
+
+def _writable_file(path: str, option: str) -> None:
+    """A runtime error (exit 1) naming the option when ``path``'s folder does not exist."""
+    folder = Path(path).expanduser().resolve().parent
+    if not folder.is_dir():
+        raise RelayError(f"{option} {path}: the folder {folder} does not exist: create it or "
+                         "give another path")  # fmt: skip
+
+
+def _bind_error(exc: OSError, config: RelayConfig) -> RelayError:
+    """One line for an OSError from binding the login port or resolving the address."""
+    where = f"{config.bind}:{config.login_port}"
+    if isinstance(exc, socket.gaierror):
+        return RelayError(f"--bind {config.bind}: the host name does not resolve ({exc.strerror})")
+    if exc.errno == errno.EADDRINUSE:
+        return RelayError(f"--port {config.login_port}: UDP port already in use on {config.bind} "
+                          "(another relay?): stop it or choose another --port")  # fmt: skip
+    if exc.errno == errno.EADDRNOTAVAIL:
+        return RelayError(f"--bind {config.bind}: not an address of this machine: give one of "
+                          "its addresses, or 0.0.0.0 for all")  # fmt: skip
+    if exc.errno == errno.EACCES:
+        return RelayError(f"--port {config.login_port}: not allowed to bind {where} (ports "
+                          "below 1024 need privileges)")  # fmt: skip
+    return RelayError(f"cannot bind {where}: {exc.strerror or exc}")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the relay until SIGINT/SIGTERM; returns the exit status."""
+    _check_options(args)
     config = config_from_args(args)
-    _setup_logging(args, config)
+    if args.log_file is not None:
+        _writable_file(args.log_file or str(Path(config.temp_file_dir) / "anm_server.log"),
+                       "-l/--log-file")  # fmt: skip
+    if args.pid_file:
+        _writable_file(args.pid_file, "--pid-file")
+    try:
+        _setup_logging(args, config)
+    except OSError as exc:
+        raise RelayError(f"-l/--log-file: cannot open the log: {exc.strerror or exc}") from None
     if args.pid_file:
         Path(args.pid_file).write_text(f"{os.getpid()}\n")
     _install_uvloop()
@@ -371,6 +433,8 @@ def run(args: argparse.Namespace) -> int:
         return asyncio.run(_serve_until_signalled(args, config))
     except KeyboardInterrupt:
         return 0
+    except OSError as exc:
+        raise _bind_error(exc, config) from None
     finally:
         if args.pid_file:
             with contextlib.suppress(OSError):
@@ -378,13 +442,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="rinions relay", description=__doc__.splitlines()[0])
+    from rinions.cli import OneLineParser
+
+    parser = OneLineParser(prog="rinions relay", description=__doc__.splitlines()[0])
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:
         return run(args)
-    except (RinionsError, OSError) as exc:
-        parser.exit(2, f"rinions relay: {exc}\n")
+    except ConfigError as exc:
+        parser.exit(2, f"rinions relay: error: {exc}\n")
+    except RinionsError as exc:
+        parser.exit(1, f"rinions relay: error: {exc}\n")
     return 2
 
 

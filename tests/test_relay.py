@@ -335,7 +335,7 @@ def test_engine_c_without_the_c_core_is_one_line_naming_the_build():
         [sys.executable, "-c", hide_the_core, "--engine", "c", "-p", "0", "--bind", HOST],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
-    assert result.returncode == 2
+    assert result.returncode == 1  # the machine lacks something: a runtime error
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in result.stderr
     assert lines[0].startswith("rinions relay: ") and "pip install" in lines[0]

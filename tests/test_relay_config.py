@@ -17,7 +17,6 @@ SAMPLE = """# anm_server sample
 MinUdpDataPort   8201
 MaxUdpDataPort 8300   # trailing comment
 MaxIdleTime 600
-UnknownKey whatever
 GroupKeyPrefix NSL_
 Temp_File_Dir /tmp/anm/
 Hosts_Allow_File /etc/anm/hosts.allow"""  # no newline after the last line
@@ -33,6 +32,11 @@ def test_config_file_keys_and_last_line_without_newline():
         "temp_file_dir": "/tmp/anm/",
         "hosts_allow_file": "/etc/anm/hosts.allow",
     }
+
+
+def test_an_unknown_key_is_an_error_naming_the_line():
+    with pytest.raises(ConfigError, match=r"config:2: unknown key 'UnknownKey' \(known: Min"):
+        parse_config_text("MaxIdleTime 600\nUnknownKey whatever\n")
 
 
 def test_config_file_crlf_and_errors(tmp_path):

@@ -162,3 +162,81 @@ def test_the_guide_lists_every_built_in_driver_option() -> None:
     for name in ("file", "synthetic", "openni2", "kinect", "demo"):
         for key in registry.load_driver(name).options:
             assert f"`{key}`" in table, (name, key)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.parametrize(("args", "status", "words"), [
+    (("-p", "99999"), USAGE, ("--port 99999", "65535")),
+    (("-p", "abc"), USAGE, ("-p/--port", "invalid int")),
+    (("--bind", "10.99.99.99", "-p", "0"), RUNTIME, ("--bind 10.99.99.99", "address of this")),
+    (("--bind", "not.a.host.invalid", "-p", "0"), RUNTIME, ("--bind", "does not resolve")),
+    (("-u", "nosuchuser", "-p", "0"), USAGE, ("-u/--user", "nosuchuser", "no such user")),
+    (("-l", "-p", "0", "-f", "{cfg}"), RUNTIME, ("-l/--log-file", "does not exist")),
+    (("-l", "/nonexistent/dir/x.log", "-p", "0"), RUNTIME, ("/nonexistent/dir", "does not exist")),
+    (("--pid-file", "/nonexistent/x.pid", "-p", "0"), RUNTIME, ("--pid-file", "does not exist")),
+    (("--max-registrants", "0", "-p", "0"), USAGE, ("--max-registrants 0", "at least 1")),
+    (("--stats", "-1", "-p", "0"), USAGE, ("--stats -1",)),
+    (("--spin-us", "-5", "-p", "0"), USAGE, ("--spin-us -5",)),
+    (("-p", "8250"), USAGE, ("--port 8250", "inside the data-port range")),
+    (("-f", "{bogus}", "-p", "0"), USAGE, ("BogusKey", "unknown key", ":2:")),
+    (("-f", "{badint}", "-p", "0"), USAGE, ("MaxUdpDataPort", "not a whole number")),
+])  # fmt: skip
+def test_relay_settings_are_one_line(tmp_path: Path, args, status, words) -> None:
+    files = {
+        "{cfg}": "Temp_File_Dir /nonexistent/anm/\n",
+        "{bogus}": "MinUdpDataPort 8201\nBogusKey 1\n",
+        "{badint}": "MaxUdpDataPort abc\n",
+    }
+    real = []
+    for arg in args:
+        if arg in files:
+            path = tmp_path / "anm.conf"
+            path.write_text(files[arg])
+            arg = str(path)
+        real.append(arg)
+    result = rinions("relay", *real, timeout=30)
+    line = one_line_error(result, status, *words)
+    assert "invalid literal" not in line
+
+
+def test_relay_port_in_use_is_one_line() -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        result = rinions("relay", "--bind", "127.0.0.1", "-p", str(port), timeout=30)
+    one_line_error(result, RUNTIME, f"--port {port}", "already in use")
+
+
+def test_relay_with_every_data_port_taken_stops_with_one_line() -> None:
+    import socket
+
+    socks = []
+    try:
+        first = free_port()
+        for port in range(first, first + 3):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", port))
+            socks.append(s)
+        result = rinions("relay", "--bind", "127.0.0.1", "-p", "0", "--min-port", str(first),
+                         "--max-port", str(first + 2), timeout=30)  # fmt: skip
+    except OSError:
+        pytest.skip("platform: no three consecutive free ports")
+    finally:
+        for s in socks:
+            s.close()
+    one_line_error(result, RUNTIME, "no data port is free", "--min-port/--max-port")
+
+
+def test_relay_help_shows_the_defaults() -> None:
+    text = " ".join(rinions("relay", "--help").stdout.split())
+    for default in ("default 8201", "default 8299", "default 300", "default 600"):
+        assert default in text, default

@@ -1,10 +1,10 @@
 """The relay's settings: the original ``anm_server.conf`` file and the hosts allow list.
 
-Facts: ``RINIONS_SPEC.md`` 5.10. Config file: ``Key value`` per line, ``#`` comments, a
-last line without a newline still counts. Allow list: full address, truncated address
-(``192.168.27`` = /24), address with a dotted mask (possibly truncated, ``255.255.`` =
-/16), address with a prefix length, or a host name (resolved once, optionally with a
-mask or prefix length).
+Config file (the original's six keys): ``Key value`` per line, ``#`` comments, a last line
+without a newline still counts; an unknown key or a bad value is an error naming the line.
+Allow list: full address, truncated address (``192.168.27`` = /24), address with a dotted mask
+(possibly truncated, ``255.255.`` = /16), address with a prefix length, or a host name
+(resolved once, optionally with a mask or prefix length).
 """
 
 from __future__ import annotations
@@ -53,15 +53,31 @@ class RelayConfig:
     reply_rate: float = 200.0  #: FORBIDDEN/ERROR/NG replies per second at most (9.3.7)
 
     def __post_init__(self) -> None:
+        if not 0 <= self.login_port <= 0xFFFF:
+            raise ConfigError(
+                f"--port {self.login_port}: give a UDP port from 1 to 65535 (0: any free one)"
+            )
         if not 0 < self.min_data_port <= self.max_data_port <= 0xFFFF:
             raise ConfigError(
-                f"MinUdpDataPort/MaxUdpDataPort: bad range "
-                f"{self.min_data_port}-{self.max_data_port}"
+                f"MinUdpDataPort/MaxUdpDataPort (--min-port/--max-port): bad range "
+                f"{self.min_data_port}-{self.max_data_port}: give 1 <= min <= max <= 65535"
+            )
+        if self.login_port and self.min_data_port <= self.login_port <= self.max_data_port:
+            raise ConfigError(
+                f"--port {self.login_port} lies inside the data-port range "
+                f"{self.min_data_port}-{self.max_data_port}: move one of them"
             )
         if len(self.group_key_prefix) > KEY_LENGTH:
-            raise ConfigError("GroupKeyPrefix: longer than 16 characters")
-        if self.max_idle_time <= 0 or self.registrant_timeout <= 0:
-            raise ConfigError("MaxIdleTime / registrant timeout must be positive")
+            raise ConfigError("GroupKeyPrefix (--prefix): longer than 16 characters")
+        if self.max_idle_time <= 0:
+            raise ConfigError(f"MaxIdleTime (--max-idle-time) {self.max_idle_time:g}: give "
+                              "a number of seconds above 0")  # fmt: skip
+        if self.registrant_timeout <= 0:
+            raise ConfigError(f"--registrant-timeout {self.registrant_timeout:g}: give a number "
+                              "of seconds above 0")  # fmt: skip
+        if self.max_registrants < 1:
+            raise ConfigError(f"--max-registrants {self.max_registrants}: a group needs room "
+                              "for at least 1 member")  # fmt: skip
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> RelayConfig:
@@ -80,18 +96,37 @@ class RelayConfig:
         return replace(self, allow=AllowList.parse(text, resolve))
 
 
+def _whole_number(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a whole number") from None
+
+
+def _seconds(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a number of seconds") from None
+
+
 _KEYS: dict[str, tuple[str, Callable[[str], object]]] = {
-    "minudpdataport": ("min_data_port", int),
-    "maxudpdataport": ("max_data_port", int),
-    "maxidletime": ("max_idle_time", float),
+    "minudpdataport": ("min_data_port", _whole_number),
+    "maxudpdataport": ("max_data_port", _whole_number),
+    "maxidletime": ("max_idle_time", _seconds),
     "groupkeyprefix": ("group_key_prefix", lambda v: v.encode("latin-1")),
     "hosts_allow_file": ("hosts_allow_file", str),
     "temp_file_dir": ("temp_file_dir", str),
 }
 
 
+KNOWN_KEYS = ("MinUdpDataPort, MaxUdpDataPort, MaxIdleTime, GroupKeyPrefix, Hosts_Allow_File, "
+              "Temp_File_Dir")
+
+
 def parse_config_text(text: str, where: str = "config") -> dict[str, object]:
-    """``Key value`` lines -> RelayConfig field values; unknown keys are ignored."""
+    """``Key value`` lines -> RelayConfig field values; ConfigError naming the line for an
+    unknown key or a bad value."""
     values: dict[str, object] = {}
     for lineno, raw in enumerate(text.splitlines(), 1):
         line = raw.split("#", 1)[0].strip()
@@ -100,7 +135,9 @@ def parse_config_text(text: str, where: str = "config") -> dict[str, object]:
         parts = line.split(None, 1)
         spec = _KEYS.get(parts[0].lower())
         if spec is None:
-            continue
+            raise ConfigError(
+                f"{where}:{lineno}: unknown key {parts[0]!r} (known: {KNOWN_KEYS})"
+            )
         name, convert = spec
         if len(parts) < 2:
             raise ConfigError(f"{where}:{lineno}: {parts[0]} has no value")

@@ -17,6 +17,7 @@ import warnings
 from typing import Any
 
 from rinions import _native
+from rinions.errors import RelayError
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.datalog import DataLog
 from rinions.net.relay.ports import (
@@ -103,12 +104,27 @@ class RelayServer:
         )
         self._login_transport = transport
         self.login_port = transport.get_extra_info("sockname")[1]
+        if not self._a_data_port_is_free():
+            transport.close()
+            raise RelayError(
+                f"no data port is free in {cfg.min_data_port}-{cfg.max_data_port}: other "
+                "programs hold them all; choose another range with --min-port/--max-port"
+            )
         self._tasks.append(self.loop.create_task(self._housekeeping()))
         log.info(
             "relay listening on %s:%d, data ports %d-%d, %s fan-out",
             cfg.bind, self.login_port, cfg.min_data_port, cfg.max_data_port,
             "sendmmsg" if self.engine == "c" else "python",
         )  # fmt: skip
+
+    def _a_data_port_is_free(self) -> bool:
+        """Whether a group could get a data port at all (probed once at start)."""
+        for port in range(self.config.min_data_port, self.config.max_data_port + 1):
+            sock = data_socket(self.config.bind, port)
+            if sock is not None:
+                sock.close()
+                return True
+        return False
 
     def _open_port(self, port: int) -> DataPort | None:
         sock = data_socket(self.config.bind, port)
