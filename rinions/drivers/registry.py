@@ -33,6 +33,7 @@ SOURCE_TREE_BUILTINS = {
     "file": "rinions.drivers.file:FileDriver",
     "synthetic": "rinions.drivers.synthetic:SyntheticDriver",
     "demo": "rinions.drivers.file:DemoDriver",
+    "vmc": "rinions.drivers.vmc:VmcDriver",
 }
 
 

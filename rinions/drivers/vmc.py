@@ -1,0 +1,160 @@
+"""``--driver vmc``: motion from any VMC performer (XR Animator, VirtualMotionCapture,
+mocopi, SlimeVR, Rokoko-style suits ...) over OSC/UDP.
+
+Frames carry finished SL rotations (:mod:`rinions.vmc.pose`), so the solver passes them
+through: rotation smoothing and joint limits apply, the position solve is skipped. A
+frame is complete at each ``/VMC/Ext/T``; a sender that never sends it gets the latest
+pose at ``rate`` frames per second. A silent sender, or one that says it has no avatar
+or no tracking, means "no tracked user" (channel 0 cleared) and one line on the log;
+malformed datagrams never stop the driver and are counted (:attr:`VmcDriver.counts`).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any
+
+from rinions.drivers.base import DEVICE, Driver
+from rinions.errors import DriverError
+from rinions.frame import SensorFrame
+from rinions.vmc import DEFAULT_PORT
+from rinions.vmc.pose import PoseMapper
+from rinions.vmc.receiver import Counts, VmcState
+
+log = logging.getLogger(__name__)
+
+POSE_JOINT_SET = "generic"  #: as the file driver's rotation frames
+_RECV_BYTES = 65536
+_SOCKET_BUFFER = 1 << 20
+_CALIBRATE = ("off", "tpose")
+
+
+def _positive(driver: str, key: str, value: Any) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not number > 0:
+        raise DriverError(f"driver {driver!r}: {key} must be a positive number, not {value!r}")
+    return number
+
+
+class VmcDriver(Driver):
+    """Receive a VMC performer's bones and turn them into SL joint rotations."""
+
+    name = "vmc"
+    kind = DEVICE
+    options = {
+        "port": f"UDP port to listen on (default {DEFAULT_PORT}, the VMC convention)",
+        "bind": "address to listen on (default 0.0.0.0: any; 127.0.0.1: this machine only)",
+        "rate": "frames per second for senders without /VMC/Ext/T (default 60)",
+        "silence": "seconds without data before the sender counts as gone (default 2)",
+        "mirror": "mirror the motion left <-> right (default off)",
+        "calibrate": "off (normalised rigs: VRM) or tpose: the first frame is the T-pose",
+    }
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        port = self.config.get("port", DEFAULT_PORT)
+        if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
+            raise DriverError(f"driver 'vmc': port must be a UDP port 0..65535, not {port!r}")
+        self.port = port
+        self.bind = str(self.config.get("bind", "0.0.0.0"))
+        self.rate = _positive(self.name, "rate", self.config.get("rate", 60.0))
+        self.silence = _positive(self.name, "silence", self.config.get("silence", 2.0))
+        calibrate = str(self.config.get("calibrate", "off")).lower()
+        if calibrate not in _CALIBRATE:
+            raise DriverError(f"driver 'vmc': calibrate must be off or tpose, not {calibrate!r}")
+        self.mapper = PoseMapper(mirror=bool(self.config.get("mirror", False)),
+                                 calibrate=calibrate == "tpose")  # fmt: skip
+        self.state = VmcState()
+        self.silent = False  #: the sender went quiet (reported once)
+        self._sock: socket.socket | None = None
+
+    @property
+    def counts(self) -> Counts:
+        return self.state.counts
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """Where the driver listens (the real port after binding port 0)."""
+        if self._sock is None:
+            return self.bind, self.port
+        return self._sock.getsockname()[:2]
+
+    def open(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _SOCKET_BUFFER)
+            sock.bind((self.bind, self.port))
+        except OSError as exc:
+            sock.close()
+            raise DriverError(
+                f"driver 'vmc': cannot listen on {self.bind}:{self.port}: {exc.strerror or exc} "
+                "(another VMC receiver running? choose one with --driver-option port=N)"
+            ) from None
+        sock.settimeout(min(1.0 / self.rate, 0.1))
+        self._sock = sock
+        self._opened = True
+        log.info("listening for VMC on %s:%d", *self.address)
+
+    def frames(self) -> Iterator[SensorFrame]:
+        if not self._opened or self._sock is None:
+            raise DriverError("VmcDriver.frames() before open()")
+        sock, state = self._sock, self.state
+        buf = bytearray(_RECV_BYTES)
+        view = memoryview(buf)
+        period = 1.0 / self.rate
+        next_emit = 0.0
+        last_rx: float | None = None
+        lost_reported = False
+        while self._opened:
+            try:
+                n = sock.recv_into(buf)
+            except (socket.timeout, BlockingIOError, InterruptedError):
+                n = 0
+            except OSError:
+                if not self._opened:  # closed under us by close()
+                    return
+                raise
+            now = time.monotonic()
+            complete = False
+            if n:
+                complete = state.feed(view[:n], now) > 0
+                last_rx = now
+                if self.silent:
+                    self.silent = False
+                    log.warning("VMC sender is back")
+            elif last_rx is not None and not self.silent and now - last_rx > self.silence:
+                self.silent = True
+                log.warning("VMC sender silent for %g s: no tracked user", self.silence)
+                self.mapper.reset()
+                yield SensorFrame(now, POSE_JOINT_SET, tracking=False)
+                continue
+            if state.state_note is not None:
+                log.warning("VMC sender reports an unknown model state: %s", state.state_note)
+                state.state_note = None
+            if not complete:
+                if not state.fresh or state.time_marked(now) or now < next_emit:
+                    continue
+                next_emit = now + period
+            if state.lost:
+                if not lost_reported:
+                    log.warning("VMC sender has no avatar loaded or lost tracking")
+                    lost_reported = True
+                    self.mapper.reset()
+                state.fresh = False
+                yield SensorFrame(now, POSE_JOINT_SET, tracking=False)
+                continue
+            lost_reported = False
+            pose = self.mapper.to_pose(*state.take(), now)
+            yield SensorFrame(now, POSE_JOINT_SET, pose=pose)
+
+    def close(self) -> None:
+        self._opened = False
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
