@@ -47,7 +47,8 @@ first steps:
 #: Help sections of ``rinions run`` (every RunConfig key belongs to one).
 RUN_SECTIONS: dict[str, tuple[str, ...]] = {
     "input": ("driver", "input", "driver_options", "mirror"),
-    "avatar and group": ("uuid", "relay", "group", "user_name", "output", "send_positions"),
+    "avatar and group": ("uuid", "relay", "group", "user_name", "output", "send_positions",
+                         "vmc_out"),
     "motion processing": ("filter", "window", "min_cutoff", "beta", "rotation_smoothing",
                           "bone_lengths", "confidence", "hold", "canceller", "limits",
                           "rotation_frame", "fps"),
@@ -76,14 +77,14 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
         for key in keys:
             meta = by_name[key].metadata
             default = getattr(defaults, key)
-            shown = "" if default in (None, {}, "") else f" (default: {default})"
+            shown = "" if default in (None, {}, "", ()) else f" (default: {default})"
             kwargs: dict = {"dest": key, "default": argparse.SUPPRESS,
                             "help": meta["help"] + shown}
             if key in config.BOOLEAN_KEYS:
                 kwargs["action"] = argparse.BooleanOptionalAction
             else:
                 kwargs["metavar"] = meta["metavar"] or key.upper()
-                if key == "driver_options":
+                if key in ("driver_options", "vmc_out"):
                     kwargs["action"] = "append"
             flags = [_flag(key)]
             if key == "quiet":

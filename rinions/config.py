@@ -203,6 +203,15 @@ def _output_file(value: Any) -> str:
     return str(path)
 
 
+def _vmc_targets(value: Any) -> tuple[str, ...]:
+    """``HOST[:PORT]`` targets (port 39539): a TOML list, repeated flags or commas."""
+    from rinions.vmc import parse_target
+
+    parts = value if isinstance(value, (list, tuple)) else _text(value).split(",")
+    targets = (parse_target(_text(p)) for p in parts if _text(p).strip())
+    return tuple(f"{host}:{port}" for host, port in targets)
+
+
 def _limits(value: Any) -> str:
     text = _text(value).strip()
     if text.lower() in {"default", "off"}:
@@ -263,7 +272,8 @@ class RunConfig:
     """Every setting of ``rinions run``; see ``rinions config show`` for the effective values."""
 
     driver: str = _option("auto", _name, "input driver: auto (a sensor, else the demo), "
-                          "demo, synthetic, file, openni2, kinect or a plugin", metavar="NAME")
+                          "demo, synthetic, file, vmc, openni2, kinect, a plugin, or none "
+                          "(watch a group only)", metavar="NAME")
     input: str | None = _option(None, _optional(_existing_file),
                                 "motion file for the file driver (.bvh or positions file)",
                                 metavar="PATH")
@@ -286,6 +296,9 @@ class RunConfig:
     fps: float = _option(30.0, _ranged(float, 0.0, 1000.0),
                          "output frame-rate cap, frames per second (0 = no cap)")
     mirror: bool = _option(True, parse_bool, "mirror the motion like a mirror image")
+    vmc_out: tuple = _option((), _vmc_targets, "also send the motion to a VMC receiver "
+                             "(VSeeFace, Warudo, EVMC4U), HOST[:PORT] (repeatable)",
+                             metavar="HOST[:PORT]")
     send_positions: bool = _option(False, parse_bool,
                                    "also send joint positions other than the root")
     filter: str = _option("oneeuro", _choice(FILTERS),
@@ -457,6 +470,8 @@ def _check_combination(config: RunConfig, sources: Mapping[str, str]) -> None:
             f"bad value for 'output' from {sources['output']}: {config.output!r} needs a "
             "relay (set 'relay', e.g. --relay HOST[:PORT])"
         )
+    if config.driver == "none" and not config.uses_network:
+        raise ConfigError("driver 'none' only watches a group: set 'relay' (--relay HOST[:PORT])")
     if config.driver == "file" and not config.input and "path" not in config.driver_options:
         raise ConfigError("the file driver needs 'input' (--input PATH)")
 
@@ -473,6 +488,8 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, dict):
         inner = ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items())
         return "{ " + inner + " }" if inner else "{}"

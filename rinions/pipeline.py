@@ -35,8 +35,9 @@ from rinions.net.client.pacing import FrameRateCap
 from rinions.status import Status, StatusBoard
 
 DEMO_DRIVER = "demo"
+WATCH_DRIVER = "none"  #: no motion of our own: join the group and show everyone else
 STATUS_INTERVAL = 0.5  #: seconds between status updates
-STAGES = ("driver", "solve", "shm", "net", "record")
+STAGES = ("driver", "solve", "shm", "net", "vmc", "record")
 FILE_OPTIONS = ("path", "input")  #: names a driver may give its motion-file option
 
 
@@ -55,6 +56,8 @@ def choose_driver(name: str, *, say: Callable[[str], None] = notice) -> type[Dri
     """
     from rinions.drivers import registry
 
+    if name == WATCH_DRIVER:
+        return WatchOnly
     if name == "auto":
         cls = registry.auto_driver()
         if cls is not None:
@@ -155,16 +158,35 @@ class Counters:
     stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
 
 
+class WatchOnly(Driver):
+    """``--driver none``: no frames at all; the network client fills the other channels."""
+
+    name = WATCH_DRIVER
+    kind = "synthetic"
+
+    def open(self) -> None:
+        self._opened = True
+
+    def frames(self) -> Iterator[SensorFrame]:
+        return iter(())
+
+    def close(self) -> None:
+        self._opened = False
+
+
 class Outputs:
-    """Where solved frames go: shared-memory channel 0, the network client, a recorder."""
+    """Where solved frames go: shared-memory channel 0, the network client, VMC receivers,
+    a recorder."""
 
     def __init__(
-        self, shm: Any, client: Any = None, recorder: Any = None, *, local: bool = True
+        self, shm: Any, client: Any = None, recorder: Any = None, *, local: bool = True,
+        vmc: Any = None,
     ) -> None:
         self.shm = shm
         self.client = client
         self.recorder = recorder
         self.local = local
+        self.vmc = vmc  #: a rinions.vmc.sender.VmcSender (every --vmc-out target) or None
         self._cleared = True
         # the recorder keeps the previous frame to resample: hand it two alternating copies
         # rather than the pipeline's reused buffer (and rather than a new frame each time)
@@ -182,12 +204,16 @@ class Outputs:
         if self.client is not None:
             self.client.send_frame(pose)
         t2 = clock()
+        if self.vmc is not None:
+            self.vmc.send(pose)
+        t3 = clock()
         if self.recorder is not None:
             self.recorder.add(self._record_copy(pose))
-        t3 = clock()
+        t4 = clock()
         stage_s["shm"] += t1 - t0
         stage_s["net"] += t2 - t1
-        stage_s["record"] += t3 - t2
+        stage_s["vmc"] += t3 - t2
+        stage_s["record"] += t4 - t3
 
     def _record_copy(self, pose: PoseFrame) -> PoseFrame:
         self._record_turn ^= 1
@@ -289,6 +315,19 @@ class Pipeline:
         self.elapsed = clock() - start
         return 0
 
+    def watch(self) -> int:
+        """No motion of our own: show the figures until ``seconds`` pass or a stop."""
+        self._started = start = self.clock()
+        self._shown = (start, 0, 0, 0.0)
+        deadline = None if self.seconds is None else start + self.seconds
+        while not self.stop_requested.wait(STATUS_INTERVAL):
+            now = self.clock()
+            self.show_status(now)
+            if deadline is not None and now >= deadline:
+                break
+        self.elapsed = self.clock() - start
+        return 0
+
     def status(self, now: float | None = None, *, whole_run: bool = False) -> Status:
         """The current figures: rates since the last call, or over the whole run."""
         now = self.clock() if now is None else now
@@ -359,26 +398,34 @@ def run(effective: Effective) -> int:
     """``rinions run``: build the parts from the configuration, run, always clean up."""
     from rinions.shm.segments import SegmentSet
 
+    effective = watcher_identity(effective)
     cfg = effective.config
+    watching = cfg.driver == WATCH_DRIVER
     cls = choose_driver(cfg.driver)
     driver = cls(**driver_options(cls, cfg))
     if cfg.relay and cfg.effective_output == "shm":
         notice("--output shm: not joining the relay (use --output both to do both)")
     board = StatusBoard.for_options(quiet=cfg.quiet, json_path=cfg.json_status)
-    shm = client = recorder = None
+    shm = client = recorder = vmc = None
     with stop_on_sigterm():
         try:
             shm = SegmentSet(cfg.shm_prefix)
             driver.open()
-            shm.set_local_uuid(cfg.uuid)  # spec 1.6: set when the device is initialised
+            # spec 1.6: set when the device is initialised; a watcher has no local motion
+            shm.set_local_uuid(None if watching else cfg.uuid)
             if cfg.uses_network:
                 client = _network_client(cfg, shm)
                 client.start()  # joins before capture starts; sending never blocks later
+            if cfg.vmc_out:
+                from rinions.vmc import parse_target
+                from rinions.vmc.sender import VmcSender
+
+                vmc = VmcSender([parse_target(t) for t in cfg.vmc_out])
             if cfg.record:
                 from rinions.files.bvh import BvhRecorder
 
                 recorder = BvhRecorder(cfg.record, cfg.fps or 30.0)
-            outputs = Outputs(shm, client, recorder, local=cfg.writes_shm)
+            outputs = Outputs(shm, client, recorder, local=cfg.writes_shm, vmc=vmc)
             pipeline = Pipeline(
                 driver,
                 lambda joint_set: make_solver(cfg, joint_set),
@@ -389,7 +436,7 @@ def run(effective: Effective) -> int:
                 output_name=cfg.effective_output,
             )
             try:
-                return pipeline.run()
+                return pipeline.watch() if watching else pipeline.run()
             except KeyboardInterrupt:
                 return 0
             finally:
@@ -397,7 +444,21 @@ def run(effective: Effective) -> int:
         except KeyboardInterrupt:
             return 0
         finally:
-            _shutdown(driver, shm, client, recorder, board)
+            _shutdown(driver, shm, client, recorder, board, vmc)
+
+
+def watcher_identity(effective: Effective) -> Effective:
+    """A watcher without ``--uuid`` registers a random UUID, so watchers never clash on the
+    default one (REGIST_DUPLI); it shows nothing of its own, so it need not be an upload."""
+    from rinions.config import DEFAULT, replace
+
+    if effective.config.driver != WATCH_DRIVER or effective.sources.get("uuid") != DEFAULT:
+        return effective
+    import uuid
+
+    chosen = str(uuid.uuid4())
+    notice(f"watching group {effective.config.group!r} as {chosen}")
+    return replace(effective, uuid=chosen)
 
 
 def _network_client(cfg: RunConfig, shm: Any) -> Any:
@@ -406,11 +467,15 @@ def _network_client(cfg: RunConfig, shm: Any) -> Any:
     return NetworkClient(client_config(cfg), shm)
 
 
-def _shutdown(driver: Driver, shm: Any, client: Any, recorder: Any, board: StatusBoard) -> None:
+def _shutdown(
+    driver: Driver, shm: Any, client: Any, recorder: Any, board: StatusBoard, vmc: Any = None
+) -> None:
     """Undo everything in reverse order; one failing step must not skip the others."""
     steps: list[Callable[[], Any]] = []
     if recorder is not None:
         steps.append(recorder.close)
+    if vmc is not None:
+        steps.append(vmc.close)
     if client is not None:
         steps.append(client.stop)
     steps.append(driver.close)

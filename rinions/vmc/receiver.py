@@ -141,8 +141,10 @@ class VmcState:
             self.fresh = True
         elif address == ADDR_ROOT:
             numbers = _numbers(values, 1, 7)
-            if (not values or type(values[0]) is not str or len(values) not in (8, 14)
-                    or numbers is None or not self._set_rotation(self.root_rotation, numbers[3:])):  # fmt: skip
+            named = bool(values) and type(values[0]) is str and len(values) in (8, 14)
+            if not named or numbers is None or not self._set_rotation(
+                self.root_rotation, numbers[3:]
+            ):
                 counts.malformed += 1
                 return 0
             self.root_position[:] = numbers[:3]

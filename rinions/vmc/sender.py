@@ -27,6 +27,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
+from rinions.errors import ConfigError
 from rinions.formats import JOINT, Flag
 from rinions.frame import PoseFrame
 from rinions.motion.skeleton import SL_SKELETON
@@ -80,7 +81,10 @@ class VmcSender:
         max_datagram: int = MAX_DATAGRAM,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.targets = [(socket.gethostbyname(host), int(port)) for host, port in targets]
+        try:
+            self.targets = [(socket.gethostbyname(host), int(port)) for host, port in targets]
+        except OSError as exc:
+            raise ConfigError(f"vmc_out: cannot resolve {targets}: {exc}") from None
         self.counts = SenderCounts()
         self._clock = clock
         self._start = clock()

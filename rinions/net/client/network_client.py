@@ -142,6 +142,7 @@ class NetworkClient:
         self._recv_view = memoryview(self._recv_buf)
         self._last_rx = 0.0
         self._last_alive = 0.0
+        self._last_probe = 0.0
         self._alive_requested = False
         self._next_join_at = 0.0
         self._max_kbps = config.max_kbps
@@ -443,7 +444,14 @@ class NetworkClient:
         if self._alive_requested or now - self._last_alive >= self.config.keepalive:
             self._alive_requested = False
             self._send_alive(session, now)
-        if now - max(self._last_rx, session.joined_at) > self._silence:
+        quiet = now - max(self._last_rx, session.joined_at)
+        if quiet > self._silence / 3 and now - self._last_probe > self._silence / 3:
+            # nothing heard (a watcher has no echo of its own): REGIST again, which a live
+            # relay answers (REGIST_ALRDY), so only a dead relay stays silent
+            self._last_probe = now
+            self._send_quietly(self._sock, protocol.regist(session.key, self._uuid_b),
+                               session.data_addr)  # fmt: skip
+        if quiet > self._silence:
             log.warning(
                 "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
             )
