@@ -30,6 +30,9 @@ POSE_JOINT_SET = "generic"  #: as the file driver's rotation frames
 _RECV_BYTES = 65536
 _SOCKET_BUFFER = 1 << 20
 _CALIBRATE = ("off", "tpose")
+#: Seconds of data without /VMC/Ext/T before frames come at the driver's own rate (a
+#: performer that sends it does so every frame, so its first mark comes well before).
+RATE_MODE_AFTER = 0.25
 
 
 def _positive(driver: str, key: str, value: Any) -> float:
@@ -109,6 +112,7 @@ class VmcDriver(Driver):
         view = memoryview(buf)
         period = 1.0 / self.rate
         next_emit = 0.0
+        first_rx: float | None = None  # of this stretch of data: rate mode waits a little
         last_rx: float | None = None
         lost_reported = False
         while self._opened:
@@ -124,6 +128,7 @@ class VmcDriver(Driver):
             complete = False
             if n:
                 complete = state.feed(view[:n], now) > 0
+                first_rx = now if first_rx is None else first_rx
                 last_rx = now
                 if self.silent:
                     self.silent = False
@@ -132,13 +137,15 @@ class VmcDriver(Driver):
                 self.silent = True
                 log.warning("VMC sender silent for %g s: no tracked user", self.silence)
                 self.mapper.reset()
+                first_rx = None
                 yield SensorFrame(now, POSE_JOINT_SET, tracking=False)
                 continue
             if state.state_note is not None:
                 log.warning("VMC sender reports an unknown model state: %s", state.state_note)
                 state.state_note = None
             if not complete:
-                if not state.fresh or state.time_marked(now) or now < next_emit:
+                unmarked = first_rx is not None and now - first_rx > RATE_MODE_AFTER
+                if not (unmarked and state.fresh) or state.time_marked(now) or now < next_emit:
                     continue
                 next_emit = now + period
             if state.lost:

@@ -16,6 +16,7 @@ wrong arguments is skipped and counted, other addresses and unknown bones are ig
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -34,6 +35,9 @@ ADDR_TIME = "/VMC/Ext/T"
 TIME_MARK_TIMEOUT = 1.0
 #: Known values of /VMC/Ext/OK: loaded, calibration state, calibration mode, tracking.
 OK_RANGES = ((0, 1), (0, 3), (0, 2), (0, 1))
+MAX_NESTING = 8  #: bundles inside bundles; performers nest none or one
+_BUNDLE_HEAD = 16  #: "#bundle\0" and the 8-byte time tag
+_SIZE = struct.Struct(">i")
 
 
 @dataclass
@@ -49,9 +53,36 @@ class Counts:
     unknown_state: int = 0  #: /VMC/Ext/OK with values the protocol does not define
 
 
+def check_bundle(data: bytes) -> None:
+    """Raise ValueError unless every bundle element size fits its bundle.
+
+    python-osc (1.10) trusts these sizes: a negative one makes its parser loop forever, so
+    they are checked here, without recursion, before it sees the datagram.
+    """
+    spans = [(0, len(data), 0)]
+    while spans:
+        start, end, depth = spans.pop()
+        if depth > MAX_NESTING:
+            raise ValueError("bundles nested too deep")
+        at = start + _BUNDLE_HEAD
+        if at > end:
+            raise ValueError("bundle without a time tag")
+        while at < end:
+            if at + 4 > end:
+                raise ValueError("bundle element size cut off")
+            (size,) = _SIZE.unpack_from(data, at)
+            at += 4
+            if size <= 0 or size % 4 or at + size > end:
+                raise ValueError(f"bundle element size {size} does not fit")
+            if data[at : at + 8] == b"#bundle\0":
+                spans.append((at, at + size, depth + 1))
+            at += size
+
+
 def _messages(data: bytes) -> Iterator[OscMessage]:
     """Every message of a datagram in order, nested bundles flattened (python-osc parses)."""
     if OscBundle.dgram_is_bundle(data):
+        check_bundle(data)
         stack = [iter(OscBundle(data))]
         while stack:
             item = next(stack[-1], None)
