@@ -275,3 +275,35 @@ def test_the_solver_applies_limits_and_smoothing_to_vmc_frames():
     mirrored_default = make_solver(RunConfig(limits="off"), "generic")
     assert mirrored_default.mirror  # the sensor default is on, yet a VMC pose is not mirrored:
     np.testing.assert_allclose(free.rotations[JOINT["mElbowRight"]], [0, 0, 0, 1])
+
+
+# -- the struct fast path agrees with python-osc -------------------------------------------
+
+
+def _states_equal(a: VmcState, b: VmcState) -> None:
+    for x, y in zip(a.take(), b.take()):
+        np.testing.assert_array_equal(x, y)
+    assert a.counts == b.counts
+    assert (a.loaded, a.tracking_status, a.sender_time) == (b.loaded, b.tracking_status,
+                                                            b.sender_time)  # fmt: skip
+
+
+def test_fast_path_and_python_osc_agree_on_performer_frames():
+    fast, reference = VmcState(), VmcState(fast=False)
+    for k in range(3):
+        for d in fake.frame_datagrams(pose_at(k), k, bundled=k != 1):
+            assert fast.feed(d, 0.0) == reference.feed(d, 0.0)
+    _states_equal(fast, reference)
+
+
+@given(st.integers(0, 2), st.lists(st.tuples(st.integers(0, 1199), st.integers(0, 255)),
+                                   max_size=4), st.integers(1, 1200))  # fmt: skip
+def test_fast_path_and_python_osc_agree_on_damaged_frames(which, changes, cut):
+    data = bytearray(_GOOD[which])
+    for at, value in changes:
+        if at < len(data):
+            data[at] = value
+    data = bytes(data[:cut])
+    fast, reference = VmcState(), VmcState(fast=False)
+    assert fast.feed(data, 0.0) == reference.feed(data, 0.0)
+    _states_equal(fast, reference)

@@ -13,13 +13,21 @@ import numpy as np
 
 from rinions.formats import JOINT, SEGMENT_NAMES
 from rinions.frame import PoseFrame
-from rinions.motion import quat
 from rinions.motion.jointsets import mirror_name
 from rinions.vmc.bones import FRAME_FLAGS, Calibration, humanoid_to_sl, unity_to_sl_vector
 
 _PELVIS = JOINT["mPelvis"]
 _MIRROR = np.array([JOINT[mirror_name(n)] for n in SEGMENT_NAMES], dtype=np.intp)
 _MIRROR_SIGNS = np.array([-1.0, 1.0, -1.0, 1.0])  #: reflection across the SL x-z plane
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """One vector by one unit quaternion (q v q*), without numpy's per-call overhead."""
+    x, y, z, w = (float(c) for c in q)
+    vx, vy, vz = (float(c) for c in v)
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return np.array((vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
+                     vz + w * tz + x * ty - y * tx))  # fmt: skip
 
 
 class PoseMapper:
@@ -49,7 +57,7 @@ class PoseMapper:
             local = self.calibration.normalise(local)
         pose = PoseFrame(flags=FRAME_FLAGS.copy(), timestamp=timestamp)
         humanoid_to_sl(local, root_rotation, out=pose.rotations)
-        world = root_position + quat.rotate(root_rotation, hips_position)
+        world = root_position + _rotate(root_rotation, hips_position)
         pelvis = unity_to_sl_vector(world)
         if self.origin is None:
             self.origin = pelvis

@@ -7,24 +7,24 @@ keeps the latest value of every bone, and a frame is complete at each ``/VMC/Ext
 (sent after the bones by the performers we know); for senders that never send it the
 driver takes the latest pose at its own rate (:meth:`VmcState.time_marked`).
 
-Parsing is python-osc's. Nothing a datagram holds may raise out of :meth:`VmcState.feed`:
-a datagram that does not parse is dropped whole and counted, a known message with the
-wrong arguments is skipped and counted, other addresses and unknown bones are ignored
-(also counted).
+Bundles are walked here (their element sizes checked); messages are python-osc's, except
+Bone/Pos and Root/Pos in their one canonical layout, which nearly every datagram is made
+of and which one ``struct`` call reads about forty times faster (``fast=False`` sends
+every message through python-osc; tests check both agree). Nothing a datagram holds may
+raise out of :meth:`VmcState.feed`: a datagram whose bundle structure is broken is dropped
+whole and counted, a message that does not parse or has the wrong arguments is skipped and
+counted, other addresses and unknown bones are ignored (also counted).
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_message import OscMessage
 
-from rinions.motion import quat
 from rinions.vmc.bones import BONE_COUNT, BONE_INDEX, HIPS
 
 ADDR_ROOT = "/VMC/Ext/Root/Pos"
@@ -36,8 +36,13 @@ TIME_MARK_TIMEOUT = 1.0
 #: Known values of /VMC/Ext/OK: loaded, calibration state, calibration mode, tracking.
 OK_RANGES = ((0, 1), (0, 3), (0, 2), (0, 1))
 MAX_NESTING = 8  #: bundles inside bundles; performers nest none or one
+_BUNDLE = b"#bundle\0"
 _BUNDLE_HEAD = 16  #: "#bundle\0" and the 8-byte time tag
 _SIZE = struct.Struct(">i")
+_IDENTITY = (0.0, 0.0, 0.0, 1.0)
+_POSE_FLOATS = struct.Struct(">7f")
+_BONE_HEAD = b"/VMC/Ext/Bone/Pos\0\0\0,sfffffff\0\0\0"  #: address and type tags, padded
+_ROOT_HEAD = b"/VMC/Ext/Root/Pos\0\0\0,sfffffff\0\0\0"
 
 
 @dataclass
@@ -53,49 +58,69 @@ class Counts:
     unknown_state: int = 0  #: /VMC/Ext/OK with values the protocol does not define
 
 
-def check_bundle(data: bytes) -> None:
-    """Raise ValueError unless every bundle element size fits its bundle.
+def message_spans(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of every message of a datagram, in order, nested bundles flattened.
 
-    python-osc (1.10) trusts these sizes: a negative one makes its parser loop forever, so
-    they are checked here, without recursion, before it sees the datagram.
+    Raises ValueError when an element size does not fit its bundle. The sizes are checked
+    here because python-osc (1.10) trusts them: a negative one makes its bundle parser
+    loop forever.
     """
-    spans = [(0, len(data), 0)]
-    while spans:
-        start, end, depth = spans.pop()
-        if depth > MAX_NESTING:
-            raise ValueError("bundles nested too deep")
-        at = start + _BUNDLE_HEAD
-        if at > end:
-            raise ValueError("bundle without a time tag")
-        while at < end:
-            if at + 4 > end:
-                raise ValueError("bundle element size cut off")
-            (size,) = _SIZE.unpack_from(data, at)
-            at += 4
-            if size <= 0 or size % 4 or at + size > end:
-                raise ValueError(f"bundle element size {size} does not fit")
-            if data[at : at + 8] == b"#bundle\0":
-                spans.append((at, at + size, depth + 1))
-            at += size
+    if data.startswith(_BUNDLE):
+        spans: list[tuple[int, int]] = []
+        _walk(data, 0, len(data), 0, spans)
+        return spans
+    if data[:1] == b"/":
+        return [(0, len(data))]
+    raise ValueError("neither an OSC message nor a bundle")
 
 
-def _messages(data: bytes) -> Iterator[OscMessage]:
-    """Every message of a datagram in order, nested bundles flattened (python-osc parses)."""
-    if OscBundle.dgram_is_bundle(data):
-        check_bundle(data)
-        stack = [iter(OscBundle(data))]
-        while stack:
-            item = next(stack[-1], None)
-            if item is None:
-                stack.pop()
-            elif isinstance(item, OscBundle):
-                stack.append(iter(item))
-            else:
-                yield item
-    elif OscMessage.dgram_is_message(data):
-        yield OscMessage(data)
+def _walk(data: bytes, start: int, end: int, depth: int, spans: list) -> None:
+    if depth > MAX_NESTING:
+        raise ValueError("bundles nested too deep")
+    at = start + _BUNDLE_HEAD
+    if at > end:
+        raise ValueError("bundle without a time tag")
+    while at < end:
+        if at + 4 > end:
+            raise ValueError("bundle element size cut off")
+        (size,) = _SIZE.unpack_from(data, at)
+        at += 4
+        if size <= 0 or size % 4 or at + size > end:
+            raise ValueError(f"bundle element size {size} does not fit")
+        if data.startswith(_BUNDLE, at):
+            _walk(data, at, at + size, depth + 1, spans)
+        else:
+            spans.append((at, at + size))
+        at += size
+
+
+def _fast_pose_message(data: bytes, start: int, end: int) -> tuple[str, list] | None:
+    """Bone/Pos or 7-float Root/Pos in their one canonical layout, read with one struct
+    call; None for anything else (python-osc then parses it)."""
+    if data.startswith(_BONE_HEAD, start):
+        address = ADDR_BONE
+    elif data.startswith(_ROOT_HEAD, start):
+        address = ADDR_ROOT
     else:
-        raise ValueError("neither an OSC message nor a bundle")
+        return None
+    at = start + len(_BONE_HEAD)
+    nul = data.find(b"\0", at, end)
+    if nul < 0 or end - ((nul + 4) & ~3) != _POSE_FLOATS.size:
+        return None
+    try:
+        name = data[at:nul].decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    return address, [name, *_POSE_FLOATS.unpack_from(data, end - _POSE_FLOATS.size)]
+
+
+def _unit(xyzw: list) -> tuple | None:
+    """The quaternion normalised, or None when it has no direction."""
+    x, y, z, w = xyzw
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not norm > 1e-6 or not math.isfinite(norm):
+        return None
+    return (x / norm, y / norm, z / norm, w / norm)
 
 
 def _numbers(values: list, start: int, count: int) -> list[float] | None:
@@ -112,12 +137,14 @@ def _numbers(values: list, start: int, count: int) -> list[float] | None:
 class VmcState:
     """The latest pose a performer sent, and what it says about itself."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, fast: bool = True) -> None:
+        self.fast = bool(fast)  #: False: every message through python-osc (the reference)
         self.counts = Counts()
-        self.local = np.tile(quat.identity(1), (BONE_COUNT, 1))  #: Unity local rotations
-        self.hips_position = np.zeros(3)  #: Unity metres, relative to the root
-        self.root_position = np.zeros(3)
-        self.root_rotation = quat.identity()
+        # plain lists while datagrams come in (cheaper per message than numpy rows)
+        self._local: list = [_IDENTITY] * BONE_COUNT  #: Unity local rotations
+        self._hips_position: tuple = (0.0, 0.0, 0.0)  #: Unity metres, relative to the root
+        self._root_position: tuple = (0.0, 0.0, 0.0)
+        self._root_rotation: tuple = _IDENTITY
         self.fresh = False  #: bone data arrived since the last take()
         self.loaded: int | None = None  #: /VMC/Ext/OK first value (None: never sent)
         self.tracking_status: int | None = None  #: /VMC/Ext/OK fourth value (V2.7)
@@ -139,16 +166,22 @@ class VmcState:
         """One datagram; returns how many frames it completed (its /VMC/Ext/T marks)."""
         counts = self.counts
         counts.datagrams += 1
+        data = bytes(data)
         try:
-            messages = list(_messages(bytes(data)))
-        except Exception:  # python-osc raises several kinds on hostile input: all count
+            spans = message_spans(data)
+        except Exception:  # the datagram's structure is broken: nothing of it is used
             counts.malformed += 1
             return 0
         marks = 0
-        for message in messages:
+        fast = self.fast
+        for start, end in spans:
             counts.messages += 1
             try:
-                marks += self._apply(message.address, message.params, now)
+                parsed = _fast_pose_message(data, start, end) if fast else None
+                if parsed is None:
+                    message = OscMessage(data[start:end])  # python-osc: anything it raises
+                    parsed = message.address, message.params  # on hostile input counts
+                marks += self._apply(parsed[0], parsed[1], now)
             except Exception:
                 counts.malformed += 1
         return marks
@@ -164,21 +197,23 @@ class VmcState:
                 counts.unknown_bones += 1
                 return 0
             numbers = _numbers(values, 1, 7)
-            if numbers is None or not self._set_rotation(self.local[index], numbers[3:]):
+            rotation = None if numbers is None else _unit(numbers[3:])
+            if rotation is None:
                 counts.malformed += 1
                 return 0
+            self._local[index] = rotation
             if index == HIPS:
-                self.hips_position[:] = numbers[:3]
+                self._hips_position = tuple(numbers[:3])
             self.fresh = True
         elif address == ADDR_ROOT:
             numbers = _numbers(values, 1, 7)
             named = bool(values) and type(values[0]) is str and len(values) in (8, 14)
-            if not named or numbers is None or not self._set_rotation(
-                self.root_rotation, numbers[3:]
-            ):
+            rotation = None if not named or numbers is None else _unit(numbers[3:])
+            if rotation is None:
                 counts.malformed += 1
                 return 0
-            self.root_position[:] = numbers[:3]
+            self._root_rotation = rotation
+            self._root_position = tuple(numbers[:3])
             self.fresh = True
         elif address == ADDR_TIME:
             numbers = _numbers(values, 0, 1)
@@ -206,17 +241,9 @@ class VmcState:
         self.loaded = values[0]
         self.tracking_status = values[3] if len(values) == 4 else None
 
-    @staticmethod
-    def _set_rotation(target: np.ndarray, xyzw: list[float]) -> bool:
-        norm = math.sqrt(sum(v * v for v in xyzw))
-        if not norm > 1e-6:
-            return False
-        target[:] = [v / norm for v in xyzw]
-        return True
-
     def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """A snapshot of the pose: (local rotations, root rotation, root position, hips
         position), all copies; clears :attr:`fresh`."""
         self.fresh = False
-        return (self.local.copy(), self.root_rotation.copy(), self.root_position.copy(),
-                self.hips_position.copy())  # fmt: skip
+        return (np.array(self._local), np.array(self._root_rotation),
+                np.array(self._root_position), np.array(self._hips_position))  # fmt: skip
