@@ -350,6 +350,9 @@ class Pipeline:
             output=self.output_name,
         )
         self._shown = (now, c.frames_in, c.frames_out, solve_s)
+        counts = getattr(self.driver, "counts", None)
+        if counts is not None:
+            status.source = dict(vars(counts))
         client = self.outputs.client
         if client is not None:
             stats = client.stats()

@@ -36,6 +36,8 @@ class Status:
     rtt_ms: float | None = None
     channels_in_use: int = 0
     drops: dict[str, int] = field(default_factory=dict)
+    #: the driver's own counters, for drivers that keep them (vmc: malformed, ignored, ...)
+    source: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -59,6 +61,8 @@ class Status:
         parts.append(f"channels {self.channels_in_use}")
         dropped = sum(self.drops.values())
         parts.append(f"drops {dropped}")
+        if self.source.get("malformed"):
+            parts.append(f"malformed {self.source['malformed']}")
         return " | ".join(parts)
 
 
