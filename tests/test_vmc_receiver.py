@@ -204,7 +204,7 @@ def test_driver_yields_one_frame_per_time_mark_and_survives_garbage():
     with Collect(_driver()) as run:
         with fake.Performer(run.driver.address, pose_at, rate=60.0) as performer:
             for junk in (b"junk", b"#bundle\0\0\0", fake.osc_string("/VMC/Ext/T")):
-                performer._sock.sendto(junk, run.driver.address)
+                performer.sock.sendto(junk, run.driver.address)
             assert run.wait(lambda f: len(f) >= 30)
         time.sleep(0.1)
         sent = len(performer.sent)

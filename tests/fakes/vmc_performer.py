@@ -113,13 +113,13 @@ class Performer:
         self.rate = rate
         self.frame_options = frame_options
         self.sent: list[tuple[float, float]] = []  #: (sender time, monotonic at send)
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def send_frame(self, t: float) -> None:
         for datagram in frame_datagrams(self.pose_at(t), t, **self.frame_options):
-            self._sock.sendto(datagram, self.address)
+            self.sock.sendto(datagram, self.address)
         self.sent.append((t, time.monotonic()))
 
     def _run(self) -> None:
@@ -139,4 +139,4 @@ class Performer:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-        self._sock.close()
+        self.sock.close()
