@@ -220,7 +220,24 @@ def test_driver_without_time_marks_uses_its_rate():
         run.driver.address, pose_at, rate=60.0, time_marks=False
     ):
         time.sleep(1.0)
-    assert 12 <= len(run.frames) <= 24  # about 20 per second, not 60
+    tracked = [f for f in run.frames if f.tracking]
+    assert 12 <= len(tracked) <= 24  # about 20 per second, not 60
+
+
+def test_driver_without_a_sender_still_lets_the_pipeline_end():
+    from rinions.pipeline import Outputs, Pipeline
+
+    driver = _driver()
+    driver.open()
+    try:
+        run = Pipeline(driver, lambda js: make_solver(RunConfig(), js), Outputs(None, local=False),
+                       seconds=1.0)  # fmt: skip
+        started = time.monotonic()
+        assert run.run() == 0
+        assert time.monotonic() - started < 3.0
+        assert 1 <= run.counters.frames_in <= 4 and run.counters.frames_out == 0
+    finally:
+        driver.close()
 
 
 def test_driver_reports_a_silent_sender_as_no_user(caplog):

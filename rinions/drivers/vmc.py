@@ -33,6 +33,7 @@ _CALIBRATE = ("off", "tpose")
 #: Seconds of data without /VMC/Ext/T before frames come at the driver's own rate (a
 #: performer that sends it does so every frame, so its first mark comes well before).
 RATE_MODE_AFTER = 0.25
+IDLE_TICK = 0.5  #: seconds between "no user" frames while nothing is tracked
 
 
 def _positive(driver: str, key: str, value: Any) -> float:
@@ -76,6 +77,10 @@ class VmcDriver(Driver):
         self.state = VmcState()
         self.silent = False  #: the sender went quiet (reported once)
         self._sock: socket.socket | None = None
+        self._first_rx: float | None = None  # of this stretch of data: rate mode waits
+        self._last_rx: float | None = None
+        self._next_emit = 0.0
+        self._lost_reported = False
 
     @property
     def counts(self) -> Counts:
@@ -107,14 +112,13 @@ class VmcDriver(Driver):
     def frames(self) -> Iterator[SensorFrame]:
         if not self._opened or self._sock is None:
             raise DriverError("VmcDriver.frames() before open()")
-        sock, state = self._sock, self.state
+        sock = self._sock
         buf = bytearray(_RECV_BYTES)
         view = memoryview(buf)
-        period = 1.0 / self.rate
-        next_emit = 0.0
-        first_rx: float | None = None  # of this stretch of data: rate mode waits a little
-        last_rx: float | None = None
-        lost_reported = False
+        self._first_rx = self._last_rx = None
+        self._next_emit = 0.0
+        self._lost_reported = False
+        tracking, last_yield = False, time.monotonic()
         while self._opened:
             try:
                 n = sock.recv_into(buf)
@@ -125,40 +129,50 @@ class VmcDriver(Driver):
                     return
                 raise
             now = time.monotonic()
-            complete = False
-            if n:
-                complete = state.feed(view[:n], now) > 0
-                first_rx = now if first_rx is None else first_rx
-                last_rx = now
-                if self.silent:
-                    self.silent = False
-                    log.warning("VMC sender is back")
-            elif last_rx is not None and not self.silent and now - last_rx > self.silence:
-                self.silent = True
-                log.warning("VMC sender silent for %g s: no tracked user", self.silence)
+            frame = self._step(view[:n] if n else None, now)
+            if frame is None and not tracking and now - last_yield >= IDLE_TICK:
+                # nobody tracked and nothing new: still a frame now and then, so the
+                # pipeline shows its status and sees --seconds and stop requests
+                frame = SensorFrame(now, POSE_JOINT_SET, tracking=False)
+            if frame is not None:
+                tracking, last_yield = frame.tracking, now
+                yield frame
+
+    def _step(self, data: memoryview | None, now: float) -> SensorFrame | None:
+        """One datagram (or a receive timeout): the frame to yield, if any."""
+        state = self.state
+        complete = False
+        if data is not None:
+            complete = state.feed(data, now) > 0
+            self._first_rx = now if self._first_rx is None else self._first_rx
+            self._last_rx = now
+            if self.silent:
+                self.silent = False
+                log.warning("VMC sender is back")
+        elif self._last_rx is not None and not self.silent and now - self._last_rx > self.silence:
+            self.silent = True
+            log.warning("VMC sender silent for %g s: no tracked user", self.silence)
+            self.mapper.reset()
+            self._first_rx = None
+            return SensorFrame(now, POSE_JOINT_SET, tracking=False)
+        if state.state_note is not None:
+            log.warning("VMC sender reports an unknown model state: %s", state.state_note)
+            state.state_note = None
+        if not complete:
+            first = self._first_rx
+            unmarked = first is not None and now - first > RATE_MODE_AFTER
+            if not (unmarked and state.fresh) or state.time_marked(now) or now < self._next_emit:
+                return None
+            self._next_emit = now + 1.0 / self.rate
+        if state.lost:
+            if not self._lost_reported:
+                log.warning("VMC sender has no avatar loaded or lost tracking")
+                self._lost_reported = True
                 self.mapper.reset()
-                first_rx = None
-                yield SensorFrame(now, POSE_JOINT_SET, tracking=False)
-                continue
-            if state.state_note is not None:
-                log.warning("VMC sender reports an unknown model state: %s", state.state_note)
-                state.state_note = None
-            if not complete:
-                unmarked = first_rx is not None and now - first_rx > RATE_MODE_AFTER
-                if not (unmarked and state.fresh) or state.time_marked(now) or now < next_emit:
-                    continue
-                next_emit = now + period
-            if state.lost:
-                if not lost_reported:
-                    log.warning("VMC sender has no avatar loaded or lost tracking")
-                    lost_reported = True
-                    self.mapper.reset()
-                state.fresh = False
-                yield SensorFrame(now, POSE_JOINT_SET, tracking=False)
-                continue
-            lost_reported = False
-            pose = self.mapper.to_pose(*state.take(), now)
-            yield SensorFrame(now, POSE_JOINT_SET, pose=pose)
+            state.fresh = False
+            return SensorFrame(now, POSE_JOINT_SET, tracking=False)
+        self._lost_reported = False
+        return SensorFrame(now, POSE_JOINT_SET, pose=self.mapper.to_pose(*state.take(), now))
 
     def close(self) -> None:
         self._opened = False
