@@ -75,6 +75,9 @@ def test_model_state():
     assert state.lost
     state.feed(fake.osc_message("/VMC/Ext/OK", 1, 9, 0, 1), 0.0)
     assert state.counts.unknown_state == 1 and "9" in state.state_note
+    state.state_note = None  # reported
+    state.feed(fake.osc_message("/VMC/Ext/OK", 1, 9, 0, 1), 0.0)
+    assert state.counts.unknown_state == 2 and state.state_note is None  # not again
 
 
 # -- hostile input -------------------------------------------------------------------------

@@ -150,7 +150,8 @@ class VmcState:
         self.tracking_status: int | None = None  #: /VMC/Ext/OK fourth value (V2.7)
         self.sender_time: float | None = None
         self.last_time_mark: float | None = None  #: receive time of the last /VMC/Ext/T
-        self.state_note: str | None = None  #: the latest unknown model state, for a report
+        self.state_note: str | None = None  #: a new unknown model state, to be reported
+        self._last_note: str | None = None
 
     @property
     def lost(self) -> bool:
@@ -237,7 +238,9 @@ class VmcState:
         unknown = [v for v, (lo, hi) in zip(values, OK_RANGES) if not lo <= v <= hi]
         if unknown:
             self.counts.unknown_state += 1
-            self.state_note = f"/VMC/Ext/OK {' '.join(map(str, values))}"
+            note = f"/VMC/Ext/OK {' '.join(map(str, values))}"
+            if note != self._last_note:  # one report per new value, not one per frame
+                self.state_note = self._last_note = note
         self.loaded = values[0]
         self.tracking_status = values[3] if len(values) == 4 else None
 
