@@ -242,7 +242,9 @@ def test_net_mode_clears_local_slot_while_joined(relay, shm_prefix):
 def test_silent_relay_and_own_delete_lead_to_a_new_login(relay, shm_prefix):
     config = quick_config(relay.port, silence_timeout=0.5, keepalive=0.2)
     with running_client(config, shm_prefix) as (client, _):
+        relay.regist_reply = None  # silent: not even the client's REGIST probe is answered
         assert wait_for(lambda: len(relay.of(Command.LOGIN)) >= 2, timeout=10)
+        relay.regist_reply = Reply.OK
         assert wait_for(lambda: client.stats().joins >= 2 and client.joined)
         joins = client.stats().joins
         relay.inject(protocol.server_delete(KEY, config.uuid))  # the relay forgot us
@@ -262,7 +264,8 @@ def test_own_delete_leaves_for_good_when_asked(relay, shm_prefix):
 def test_stop_does_not_wait_out_a_rejoin_in_progress(relay, shm_prefix):
     config = quick_config(relay.port, silence_timeout=0.3, keepalive=0.1, reply_timeout=5.0)
     with running_client(config, shm_prefix) as (client, _):
-        relay.login_reply = None  # the relay stops answering: the client keeps trying
+        relay.login_reply = relay.regist_reply = None  # it stops answering: the client keeps
+        # trying (a REGIST answer would tell it the relay is still there)
         assert wait_for(lambda: client.stats().state == "rejoining")
         assert wait_for(lambda: len(relay.of(Command.LOGIN)) >= 2)
         started = time.monotonic()
