@@ -8,7 +8,7 @@ a limb ("left arm hanging down" must hang down in both frames).
 
 from __future__ import annotations
 
-import sys
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +24,18 @@ from rinions.vmc import bones
 from rinions.vmc.pose import PoseMapper
 from rinions.vmc.receiver import VmcState
 
-sys.path.insert(0, str(Path(__file__).parent / "fakes"))
-import vmc_performer  # noqa: E402
+
+def _load_fake():
+    """tests/fakes/vmc_performer.py by path: the fakes folder stays off sys.path (it also
+    holds fake SDK packages that other tests must not import by accident)."""
+    path = Path(__file__).parent / "fakes" / "vmc_performer.py"
+    spec = importlib.util.spec_from_file_location("vmc_performer", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+vmc_performer = _load_fake()
 
 #: SL vector = AXES @ Unity vector, written independently of rinions.vmc.bones.
 AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, 1, 0]], dtype=float)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
 import struct
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,8 +23,18 @@ from rinions.pipeline import make_solver
 from rinions.vmc.bones import BONE_INDEX
 from rinions.vmc.receiver import VmcState
 
-sys.path.insert(0, str(Path(__file__).parent / "fakes"))
-import vmc_performer as fake  # noqa: E402
+
+def _load_fake():
+    """tests/fakes/vmc_performer.py by path: the fakes folder stays off sys.path (it also
+    holds fake SDK packages that other tests must not import by accident)."""
+    path = Path(__file__).parent / "fakes" / "vmc_performer.py"
+    spec = importlib.util.spec_from_file_location("vmc_performer", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+fake = _load_fake()
 
 TURN = tuple(Rotation.from_euler("y", 40, degrees=True).as_quat())
 
