@@ -80,28 +80,43 @@ FRAME_FLAGS[_PELVIS] |= int(Flag.POSITION)
 U2S = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
+# Each map is a permutation of components with signs: one indexing and one product.
+_V_U2S, _V_U2S_SIGN = [2, 0, 1], np.array([1.0, -1.0, 1.0])
+_V_S2U, _V_S2U_SIGN = [1, 2, 0], np.array([-1.0, 1.0, 1.0])
+_Q_U2S, _Q_U2S_SIGN = [2, 0, 1, 3], np.array([-1.0, 1.0, -1.0, 1.0])
+_Q_S2U, _Q_S2U_SIGN = [1, 2, 0, 3], np.array([1.0, -1.0, -1.0, 1.0])
+
+
 def unity_to_sl_vector(u: np.ndarray) -> np.ndarray:
     """(..., 3) Unity metres -> SL metres: (z, -x, y)."""
-    u = np.asarray(u, dtype=float)
-    return np.stack((u[..., 2], -u[..., 0], u[..., 1]), axis=-1)
+    return np.asarray(u, dtype=float)[..., _V_U2S] * _V_U2S_SIGN
 
 
 def sl_to_unity_vector(s: np.ndarray) -> np.ndarray:
     """(..., 3) SL metres -> Unity metres: (-y, z, x)."""
-    s = np.asarray(s, dtype=float)
-    return np.stack((-s[..., 1], s[..., 2], s[..., 0]), axis=-1)
+    return np.asarray(s, dtype=float)[..., _V_S2U] * _V_S2U_SIGN
 
 
 def unity_to_sl_quat(q: np.ndarray) -> np.ndarray:
     """(..., 4) x y z w Unity -> SL: (-z, x, -y, w) (reflection: axis mapped, sense flipped)."""
-    q = np.asarray(q, dtype=float)
-    return np.stack((-q[..., 2], q[..., 0], -q[..., 1], q[..., 3]), axis=-1)
+    return np.asarray(q, dtype=float)[..., _Q_U2S] * _Q_U2S_SIGN
 
 
 def sl_to_unity_quat(q: np.ndarray) -> np.ndarray:
     """(..., 4) x y z w SL -> Unity: (y, -z, -x, w); the inverse of :func:`unity_to_sl_quat`."""
-    q = np.asarray(q, dtype=float)
-    return np.stack((q[..., 1], -q[..., 2], -q[..., 0], q[..., 3]), axis=-1)
+    return np.asarray(q, dtype=float)[..., _Q_S2U] * _Q_S2U_SIGN
+
+
+def _multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """One Hamilton product a·b on plain floats (numpy's per-call cost dominates here)."""
+    ax, ay, az, aw = (float(c) for c in a)
+    bx, by, bz, bw = (float(c) for c in b)
+    return np.array((
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ))  # fmt: skip
 
 
 def humanoid_to_sl(
@@ -118,10 +133,10 @@ def humanoid_to_sl(
         rotations[...] = 0.0
         rotations[:, 3] = 1.0
     rotations[_DIRECT_SL] = sl[_DIRECT]
-    rotations[_CHEST_SL] = quat.multiply(sl[CHEST], sl[UPPER_CHEST])
+    rotations[_CHEST_SL] = _multiply(sl[CHEST], sl[UPPER_CHEST])
     hips = sl[HIPS]
     if root_rotation is not None:
-        hips = quat.multiply(unity_to_sl_quat(root_rotation), hips)
+        hips = _multiply(unity_to_sl_quat(root_rotation), hips)
     rotations[_PELVIS] = hips
     return rotations
 
