@@ -5,7 +5,7 @@
    and as our own ``--vmc-out`` sends it (mapped bones only), fed to the receiver state
    and mapped to a PoseFrame; with the struct fast path for Bone/Pos and Root/Pos and,
    side by side, with python-osc parsing every message. Also our encode-and-send.
-2. Added delay at 60 fps: a performer thread sends frames to ``--driver vmc`` on
+2. Added delay at 60 fps: a performer process sends frames to ``--driver vmc`` on
    loopback and the live pipeline (pass-through solve with the default limits, publish
    into real shared memory) runs in the main thread; the delay is from the send of a
    frame's last datagram to the return of its shared-memory publish. p50/p99 in ms.
@@ -16,6 +16,7 @@ Run: ``python benchmarks/bench_vmc.py [--seconds 10]``.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import socket
 import sys
@@ -95,52 +96,56 @@ class TimedOutputs(Outputs):
         self.published.append((done, float(np.degrees(np.linalg.norm(rotvec)))))
 
 
+def perform(address: tuple[str, int], seconds: float, rate: float, conn) -> None:
+    """The performer, in its own process (no GIL shared with the receiver): sends frame k
+    with its LeftUpperArm at angle_of(k) and reports when each frame's last datagram left."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = []
+    start = time.monotonic()
+    k = 0
+    while time.monotonic() - start < seconds:
+        q = Rotation.from_euler("z", angle_of(k), degrees=True).as_quat()
+        for d in fake.frame_datagrams({"LeftUpperArm": q}, k / rate):
+            sock.sendto(d, address)
+        sent.append((time.monotonic(), angle_of(k)))
+        k += 1
+        time.sleep(max(0.0, start + k / rate - time.monotonic()))
+    conn.send(sent)
+    conn.close()
+
+
 def added_delay(seconds: float, rate: float = 60.0) -> dict:
+    """CLOCK_MONOTONIC is one clock for every process, so times compare across them."""
     driver = VmcDriver(port=0, bind="127.0.0.1")
     driver.open()
     shm = SegmentSet(f"bench{os.getpid()}_")
     outputs = TimedOutputs(shm)
     cfg = RunConfig(fps=0.0)
     pipeline = Pipeline(driver, lambda js: make_solver(cfg, js), outputs, fps=0.0,
-                        seconds=seconds + 1.0)  # fmt: skip
-    sent: list[tuple[float, float]] = []
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    address = driver.address
-    stop = threading.Event()
-
-    def perform() -> None:
-        start = time.monotonic()
-        k = 0
-        while not stop.is_set() and time.monotonic() - start < seconds:
-            q = Rotation.from_euler("z", angle_of(k), degrees=True).as_quat()
-            datagrams = fake.frame_datagrams({"LeftUpperArm": q}, k / rate)
-            for d in datagrams:
-                sock.sendto(d, address)
-            sent.append((time.monotonic(), angle_of(k)))
-            k += 1
-            stop.wait(max(0.0, start + k / rate - time.monotonic()))
-
-    thread = threading.Thread(target=perform, daemon=True)
-    thread.start()
+                        seconds=seconds + 5.0)  # fmt: skip
+    runner = threading.Thread(target=pipeline.run, daemon=True)
+    context = multiprocessing.get_context("spawn")  # no fork of a process with threads
+    receive, send = context.Pipe(duplex=False)
+    child = context.Process(target=perform, args=(driver.address, seconds, rate, send))
     try:
-        runner = threading.Thread(target=pipeline.run, daemon=True)
         runner.start()
-        thread.join()
+        child.start()
+        sent = receive.recv()
+        child.join()
         time.sleep(0.3)
+    finally:
         pipeline.stop_requested.set()
         driver.close()
         runner.join(5)
-    finally:
-        stop.set()
-        sock.close()
         shm.close()
     by_angle = {round(a, 3): t for t, a in sent}
     delays = [done - by_angle[round(a, 3)] for done, a in outputs.published
               if round(a, 3) in by_angle]  # fmt: skip
     ms = np.array(delays) * 1000.0
-    return {"frames_sent": len(sent), "frames_published": len(outputs.published),
-            "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max())}  # fmt: skip
+    return {"frames_sent": len(sent), "frames_published": len(delays),
+            "p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+            "load": os.getloadavg()[0]}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -159,8 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"--vmc-out encode + send, one target: {per_send * 1e6:.0f} us/frame")
     result = added_delay(args.seconds)
     print(f"datagram -> shared memory at 60 fps: p50 {result['p50_ms']:.3f} ms, "
-          f"p99 {result['p99_ms']:.3f} ms, max {result['max_ms']:.3f} ms "
-          f"({result['frames_published']} of {result['frames_sent']} frames)")  # fmt: skip
+          f"p90 {result['p90_ms']:.3f} ms, p99 {result['p99_ms']:.3f} ms, "
+          f"max {result['max_ms']:.3f} ms ({result['frames_published']} of "
+          f"{result['frames_sent']} frames; load average {result['load']:.1f} "
+          f"on {os.cpu_count()} cores)")  # fmt: skip
     return 0
 
 
