@@ -229,6 +229,8 @@ class Outputs:
         if self.local and not self._cleared:
             self.shm.clear_channel(0)
             self._cleared = True
+        if self.vmc is not None:
+            self.vmc.lost()
 
 
 class Pipeline:

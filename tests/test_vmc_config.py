@@ -80,8 +80,10 @@ def test_vmc_out_output_sends_each_emitted_frame():
             datagram = sink.recv(65536)
             assert len(datagram) <= MAX_DATAGRAM
             marks += state.feed(datagram, 0.0)
+        assert state.counts.malformed == 0 and state.loaded == 1 and state.tracking_status == 1
+        np.testing.assert_allclose(state.take()[0], np.tile([0, 0, 0, 1.0], (24, 1)))
+        outputs.lost()  # the user is gone: receivers hear "tracking lost"
+        assert state.feed(sink.recv(65536), 0.0) == 1 and state.lost
     finally:
         sender.close()
         sink.close()
-    assert state.counts.malformed == 0 and state.loaded == 1 and state.tracking_status == 1
-    np.testing.assert_allclose(state.take()[0], np.tile([0, 0, 0, 1.0], (24, 1)))

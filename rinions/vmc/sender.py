@@ -124,6 +124,7 @@ class VmcSender:
             self._buffers.append(buf)
             flat = np.concatenate(index) if index else np.zeros(0, np.intp)
             self._slots.append((flat, np.array(rows, dtype=np.intp)))
+        self._lost = bytearray(_bundle([_message(ADDR_OK, 1, 3, 0, 0), tail[1]]))
         last = self._buffers[-1]
         self._time_at = len(last) - 4
         self._tracking_at = len(last) - len(tail[1]) - 8  # OK's last int, before T's size
@@ -152,6 +153,16 @@ class VmcSender:
         self.counts.frames += 1
         self.counts.datagrams += sent
         return sent
+
+    def lost(self) -> None:
+        """No tracked user: tell every target (``/VMC/Ext/OK`` tracking 0, and the time)."""
+        struct.pack_into(">f", self._lost, len(self._lost) - 4, self._clock() - self._start)
+        for target in self.targets:
+            try:
+                self._sock.sendto(self._lost, target)
+                self.counts.datagrams += 1
+            except OSError:
+                self.counts.dropped += 1
 
     def close(self) -> None:
         self._sock.close()
