@@ -46,14 +46,14 @@ first steps:
 
 #: Help sections of ``rinions run`` (every RunConfig key belongs to one).
 RUN_SECTIONS: dict[str, tuple[str, ...]] = {
-    "input": ("driver", "input", "driver_options", "mirror"),
+    "input": ("driver", "input", "driver_option", "mirror"),
     "avatar and group": ("uuid", "relay", "group", "user_name", "output", "send_positions",
                          "vmc_out"),
     "motion processing": ("filter", "window", "min_cutoff", "beta", "rotation_smoothing",
                           "bone_lengths", "confidence", "hold", "canceller", "limits",
-                          "rotation_frame", "fps"),
-    "running": ("record", "seconds", "quiet", "json_status", "shm_prefix", "client_port",
-                "keepalive", "max_kbps"),
+                          "frame", "fps"),
+    "running": ("record", "record_names", "seconds", "quiet", "json_status", "shm_prefix",
+                "client_port", "keepalive", "max_kbps"),
 }  # fmt: skip
 
 
@@ -84,7 +84,7 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
                 kwargs["action"] = argparse.BooleanOptionalAction
             else:
                 kwargs["metavar"] = meta["metavar"] or key.upper()
-                if key in ("driver_options", "vmc_out"):
+                if key in ("driver_option", "vmc_out"):
                     kwargs["action"] = "append"
             flags = [_flag(key)]
             if key == "quiet":
@@ -122,15 +122,29 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
     from rinions.drivers import registry
 
     infos = registry.list_drivers()
+    if args.name:
+        infos = [info for info in infos if info.name == args.name]
+        if not infos:
+            known = ", ".join(info.name for info in registry.list_drivers())
+            raise ConfigError(f"no driver named {args.name!r} (drivers here: {known})")
     if args.json:
         print(json.dumps([info.__dict__ for info in infos], indent=2))
         return 0
+    verbose = args.verbose or bool(args.name)
     for info in infos:
         state = "ready" if info.available else "cannot run"
         why = info.error or info.reason
         kind = f" {info.kind}" if info.kind else ""
         line = f"{info.name:<12} {info.origin:<8}{kind:<10} {state}"
         print(line + (f": {why}" if why else ""))
+        if verbose:
+            for key, default, meaning in info.options:
+                print(f"    {key + '=' + default:<22} {meaning}")
+            if not info.options:
+                print("    (no options)")
+    if verbose:
+        print("Set an option with --driver-option KEY=VALUE (repeatable) or in the config file's "
+              "driver_option table.")  # fmt: skip
     return 0
 
 
@@ -211,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="List the input drivers found (built-in and installed plugins) and "
         "whether each can run on this machine, with the reason when not.",
     )
+    drivers.add_argument("name", nargs="?", help="show only this driver, with its options")
+    drivers.add_argument("-v", "--verbose", action="store_true",
+                         help="also list every driver's options (KEY=default  meaning)")
     drivers.add_argument("--json", action="store_true", help="JSON output")
     drivers.set_defaults(handler=_cmd_drivers)
 
@@ -268,6 +285,11 @@ def _with_default_command(argv: list[str]) -> list[str]:
     first = argv[0]
     if first in SUBCOMMANDS or first in ("-h", "--help", "--version"):
         return argv
+    if first == "--config" and len(argv) > 2 and argv[2] in SUBCOMMANDS:
+        # "rinions --config FILE config show": the file belongs to the command after it
+        command, rest = argv[2], argv[3:]
+        head = [command, rest.pop(0)] if command == "config" and rest else [command]
+        return [*head, *rest, *argv[:2]]
     return ["run", *argv]
 
 

@@ -28,7 +28,7 @@ from typing import IO, Any, Callable
 import numpy as np
 
 from rinions.config import Effective, RunConfig
-from rinions.drivers.base import Driver
+from rinions.drivers.base import FILE, Driver
 from rinions.errors import DriverError
 from rinions.frame import PoseFrame, SensorFrame
 from rinions.net.client.pacing import FrameRateCap
@@ -78,9 +78,11 @@ def driver_options(cls: type[Driver], cfg: RunConfig) -> dict[str, Any]:
     """``--driver-option`` values plus ``--input`` as the driver's file option.
 
     The file option is called ``path`` by the built-in file driver; ``input`` is accepted
-    for plugins that name it so.
+    for plugins that name it so. A live run loops a file unless ``loop=false`` is given.
     """
-    options = dict(cfg.driver_options)
+    options = dict(cfg.driver_option)
+    if cls.kind == FILE and "loop" in cls.options:
+        options.setdefault("loop", True)
     if cfg.input is not None:
         key = next((k for k in FILE_OPTIONS if k in cls.options), None)
         if key is None:
@@ -108,7 +110,7 @@ def make_solver(cfg: RunConfig, joint_set: str) -> Any:
     )
     return Solver(
         joint_set,
-        frame=cfg.rotation_frame,
+        frame=cfg.frame,
         mirror=cfg.mirror,
         filters=filters,
         limits=joint_limits(cfg.limits),
@@ -406,10 +408,11 @@ def run(effective: Effective) -> int:
     effective = watcher_identity(effective)
     cfg = effective.config
     watching = cfg.driver == WATCH_DRIVER
-    cls = choose_driver(cfg.driver)
+    say = (lambda text: None) if cfg.quiet else notice  # -q: errors only
+    cls = choose_driver("file" if cfg.driver == "auto" and cfg.input else cfg.driver, say=say)
     driver = cls(**driver_options(cls, cfg))
     if cfg.relay and cfg.effective_output == "shm":
-        notice("--output shm: not joining the relay (use --output both to do both)")
+        say("--output shm: not joining the relay (use --output both to do both)")
     board = StatusBoard.for_options(quiet=cfg.quiet, json_path=cfg.json_status)
     shm = client = recorder = vmc = None
     with stop_on_sigterm():
@@ -427,9 +430,9 @@ def run(effective: Effective) -> int:
 
                 vmc = VmcSender([parse_target(t) for t in cfg.vmc_out])
             if cfg.record:
-                from rinions.files.bvh import BvhRecorder
+                from rinions.files.bvh_writer import BvhRecorder
 
-                recorder = BvhRecorder(cfg.record, cfg.fps or 30.0)
+                recorder = BvhRecorder(cfg.record, cfg.fps or 30.0, names=cfg.record_names)
             outputs = Outputs(shm, client, recorder, local=cfg.writes_shm, vmc=vmc)
             pipeline = Pipeline(
                 driver,
@@ -462,7 +465,8 @@ def watcher_identity(effective: Effective) -> Effective:
     import uuid
 
     chosen = str(uuid.uuid4())
-    notice(f"watching group {effective.config.group!r} as {chosen}")
+    if not effective.config.quiet:  # -q: errors only
+        notice(f"watching group {effective.config.group!r} as {chosen}")
     return replace(effective, uuid=chosen)
 
 
@@ -472,13 +476,23 @@ def _network_client(cfg: RunConfig, shm: Any) -> Any:
     return NetworkClient(client_config(cfg), shm)
 
 
+def recording_summary(recorder: Any) -> str:
+    """Where ``--record`` saved what: frames, seconds and the files of a split recording."""
+    frames, fps, paths = recorder.frames_written, recorder.fps, recorder.paths
+    what = f"recorded {frames} frames ({frames / fps:.1f} s at {fps:g} fps)"
+    if len(paths) == 1:
+        return f"{what} to {paths[0]}"
+    return (f"{what}, split at SL's 60 s upload limit into {len(paths)} files: "
+            f"{', '.join(paths)}")  # fmt: skip
+
+
 def _shutdown(
     driver: Driver, shm: Any, client: Any, recorder: Any, board: StatusBoard, vmc: Any = None
 ) -> None:
     """Undo everything in reverse order; one failing step must not skip the others."""
     steps: list[Callable[[], Any]] = []
     if recorder is not None:
-        steps.append(recorder.close)
+        steps += [recorder.close, lambda: notice(recording_summary(recorder))]
     if vmc is not None:
         steps.append(vmc.close)
     if client is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,12 +11,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rinions.errors import MotionFileError
-from rinions.files import bvh, bvh_names
+from rinions.files import bvh, bvh_names, bvh_writer
 from rinions.formats import JOINT, JOINT_COUNT
 from rinions.frame import PoseFrame
 from rinions.motion import quat, skeleton
 
-WRITTEN = [JOINT[n] for n in bvh.WRITE_JOINTS]
+WRITTEN = [JOINT[n] for n in bvh_writer.WRITE_JOINTS]
 
 
 def random_motion(seed: int, frames: int = 12, spread: float = 1.2):
@@ -91,8 +92,8 @@ QAVIMATOR = {
     "mHead": "head", "mCollarLeft": "lCollar", "mShoulderLeft": "lShldr",
     "mElbowLeft": "lForeArm", "mWristLeft": "lHand", "mCollarRight": "rCollar",
     "mShoulderRight": "rShldr", "mElbowRight": "rForeArm", "mWristRight": "rHand",
-    "mHipLeft": "lThigh", "mKneeLeft": "lShin", "mFootLeft": "lFoot",
-    "mHipRight": "rThigh", "mKneeRight": "rShin", "mFootRight": "rFoot",
+    "mHipLeft": "lThigh", "mKneeLeft": "lShin", "mAnkleLeft": "lFoot",
+    "mHipRight": "rThigh", "mKneeRight": "rShin", "mAnkleRight": "rFoot",
 }  # fmt: skip
 COMMON = {sl: common for common, sl in bvh_names.COMMON_TO_SL.items()}
 CMU = {
@@ -115,7 +116,7 @@ MOTIONBUILDER = {
 
 @pytest.mark.parametrize(
     "scheme, names",
-    [("sl", {}), ("sl", {n: f"avatar_{n}" for n in bvh.WRITE_JOINTS}),
+    [("sl", {}), ("sl", {n: f"avatar_{n}" for n in bvh_writer.WRITE_JOINTS}),
      ("qavimator", QAVIMATOR), ("common", COMMON), ("cmu", CMU),
      ("cmu", {k: f"mixamorig:{v}" for k, v in CMU.items()}),
      ("motionbuilder", MOTIONBUILDER)],
@@ -123,7 +124,7 @@ MOTIONBUILDER = {
 def test_every_naming_scheme_plays_the_same_motion(tmp_path, scheme, names):
     rot, root = random_motion(1)
     path = tmp_path / "sl.bvh"
-    bvh.write_bvh(path, rot, root)
+    bvh_writer.write_bvh(path, rot, root)
     renamed = tmp_path / f"{scheme}.bvh"
     renamed.write_text(rename(path.read_text(), names))
     data = bvh.read_bvh(renamed)
@@ -137,7 +138,7 @@ def test_every_naming_scheme_plays_the_same_motion(tmp_path, scheme, names):
 def test_user_map_names_a_foreign_skeleton(tmp_path, spec_data):
     rot, root = random_motion(2)
     path = tmp_path / "sl.bvh"
-    bvh.write_bvh(path, rot, root)
+    bvh_writer.write_bvh(path, rot, root)
     odd = {"mPelvis": "Hips", "mTorso": "Chest", "mChest": "Chest4", "mElbowLeft": "LeftElbow"}
     renamed = tmp_path / "odd.bvh"
     renamed.write_text(rename(path.read_text(), {**odd, "mNeck": "Nackenwirbel"}))
@@ -227,7 +228,7 @@ def test_foreign_rest_pose_is_retargeted(tmp_path):
 def test_round_trip_write_read(tmp_path_factory, seed, spread):
     rot, root = random_motion(seed, frames=5, spread=spread)
     path = tmp_path_factory.mktemp("rt") / "rt.bvh"
-    bvh.write_bvh(path, rot, root, fps=25)
+    bvh_writer.write_bvh(path, rot, root, fps=25)
     motion = bvh.read_sl_motion(path)
     assert motion.frame_count == 6 and motion.frame_time == pytest.approx(0.04)
     np.testing.assert_allclose(motion.rotations[0], quat.identity(JOINT_COUNT), atol=1e-9)
@@ -238,24 +239,24 @@ def test_round_trip_write_read(tmp_path_factory, seed, spread):
 def test_written_file_is_uploadable(tmp_path):
     rot, root = random_motion(3, frames=4)
     path = tmp_path / "up.bvh"
-    bvh.write_bvh(path, rot, root, fps=30)
+    bvh_writer.write_bvh(path, rot, root, fps=30)
     data = bvh.read_bvh(path)
-    assert data.names == bvh.WRITE_JOINTS and len(data.names) <= bvh.MAX_JOINTS
+    assert data.names == bvh_writer.WRITE_JOINTS and len(data.names) <= bvh.MAX_JOINTS
     assert data.frame_count == 5  # reference frame + 4
     assert data.channels[0][:3] == ("Xposition", "Yposition", "Zposition")
     np.testing.assert_allclose(data.offsets[0], 0.0)
     hip_height = data.motion[0, 1] * bvh.INCH
     assert hip_height == pytest.approx(skeleton.SL_SKELETON.offsets[0, 2])
     np.testing.assert_allclose(data.motion[0, 3:], 0.0)  # reference frame: rest pose
-    assert bvh.max_frames(30) == 1799
+    assert bvh_writer.max_frames(30) == 1799
     with pytest.raises(MotionFileError, match="60 s"):
-        bvh.write_bvh(path, *random_motion(4, frames=1800, spread=0.1), fps=30)
+        bvh_writer.write_bvh(path, *random_motion(4, frames=1800, spread=0.1), fps=30)
 
 
 def test_pelvis_clamped_to_sl_limit(tmp_path):
     rot, _ = random_motion(5, frames=2)
     path = tmp_path / "far.bvh"
-    bvh.write_bvh(path, rot, np.array([[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]))
+    bvh_writer.write_bvh(path, rot, np.array([[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]))
     motion = bvh.read_sl_motion(path)
     assert np.linalg.norm(motion.root_positions[2]) == pytest.approx(bvh.MAX_PELVIS_OFFSET)
 
@@ -272,7 +273,7 @@ def pose(rot, root, t):
 def test_recorder_file_is_valid_after_every_frame(tmp_path):
     rot, root = random_motion(6, frames=6)
     path = tmp_path / "rec.bvh"
-    recorder = bvh.BvhRecorder(path, fps=30)
+    recorder = bvh_writer.BvhRecorder(path, fps=30)
     assert bvh.read_bvh(path).frame_count == 1  # reference frame only
     for i in range(6):
         recorder.add(pose(rot[i], root[i], 0.0))  # no timestamps: one frame per add
@@ -286,7 +287,7 @@ def test_recorder_file_is_valid_after_every_frame(tmp_path):
 def test_recorder_survives_ctrl_c(tmp_path):
     rot, root = random_motion(7, frames=4)
     path = tmp_path / "int.bvh"
-    with pytest.raises(KeyboardInterrupt), bvh.BvhRecorder(path, fps=30) as recorder:
+    with pytest.raises(KeyboardInterrupt), bvh_writer.BvhRecorder(path, fps=30) as recorder:
         for i in range(4):
             recorder.add(pose(rot[i], root[i], i / 30))
         raise KeyboardInterrupt
@@ -299,7 +300,7 @@ def test_recorder_resamples_onto_its_frame_rate(tmp_path):
     angles[:, JOINT["mElbowLeft"], 2] = np.radians(90.0) * t
     rot = quat.from_euler(angles, "xyz")
     path = tmp_path / "rs.bvh"
-    with bvh.BvhRecorder(path, fps=30) as recorder:
+    with bvh_writer.BvhRecorder(path, fps=30) as recorder:
         for i in range(61):
             recorder.add(pose(rot[i], np.zeros(3), t[i]))
     motion = bvh.read_sl_motion(path)
@@ -311,7 +312,7 @@ def test_recorder_resamples_onto_its_frame_rate(tmp_path):
 def test_recorder_splits_at_the_upload_limit(tmp_path):
     rot, root = random_motion(8, frames=130, spread=0.3)
     path = tmp_path / "long.bvh"
-    with bvh.BvhRecorder(path, fps=1) as recorder:
+    with bvh_writer.BvhRecorder(path, fps=1) as recorder:
         for i in range(130):
             recorder.add(pose(rot[i], root[i] * 0, float(i)))
     assert [p.rsplit("/", 1)[-1] for p in recorder.paths] == [
@@ -331,7 +332,7 @@ def test_recorded_demo_motion_plays_back_within_half_a_degree(tmp_path):
     with DemoDriver(pace=False, loop=False) as demo:
         originals = [f.pose for f in itertools.islice(demo.frames(), 300)]
     path = tmp_path / "demo_rec.bvh"
-    with bvh.BvhRecorder(path, fps=30) as recorder:
+    with bvh_writer.BvhRecorder(path, fps=30) as recorder:
         for p in originals:
             recorder.add(p)
     with FileDriver(path=path, pace=False) as player:
@@ -442,3 +443,58 @@ def test_mangled_files_raise_only_motion_file_errors(data):
         bvh.retarget(data_, ignore_unknown=True)
     except MotionFileError as exc:
         assert str(exc).startswith("mangled.bvh")
+
+
+#: How the viewer's importer names its joints for QAvimator files (the names it maps onto SL
+#: joints; "lFoot" is the ankle there).
+IMPORTER_QAVIMATOR = {
+    "hip": "mPelvis", "abdomen": "mTorso", "chest": "mChest", "neck": "mNeck", "head": "mHead",
+    "lCollar": "mCollarLeft", "lShldr": "mShoulderLeft", "lForeArm": "mElbowLeft",
+    "lHand": "mWristLeft", "rCollar": "mCollarRight", "rShldr": "mShoulderRight",
+    "rForeArm": "mElbowRight", "rHand": "mWristRight", "lThigh": "mHipLeft", "lShin": "mKneeLeft",
+    "lFoot": "mAnkleLeft", "rThigh": "mHipRight", "rShin": "mKneeRight", "rFoot": "mAnkleRight",
+}  # fmt: skip
+
+
+def test_qavimator_names_give_each_sl_joint_one_curve(tmp_path):
+    path = tmp_path / "q.bvh"
+    bvh_writer.write_bvh(path, *random_motion(3), names="qavimator")
+    data = bvh.read_bvh(path)
+    as_imported = [IMPORTER_QAVIMATOR.get(n, n) for n in data.names]
+    assert len(as_imported) == len(set(as_imported)), "two curves for one joint"
+    assert {"mAnkleLeft", "mFootLeft", "mAnkleRight", "mFootRight"} <= set(as_imported)
+    assert data.names[0] == "hip"
+    parent = {n: data.names[p] for n, p in zip(data.names, data.parents) if p >= 0}
+    assert parent["lFoot"] == "lShin" and parent["mFootLeft"] == "lFoot"
+
+
+def stated_length(path) -> tuple[float, float]:
+    """A file's length as importers compute it: frames x frame time and (frames - 1) x frame
+    time, from the numbers the file states (not from the fps it was written at)."""
+    text = path.read_text()
+    frames = int(re.search(r"^Frames:\s*(\d+)", text, re.M).group(1))
+    frame_time = float(re.search(r"^Frame Time:\s*([\d.]+)", text, re.M).group(1))
+    return frames * frame_time, (frames - 1) * frame_time
+
+
+@pytest.mark.parametrize("fps", [24, 25, 29.97, 30, 45, 60, 90, 120])
+def test_longest_uploadable_file_fits_as_importers_compute(tmp_path, fps):
+    path = tmp_path / "max.bvh"
+    frames = bvh_writer.max_frames(fps)
+    bvh_writer.write_bvh(path, *random_motion(9, frames=frames, spread=0.1), fps=fps)
+    both_ways = stated_length(path)
+    assert max(both_ways) <= bvh.MAX_ANIM_DURATION, both_ways
+    with pytest.raises(MotionFileError, match="at most"):
+        bvh_writer.write_bvh(path, *random_motion(9, frames=frames + 1, spread=0.1), fps=fps)
+
+
+@pytest.mark.parametrize("fps", [24, 60])
+def test_recorder_parts_fit_as_importers_compute(tmp_path, fps):
+    path = tmp_path / "rec.bvh"
+    rot, root = random_motion(5, frames=2, spread=0.1)
+    with bvh_writer.BvhRecorder(path, fps=fps) as recorder:
+        for i in range(int(fps * 61)):
+            recorder.add(pose(rot[i % 2], root[i % 2] * 0, i / fps))
+    assert len(recorder.paths) == 2
+    for part in recorder.paths:
+        assert max(stated_length(Path(part))) <= bvh.MAX_ANIM_DURATION

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tool_support import need
 
 from rinions.formats import DEFAULT_UUID, VIEWER_JOINT_NUMBERS, Flag
 from rinions.frame import PoseFrame
@@ -17,15 +18,6 @@ from rinions.shm.segments import SegmentSet
 ROOT = Path(__file__).resolve().parents[1]
 CSRC = ROOT / "csrc"
 CC = shutil.which("cc") or shutil.which("gcc")
-
-
-def need(tool: str | None, what: str) -> str:
-    """The tool's path; a skip on a developer machine, a failure in CI (it must be there)."""
-    if tool:
-        return tool
-    if os.environ.get("CI"):
-        pytest.fail(f"{what} is missing in CI: .ci/run must install it")
-    pytest.skip(f"{what} not installed")
 
 
 def build(compiler: str, source: Path, out: Path, extra: list[str]) -> Path:
@@ -48,7 +40,7 @@ def build(compiler: str, source: Path, out: Path, extra: list[str]) -> Path:
     return out
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="POSIX build")
+@pytest.mark.skipif(sys.platform == "win32", reason="platform: POSIX build")
 def test_example_reader_prints_the_channel_like_the_viewer(tmp_path: Path, shm_prefix: str) -> None:
     exe = build(
         need(CC, "a C compiler"),
@@ -76,7 +68,7 @@ def test_example_reader_prints_the_channel_like_the_viewer(tmp_path: Path, shm_p
     assert "flags=0x0102" in head and "rot=(0.000000 0.000000 0.600000 0.800000)" in head
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="POSIX build")
+@pytest.mark.skipif(sys.platform == "win32", reason="platform: POSIX build")
 def test_c_writer_and_reader_processes(tmp_path: Path, shm_prefix: str) -> None:
     exe = build(
         need(CC, "a C compiler"),

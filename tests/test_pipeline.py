@@ -66,10 +66,12 @@ class RecordingOutputs(pipeline.Outputs):
     def __init__(self) -> None:
         super().__init__(shm=None, local=False)
         self.published: list[float] = []
+        self.poses: list[PoseFrame] = []  #: the frame objects handed over
         self.lost_calls = 0
 
     def emit(self, pose, stage_s, clock):
         self.published.append(pose.timestamp)
+        self.poses.append(pose)
 
     def lost(self):
         self.lost_calls += 1
@@ -95,19 +97,32 @@ def test_every_tracked_frame_is_solved_and_emitted():
     assert set(pipe.stage_times()) == set(pipeline.STAGES)
 
 
+def made_solvers(driver_options):
+    """A pipeline whose solver factory keeps what it made: (pipeline, outputs, made)."""
+    made: list[tuple[str, AngleSolver]] = []
+
+    def factory(joint_set):
+        made.append((joint_set, AngleSolver(joint_set)))
+        return made[-1][1]
+
+    driver = ScriptedDriver(**driver_options)
+    outputs = RecordingOutputs()
+    return pipeline.Pipeline(driver, factory, outputs), outputs, made
+
+
 def test_solver_reset_when_the_user_comes_back():
-    pipe, _ = make({"frames": 12, "lost": [5, 6]})
+    pipe, _, made = made_solvers({"frames": 12, "lost": [5, 6]})
     pipe.run()
-    assert pipe._solvers["test"].resets == [5]  # after 5 solved frames, before frame 7
+    assert made[0][1].resets == [5]  # after 5 solved frames, before frame 7
 
 
 def test_one_solver_per_joint_set_and_pose_buffer_reused():
-    pipe, _ = make({"frames": 5})
+    pipe, outputs, made = made_solvers({"frames": 5})
     pipe.run()
-    assert list(pipe._solvers) == ["test"] and pipe._solvers["test"].calls == 5
-    pose = pipe._pose
+    assert [name for name, _ in made] == ["test"] and made[0][1].calls == 5
     pipe.run()
-    assert pipe._pose is pose
+    assert len(made) == 1  # the second run keeps the solver
+    assert len({id(pose) for pose in outputs.poses}) == 1  # every frame in the one buffer
 
 
 def test_fps_cap_drops_frames_not_queues():
@@ -261,10 +276,24 @@ def test_json_status_lines(monkeypatch, prefix, tmp_path):
     assert last["channels_in_use"] == 1
 
 
-def test_record_resamples_and_is_finished(monkeypatch, prefix, tmp_path):
+def test_record_resamples_and_is_finished(monkeypatch, prefix, tmp_path, capsys):
     from rinions.files import bvh
     path = tmp_path / "take.bvh"
     # scripted frames are 1 s apart: the recorder must see distinct frames to resample
     run_with(monkeypatch, prefix, {"frames": 4}, {"record": str(path)})
     data = bvh.read_bvh(path)
     assert data.frame_count == 1 + 3 * 30 + 1  # reference frame + 3 s at 30 fps (both ends)
+    said = capsys.readouterr().err
+    assert f"recorded 91 frames (3.0 s at 30 fps) to {path}" in said
+
+
+def test_a_split_recording_names_its_files(tmp_path):
+    from rinions.files.bvh_writer import BvhRecorder
+    from rinions.frame import PoseFrame
+
+    with BvhRecorder(tmp_path / "long.bvh", fps=1) as recorder:
+        for i in range(70):
+            recorder.add(PoseFrame(timestamp=float(i)))
+    summary = pipeline.recording_summary(recorder)
+    assert summary.startswith("recorded 70 frames (70.0 s at 1 fps), split")
+    assert str(tmp_path / "long.bvh") in summary and str(tmp_path / "long_02.bvh") in summary

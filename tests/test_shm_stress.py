@@ -54,8 +54,7 @@ def test_no_torn_frames_under_a_flat_out_writer(shm_prefix: str) -> None:
                 except ShmBusy:
                     busy += 1
                     continue
-                positions = reader._r_pos  # the reader's own buffers: no copy per read
-                rotations = reader._r_rot
+                _, positions, rotations = reader.read_buffers  # no copy per read
                 n = positions[0, 0]
                 if not ((positions == n).all() and (rotations == n).all()):
                     torn += 1
@@ -72,7 +71,9 @@ def test_no_torn_frames_under_a_flat_out_writer(shm_prefix: str) -> None:
         writer.wait(timeout=30)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /dev/shm directly")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="platform: reads /dev/shm directly"
+)
 def test_unprotected_reads_do_tear(shm_prefix: str) -> None:
     """Control experiment: without the seqlock the same race is visible (the test can fail)."""
     writer = subprocess.Popen(

@@ -65,8 +65,9 @@ def test_two_watchers_and_two_senders_in_one_group(tmp_path, shm_prefix):
         for n in ("a", "b"):
             procs.append(spawn(*common, "--driver", "synthetic", "--uuid", uuids[n],
                                prefix=prefixes[n], log=logs[n]))  # fmt: skip
+        watch = [a for a in common if a != "--quiet"]  # (its UUID is a notice: not with -q)
         for n in ("w1", "w2"):  # no --uuid: each registers a random one
-            procs.append(spawn(*common, "--driver", "none", prefix=prefixes[n], log=logs[n]))
+            procs.append(spawn(*watch, "--driver", "none", prefix=prefixes[n], log=logs[n]))
         every = list(logs.values())
         for viewer, senders in (("w1", "ab"), ("w2", "ab"), ("a", "b"), ("b", "a")):
             for s in senders:
