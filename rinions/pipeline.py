@@ -33,9 +33,9 @@ from rinions.errors import DriverError
 from rinions.frame import PoseFrame, SensorFrame
 from rinions.net.client.pacing import FrameRateCap
 from rinions.status import Status, StatusBoard
+from rinions.watch import WATCH_DRIVER, WatchOnly, watcher_identity
 
 DEMO_DRIVER = "demo"
-WATCH_DRIVER = "none"  #: no motion of our own: join the group and show everyone else
 STATUS_INTERVAL = 0.5  #: seconds between status updates
 STAGES = ("driver", "solve", "shm", "net", "vmc", "record")
 FILE_OPTIONS = ("path", "input")  #: names a driver may give its motion-file option
@@ -158,22 +158,6 @@ class Counters:
     frames_in: int = 0
     frames_out: int = 0
     stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
-
-
-class WatchOnly(Driver):
-    """``--driver none``: no frames at all; the network client fills the other channels."""
-
-    name = WATCH_DRIVER
-    kind = "synthetic"
-
-    def open(self) -> None:
-        self._opened = True
-
-    def frames(self) -> Iterator[SensorFrame]:
-        return iter(())
-
-    def close(self) -> None:
-        self._opened = False
 
 
 class Outputs:
@@ -453,21 +437,6 @@ def run(effective: Effective) -> int:
             return 0
         finally:
             _shutdown(driver, shm, client, recorder, board, vmc)
-
-
-def watcher_identity(effective: Effective) -> Effective:
-    """A watcher without ``--uuid`` registers a random UUID, so watchers never clash on the
-    default one (REGIST_DUPLI); it shows nothing of its own, so it need not be an upload."""
-    from rinions.config import DEFAULT, replace
-
-    if effective.config.driver != WATCH_DRIVER or effective.sources.get("uuid") != DEFAULT:
-        return effective
-    import uuid
-
-    chosen = str(uuid.uuid4())
-    if not effective.config.quiet:  # -q: errors only
-        notice(f"watching group {effective.config.group!r} as {chosen}")
-    return replace(effective, uuid=chosen)
 
 
 def _network_client(cfg: RunConfig, shm: Any) -> Any:

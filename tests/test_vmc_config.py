@@ -7,7 +7,7 @@ import socket
 import numpy as np
 import pytest
 
-from rinions import config, pipeline
+from rinions import config, pipeline, watch
 from rinions.errors import ConfigError
 from rinions.formats import DEFAULT_UUID
 from rinions.frame import PoseFrame
@@ -42,20 +42,20 @@ def test_watching_needs_a_relay():
 
 def test_a_watcher_without_uuid_gets_a_random_one(capsys):
     plain = config.load({"driver": "none", "relay": "h"}, environ={})
-    first = pipeline.watcher_identity(plain).config.uuid
-    second = pipeline.watcher_identity(plain).config.uuid
+    first = watch.watcher_identity(plain).config.uuid
+    second = watch.watcher_identity(plain).config.uuid
     assert first != second and DEFAULT_UUID not in (first, second)
     config.parse_uuid(first)  # a well-formed UUID
     given = config.load({"driver": "none", "relay": "h", "uuid": "a" * 8 + "-0000-4000-8000-"
                          + "b" * 12}, environ={})  # fmt: skip
-    assert pipeline.watcher_identity(given) is given
+    assert watch.watcher_identity(given) is given
     sender = config.load({"driver": "demo", "relay": "h"}, environ={})
-    assert pipeline.watcher_identity(sender) is sender
+    assert watch.watcher_identity(sender) is sender
     assert "watching group" in capsys.readouterr().err
 
 
 def test_watch_only_pipeline_runs_for_its_seconds_without_frames():
-    run = pipeline.Pipeline(pipeline.WatchOnly(), lambda js: None, pipeline.Outputs(None),
+    run = pipeline.Pipeline(watch.WatchOnly(), lambda js: None, pipeline.Outputs(None),
                             seconds=0.6)  # fmt: skip
     assert run.watch() == 0
     assert 0.5 <= run.elapsed < 3.0
