@@ -38,6 +38,8 @@ class Status:
     rtt_ms: float | None = None
     channels_in_use: int = 0
     drops: dict[str, int] = field(default_factory=dict)
+    #: the driver's own counters, for drivers that keep them (vmc: malformed, ignored, ...)
+    source: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -59,6 +61,8 @@ class Status:
             parts.append((5, f"rtt {rtt}"))
         parts.append((4, f"ch {self.channels_in_use}"))
         parts.append((3, f"drops {sum(self.drops.values())}"))
+        if self.source.get("malformed"):  # the driver's count of bad input (vmc)
+            parts.append((3, f"bad {self.source['malformed']}"))
         for rank in range(8, 0, -1):
             text = " | ".join(p for _, p in parts)
             if len(text) <= width:

@@ -122,6 +122,7 @@ class NetworkClient(ReceiveLoop):
         self._recv_view = memoryview(self._recv_buf)
         self._last_rx = 0.0
         self._last_alive = 0.0
+        self._last_probe = 0.0
         self._alive_requested = False
         self._next_join_at = 0.0
         self._max_kbps = config.max_kbps

@@ -88,6 +88,7 @@ class ReceiveLoop:
     _recv_view: memoryview
     _last_rx: float
     _last_alive: float
+    _last_probe: float
     _alive_requested: bool
     _next_join_at: float
     _max_kbps: int
@@ -261,7 +262,16 @@ class ReceiveLoop:
         if self._alive_requested or now - self._last_alive >= self.config.keepalive:
             self._alive_requested = False
             self._send_alive(session, now)
-        if now - max(self._last_rx, session.joined_at) > self._silence:
+        quiet = now - max(self._last_rx, session.joined_at)
+        if quiet > self._silence / 3 and now - self._last_probe > self._silence / 3:
+            # nothing heard (a watcher has no echo of its own): REGIST again, which a live
+            # relay answers (REGIST_ALRDY, or the original's REGIST_DUPLI), so only a dead
+            # relay stays silent
+            self._last_probe = now
+            if self._sock is not None:
+                probe = self._codec.regist(session.key, self._uuid_b)
+                self._send_quietly(self._sock, probe, session.data_addr)
+        if quiet > self._silence:
             log.warning(
                 "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
             )
