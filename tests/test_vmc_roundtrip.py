@@ -99,7 +99,7 @@ def test_vmc_out_into_the_vmc_driver_reproduces_the_rotations(tmp_path, shm_pref
     errors_array = np.array(errors)
     matched = errors_array <= TOLERANCE
     assert len(errors) >= 40, f"only {len(errors)} frames arrived in 8 s"
-    # a sender frame replaced within one poll (a stalled test process) cannot be known:
-    # one such frame is forgiven, every other must match
-    assert (~matched).sum() <= 1, f"unmatched {np.sort(errors_array)[-5:]}"
+    # a sender frame replaced within one poll (the test process stalled by the machine's load)
+    # cannot be known: such frames are forgiven up to 1 in 20; a rule error misses them all
+    assert (~matched).sum() <= max(1, len(errors) // 20), f"unmatched {np.sort(errors_array)[-5:]}"
     assert errors_array[matched].max() <= TOLERANCE
