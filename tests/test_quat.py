@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
@@ -122,6 +122,7 @@ def test_from_two_vectors_degenerate_cases() -> None:
 
 @settings(max_examples=200, deadline=None)
 @given(vectors, vectors)
+@example(np.array([1e-5, -1.0, 0.0]), np.array([0.0, 1.0, 0.0]))  # nearly opposite
 def test_from_two_vectors_property(a: np.ndarray, b: np.ndarray) -> None:
     q = quat.from_two_vectors(a, b)
     assert abs(np.linalg.norm(q) - 1.0) < 1e-12

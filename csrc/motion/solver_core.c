@@ -88,12 +88,12 @@ static void two_vectors(const double *a, const double *b, double *out) {
     double bu[3] = {b[0] / nb, b[1] / nb, b[2] / nb};
     double w = 1.0 + dot3(au, bu);
     double q[4];
-    if (w <= 1e-10) {
+    cross3(au, bu, q);
+    q[3] = w;
+    /* only truly opposite vectors take the half turn (quat.OPPOSITE_CROSS, the same rule) */
+    if (w <= 1e-10 && sqrt(dot3(q, q)) <= 1e-9) {
         perpendicular(au, q);
         q[3] = 0.0;
-    } else {
-        cross3(au, bu, q);
-        q[3] = w;
     }
     double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
     if (n < EPS) n = EPS;

@@ -107,6 +107,11 @@ def _perpendicular(v: np.ndarray) -> np.ndarray:
     return p / np.linalg.norm(p, axis=-1, keepdims=True).clip(EPS)
 
 
+#: |a x b| below which unit vectors with a . b near -1 count as exactly opposite (the C twin,
+#: csrc/motion/solver_core.c two_vectors, uses the same number)
+OPPOSITE_CROSS = 1e-9
+
+
 def from_two_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Shortest-arc rotation taking the direction of a to the direction of b (spec 3.3 V2V).
 
@@ -124,8 +129,11 @@ def from_two_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     au = a / np.where(zero, 1.0, na)
     bu = b / np.where(zero, 1.0, nb)
     w = 1.0 + np.sum(au * bu, axis=-1, keepdims=True)
-    q = np.concatenate((np.cross(au, bu), w), axis=-1)
-    opposite = w <= 1e-10
+    axis = np.cross(au, bu)
+    q = np.concatenate((axis, w), axis=-1)
+    # Only truly opposite vectors take the half turn: nearly opposite ones (w tiny, but the
+    # cross product still well above rounding) keep the exact shortest arc.
+    opposite = (w <= 1e-10) & (np.linalg.norm(axis, axis=-1, keepdims=True) <= OPPOSITE_CROSS)
     half_turn = np.concatenate((_perpendicular(au), np.zeros_like(w)), axis=-1)
     q = np.where(opposite, half_turn, q)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True).clip(EPS)
