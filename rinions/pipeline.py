@@ -20,7 +20,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import IO, Any, Callable
@@ -49,10 +49,13 @@ def notice(text: str, stream: IO[str] | None = None) -> None:
 # -- building the parts ----------------------------------------------------------------------
 
 
-def choose_driver(name: str, *, say: Callable[[str], None] = notice) -> type[Driver]:
+def choose_driver(
+    name: str, *, say: Callable[[str], None] = notice, options: Mapping[str, Any] | None = None
+) -> type[Driver]:
     """The driver class for ``name``; ``auto`` falls back to the demo with a notice.
 
-    A named driver that cannot run here raises DriverError with its reason (one line).
+    A named driver that cannot run here with these ``options`` (an SDK folder given as an
+    option counts) raises DriverError with its reason (one line).
     """
     from rinions.drivers import registry
 
@@ -68,7 +71,7 @@ def choose_driver(name: str, *, say: Callable[[str], None] = notice) -> type[Dri
         say(f"no depth sensor can run here{why}; playing the bundled demo motion instead")
         name = DEMO_DRIVER
     cls = registry.load_driver(name)
-    ok, reason = cls.availability()
+    ok, reason = cls.check(options or {})
     if not ok:
         raise DriverError(f"driver {name!r} cannot run here: {reason}")
     return cls
@@ -394,7 +397,8 @@ def run(effective: Effective) -> int:
     cfg = effective.config
     watching = cfg.driver == WATCH_DRIVER
     say = (lambda text: None) if cfg.quiet else notice  # -q: errors only
-    cls = choose_driver("file" if cfg.driver == "auto" and cfg.input else cfg.driver, say=say)
+    name = "file" if cfg.driver == "auto" and cfg.input else cfg.driver
+    cls = choose_driver(name, say=say, options=cfg.driver_option)
     driver = cls(**driver_options(cls, cfg))
     if cfg.relay and cfg.effective_output == "shm":
         say("--output shm: not joining the relay (use --output both to do both)")

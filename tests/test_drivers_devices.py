@@ -333,3 +333,41 @@ def test_kinect_v1_skeletons(fake_kinect_v1):
     np.testing.assert_allclose(frames[1].positions, pose, atol=1e-6)
     assert frames[1].confidence[7] == 0.5 and frames[1].confidence[0] == 1.0
     assert fake_kinect_v1.STATE.calls[-1] == ("close",)
+
+
+def test_openni2_folders_given_as_options_count(fake_openni, tmp_path, monkeypatch):
+    """The hint says to pass openni2_redist / nite2_redist: the check before opening honours
+    them, and the pipeline asks the driver with the user's options."""
+    import openni.nite2
+    import openni.openni2
+
+    from rinions import pipeline
+    from rinions.drivers.openni2 import OpenNI2Driver
+
+    for module, env in ((openni.openni2, "OPENNI2_REDIST"), (openni.nite2, "NITE2_REDIST")):
+        monkeypatch.delenv(env, raising=False)
+        monkeypatch.setattr(module, "_default_dll_directories", [str(tmp_path / "nowhere")])
+    monkeypatch.setattr(openni.openni2, "_dll_name", "libOpenNI2.so")
+    monkeypatch.setattr(openni.nite2, "_dll_name", "libNiTE2.so")
+    options = {}
+    for key, lib in (("openni2_redist", "libOpenNI2.so"), ("nite2_redist", "libNiTE2.so")):
+        folder = tmp_path / key
+        folder.mkdir()
+        (folder / lib).write_bytes(b"")
+        options[key] = str(folder)
+    assert not OpenNI2Driver.availability()[0]
+    assert OpenNI2Driver.check(options) == (True, "")
+    assert pipeline.choose_driver("openni2", options=options) is OpenNI2Driver
+    with pytest.raises(DriverError, match="cannot run here"):
+        pipeline.choose_driver("openni2", options={})
+
+
+def test_openni2_load_failure_is_one_line_said_once(fake_openni, tmp_path):
+    from rinions.drivers.openni2 import OpenNI2Driver
+
+    fake_openni.reset([{}], libraries_present=False)
+    with pytest.raises(DriverError) as info:
+        OpenNI2Driver(openni2_redist=str(tmp_path)).open()
+    text = str(info.value)
+    assert text.count("could not be loaded") == 1 and "\n" not in text
+    assert str(tmp_path) in text
