@@ -97,22 +97,23 @@ class Monitor:
     """Samples a prefix's segments; remembers when each channel last changed."""
 
     prefix: str | None = None
-    _segments: Any = None
+    #: the reader (a read-only SegmentSet of ``prefix``, opened on first use when None)
+    segments: Any = None
     _last: dict[int, bytes] = field(default_factory=dict)
     _changed_at: dict[int, float] = field(default_factory=dict)
     _views: dict[int, ChannelView] = field(default_factory=dict)
 
     def _open(self) -> Any:
-        if self._segments is None:
+        if self.segments is None:
             from rinions.shm.segments import SegmentSet
 
-            self._segments = SegmentSet(self.prefix, writable=False, clear=False)
-        return self._segments
+            self.segments = SegmentSet(self.prefix, writable=False, clear=False)
+        return self.segments
 
     def close(self) -> None:
-        if self._segments is not None:
-            self._segments.close()
-            self._segments = None
+        if self.segments is not None:
+            self.segments.close()
+            self.segments = None
 
     def sample(self, now: float | None = None) -> list[ChannelView]:
         """Read every channel in use once, as the viewer would."""

@@ -125,15 +125,28 @@ def test_angles_match_scipy(q):
     assert np.degrees((rebuilt.inv() * Rotation.from_quat(q)).magnitude()) < 0.05
 
 
-def test_busy_channel_shows_the_last_good_read(writer, monkeypatch):
+class BusyAfterFirstRead:
+    """A reader whose channel reads report "busy" (a writer mid-frame) after the first one."""
+
+    def __init__(self, segments):
+        self._segments = segments
+        self.reads = 0
+
+    def __getattr__(self, name):
+        return getattr(self._segments, name)
+
+    def snapshot(self, channel):
+        self.reads += 1
+        if self.reads > 1:
+            raise shm.ShmBusy("writer mid-frame")
+        return self._segments.snapshot(channel)
+
+
+def test_busy_channel_shows_the_last_good_read(writer):
     writer.set_local_uuid(UUID_A)
     writer.publish(0, pose(10))
-    mon = monitor.Monitor(writer.prefix)
+    reader = BusyAfterFirstRead(shm.SegmentSet(writer.prefix, writable=False, clear=False))
+    mon = monitor.Monitor(writer.prefix, segments=reader)
     (good,) = mon.sample()
-    segments = mon._open()
-
-    def busy(channel):
-        raise shm.ShmBusy("writer mid-frame")
-
-    monkeypatch.setattr(segments, "snapshot", busy)
-    assert mon.sample() == [good]
+    assert mon.sample() == [good] and reader.reads == 2
+    mon.close()
