@@ -51,6 +51,7 @@ struct rn_rx {
     char own[RN_WIRE_UUID_LENGTH];
     int own_len;
     int observe;
+    unsigned char defer[RN_RX_CHANNELS]; /* 1: the playout buffer publishes this channel */
     rx_remote remotes[RN_RX_REMOTES];
     rx_refused refused[RN_RX_REFUSED];
     /* the last frame published */
@@ -224,7 +225,9 @@ static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int ms
     }
     remote->last_msec = msec;
     remote->last_accepted_ns = now;
-    if (rj_publish(rx->shm, remote->channel, rx->flags, rx->positions, rx->rotations) < 0)
+    if (remote->channel >= 0 && remote->channel < RN_RX_CHANNELS && rx->defer[remote->channel])
+        ; /* ordered and decoded here; the playout buffer publishes it later */
+    else if (rj_publish(rx->shm, remote->channel, rx->flags, rx->positions, rx->rotations) < 0)
         return RN_RX_SHM_ERROR;
     rx->last_channel = remote->channel;
     rx->last_msec = msec;
@@ -284,6 +287,14 @@ void rn_rx_observe(rn_rx *rx, int on)
 {
     if (rx != NULL)
         rx->observe = on != 0;
+}
+
+int rn_rx_defer(rn_rx *rx, int channel, int on)
+{
+    if (rx == NULL || channel < 0 || channel >= RN_RX_CHANNELS)
+        return -1;
+    rx->defer[channel] = on != 0;
+    return 0;
 }
 
 static int rx_key_matches(const rn_rx *rx, const unsigned char *field)

@@ -23,6 +23,7 @@
 
 #define RN_RX_REMOTES 21     /* network channels 1..21 */
 #define RN_RX_REFUSED 64     /* UUIDs refused by a full table, remembered for the retry */
+#define RN_RX_CHANNELS 32    /* channel numbers rn_rx_defer accepts (0..21 in use) */
 #define RN_RX_SLOT 2048      /* receive slot: larger datagrams are counted as too_long */
 
 /* rn_rx_poll results (negative: -errno of the socket) */
@@ -78,6 +79,11 @@ int rn_rx_set_session(rn_rx *rx, uint32_t relay_ip_be, uint16_t relay_port_be,
 
 /* Observe mode on (1) or off (0): rn_rx_poll returns RN_RX_PUBLISHED after each frame. */
 void rn_rx_observe(rn_rx *rx, int on);
+/* Deferred channel (on != 0): TRANSFERs are still checked, ordered and decoded, and the
+ * observer sees them, but nothing is published; the playout buffer publishes that channel
+ * on its own clock. A channel's first frame (its allocation) is always published. 0, or -1
+ * for a channel outside 0..RN_RX_CHANNELS-1. */
+int rn_rx_defer(rn_rx *rx, int channel, int on);
 
 /* Receive from fd (non-blocking or not) for up to timeout_ms, handling TRANSFERs; returns
  * RN_RX_IDLE when the time is up, RN_RX_OTHER with a datagram for the caller (out must have

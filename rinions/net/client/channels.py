@@ -13,6 +13,8 @@ what reaches shared memory (spec 1.6 "Network channels", 5.8):
   Two exceptions keep a sender from being frozen out: a backward jump larger than
   ``resync_ms`` (its clock was reset), or a pause of more than ``resync_after`` seconds
   since its last accepted frame (the 60 s minute clock then says nothing about order).
+* a *deferred* channel (:meth:`RemoteChannels.set_deferred`) is ordered and observed the
+  same way, but the playout buffer publishes it, on its own clock.
 """
 
 from __future__ import annotations
@@ -78,6 +80,7 @@ class RemoteChannels:
         self._remotes: dict[bytes, _Remote] = {}
         self._refused: dict[bytes, float] = {}  # uuid -> when the full table refused it
         self._scratch = PoseFrame()
+        self._deferred: set[int] = set()
 
     @property
     def channels_in_use(self) -> int:
@@ -113,10 +116,19 @@ class RemoteChannels:
                 return None
         remote.last_msec = msec
         remote.last_accepted = now
-        self._store.publish(remote.channel, scratch)
+        if remote.channel not in self._deferred:
+            self._store.publish(remote.channel, scratch)
         if self._on_frame is not None:
             self._on_frame(remote.uuid, remote.channel, msec, scratch)
         return remote.channel
+
+    def set_deferred(self, channel: int, on: bool) -> None:
+        """A deferred channel's frames are ordered and observed but not published: the
+        playout buffer (:mod:`rinions.net.client.playout_publisher`) publishes them."""
+        if on:
+            self._deferred.add(int(channel))
+        else:
+            self._deferred.discard(int(channel))
 
     def delete(self, uuid: bytes) -> int | None:
         """A DELETE for ``uuid``: clear its slot and channel; returns the channel cleared."""

@@ -131,6 +131,10 @@ class NativeRemoteChannels:
         self._notify()
         return int(rc)
 
+    def set_deferred(self, channel: int, on: bool) -> None:
+        """As :meth:`RemoteChannels.set_deferred` (``rn_rx_defer``)."""
+        self._lib.rn_rx_defer(self._rx, int(channel), 1 if on else 0)
+
     def delete(self, uuid: bytes) -> int | None:
         """A DELETE for ``uuid``: clear its slot and channel; returns the channel cleared."""
         self._require_open()

@@ -73,6 +73,9 @@ class ClientConfig:
     #: a DELETE for our own UUID (the relay forgot us): join again (True) or stay out as
     #: the original does (False)
     rejoin_on_delete: bool = True
+    #: remote channels: "auto" (a playout buffer when the jitter needs one), "off" (each
+    #: frame written on arrival, as before), or a fixed playout delay in ms
+    playout: str | float = "auto"
 
     def __post_init__(self) -> None:
         _check_text("host", self.host, max_len=253, exact=False)
@@ -93,6 +96,9 @@ class ClientConfig:
         for name in ("reply_timeout", "regist_wait", "backoff_initial", "backoff_max"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name} must not be negative")
+        from rinions.net.client.playout import parse_playout
+
+        object.__setattr__(self, "playout", parse_playout(self.playout))
         if self.silence_timeout is not None and not self.silence_timeout > 0:
             raise ConfigError("silence_timeout must be positive")
 

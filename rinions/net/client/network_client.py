@@ -38,6 +38,7 @@ from rinions.net.client import channels_native as client_native
 from rinions.net.client.channels import ChannelStore, FrameObserver, RemoteChannels
 from rinions.net.client.config import ClientConfig
 from rinions.net.client.pacing import Backoff, FrameRateCap
+from rinions.net.client.playout_publisher import PlayoutPublisher
 from rinions.net.client.receive import ReceiveLoop
 from rinions.net.client.session import Session, join
 from rinions.net.client.stats import ClientStats, RateMeter, rate_request
@@ -100,11 +101,17 @@ class NetworkClient(ReceiveLoop):
         self.engine = engine = client_engine(engine, shm)
         self._codec = wire_codec.for_engine(engine)
         self._native: client_native.NativeRemoteChannels | None = None
+        self.playout: PlayoutPublisher | None = None
+        if config.playout != "off":
+            self.playout = PlayoutPublisher(config.playout, shm, chain=on_frame)
+            on_frame = self.playout.observe
         if engine == "c":
             self._native = client_native.NativeRemoteChannels(shm, self._drops, on_frame=on_frame)
             self._channels: RemoteChannels | client_native.NativeRemoteChannels = self._native
         else:
             self._channels = RemoteChannels(shm, self._drops, on_frame=on_frame)
+        if self.playout is not None:
+            self.playout.attach(self._channels)
         self._native_seen = (0, 0)  # C counters (datagrams, bytes) already in self._in
         self._cap = FrameRateCap(config.fps)
         self._backoff = Backoff(config.backoff_initial, config.backoff_max)
@@ -161,6 +168,8 @@ class NetworkClient(ReceiveLoop):
             self._state = "stopped"
             raise
         self._on_joined(session)
+        if self.playout is not None:
+            self.playout.start()
         self._thread = threading.Thread(target=self._receive_loop, name="rinions-net", daemon=True)
         self._thread.start()
 
@@ -170,6 +179,9 @@ class NetworkClient(ReceiveLoop):
         self._stopping.set()
         if thread is not None:
             thread.join()
+        if self.playout is not None:
+            self.playout.stop()
+            self.playout.forget_all()
         session, self._session = self._session, None
         if session is not None and self._send_sock is not None:
             for message in (

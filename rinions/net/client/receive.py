@@ -41,6 +41,7 @@ if TYPE_CHECKING:
     from rinions.net.client.channels import RemoteChannels
     from rinions.net.client.channels_native import NativeRemoteChannels
     from rinions.net.client.config import ClientConfig
+    from rinions.net.client.playout_publisher import PlayoutPublisher
     from rinions.net.client.session import Session
     from rinions.net.codec import Codec
 
@@ -74,6 +75,7 @@ class ReceiveLoop:
     config: ClientConfig
     _codec: Codec
     _channels: RemoteChannels | NativeRemoteChannels
+    playout: PlayoutPublisher | None
     _native: NativeRemoteChannels | None
     _native_seen: tuple[int, int]
     _drops: Counter
@@ -239,6 +241,8 @@ class ReceiveLoop:
         self._drops[f"malformed:{reason}"] += 1
 
     def _on_delete(self, uuid: bytes, now: float) -> None:
+        if self.playout is not None:  # first: the playout thread must not refill it
+            self.playout.forget(self._channels.channel_of(uuid))
         channel = self._channels.delete(uuid)
         if uuid.lower() != self._own_key:
             log.debug("DELETE for %r cleared channel %s", uuid, channel)
@@ -253,6 +257,8 @@ class ReceiveLoop:
         else:
             log.warning("relay removed us from group %r; leaving the network", self.config.group)
             self._session = None
+            if self.playout is not None:
+                self.playout.forget_all()
             self._channels.clear()
             self._state = "left"
             self._stopping.set()

@@ -1,0 +1,101 @@
+"""The playout buffer over both receive engines: same rule, same shared memory.
+
+The engines differ only in who orders, decodes and (for channels that need no buffer)
+publishes; the PlayoutPublisher is fed by either. Driven here with a fake clock, the two
+must leave the same values in shared memory at every tick, and ``off`` (no publisher)
+must be today's write-on-arrival.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+from client_support import make_uuid, transfer
+from conftest import require_c
+
+from rinions.formats import JOINT_COUNT
+from rinions.frame import PoseFrame
+from rinions.net import codec as protocol
+from rinions.net.client.channels import RemoteChannels
+from rinions.net.client.playout_publisher import PlayoutPublisher
+from rinions.shm.segments import SegmentSet
+
+FPS = 30.0
+
+
+def _engine(name: str, shm: SegmentSet, observer):
+    if name == "python":
+        return RemoteChannels(shm, Counter(), on_frame=observer)
+    require_c("client")
+    from rinions.net.client.channels_native import NativeRemoteChannels
+
+    return NativeRemoteChannels(shm, Counter(), on_frame=observer)
+
+
+def _run(name: str, prefix: str, mode, arrivals: np.ndarray) -> list[np.ndarray]:
+    """Frames n through engine ``name`` at arrivals[n]; shm read of channel at each tick."""
+    clock = [0.0]
+    shm = SegmentSet(prefix)
+    try:
+        publisher = None
+        observer = None
+        if mode != "off":
+            publisher = PlayoutPublisher(mode, shm, clock=lambda: clock[0], minute_now=lambda: 0)
+            observer = publisher.observe
+        engine = _engine(name, shm, observer)
+        if publisher is not None:
+            publisher.attach(engine)
+        uuid = make_uuid(7).encode()
+        order = list(np.argsort(arrivals, kind="stable"))
+        reads = []
+        out = PoseFrame()
+        t, end = 0.0, float(arrivals.max()) + 0.5
+        while t < end:
+            while order and arrivals[order[0]] <= t:
+                n = int(order.pop(0))
+                clock[0] = float(arrivals[n])
+                datagram = transfer(uuid.decode(), int(n * 33), n * 0.01)
+                _, joints, _ = protocol.decode_packet(datagram)
+                engine.write(uuid, int(n * 33), joints, clock[0])
+            clock[0] = t
+            if publisher is not None:
+                publisher.tick(t)
+            channel = engine.channel_of(uuid)
+            if channel is not None:
+                shm.read_channel(channel, out)
+                reads.append(np.concatenate([out.rotations.ravel(), out.positions.ravel()]))
+            t += 0.008
+        return reads
+    finally:
+        shm.close()
+
+
+@pytest.mark.parametrize("mode", ["off", "auto", 80.0])
+def test_engines_leave_the_same_shared_memory(mode, shm_prefix) -> None:
+    rng = np.random.default_rng(3)
+    arrivals = np.arange(150) / FPS + np.abs(rng.normal(0, 0.04, 150))
+    python = _run("python", shm_prefix + "p", mode, arrivals)
+    c = _run("c", shm_prefix + "c", mode, arrivals)
+    assert len(python) == len(c) > 100
+    np.testing.assert_allclose(np.array(python), np.array(c), atol=1e-9)
+
+
+def test_auto_on_a_lan_is_write_on_arrival(shm_prefix) -> None:
+    arrivals = np.arange(90) / FPS + 0.0005
+    off = _run("python", shm_prefix + "o", "off", arrivals)
+    auto = _run("python", shm_prefix + "a", "auto", arrivals)
+    np.testing.assert_array_equal(np.array(off), np.array(auto))
+
+
+def test_a_buffered_channel_changes_smoothly(shm_prefix) -> None:
+    rng = np.random.default_rng(4)
+    arrivals = np.arange(300) / FPS + np.abs(rng.normal(0, 0.05, 300))
+    reads = np.array(_run("python", shm_prefix + "s", "auto", arrivals))
+    seed = reads[:, 4 * JOINT_COUNT]  # root position x: the frame's seed, 0.01 per frame
+    steps = np.diff(seed[len(seed) // 2 :])
+    assert steps.min() >= -1e-12  # never backwards
+    assert steps.max() <= 0.01 + 1e-6  # never more than the sender's own step
+    moving = steps[steps > 0]
+    assert np.median(moving) <= 0.01 * 0.008 / 0.033 * 1.15  # its speed, 10 % time stretch
