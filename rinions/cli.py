@@ -52,7 +52,7 @@ RUN_SECTIONS: dict[str, tuple[str, ...]] = {
                           "bone_lengths", "confidence", "hold", "canceller", "limits",
                           "frame", "fps"),
     "running": ("record", "record_names", "seconds", "quiet", "json_status", "shm_prefix",
-                "client_port", "keepalive", "max_kbps"),
+                "client_port", "keepalive", "max_kbps", "playout"),
 }  # fmt: skip
 
 

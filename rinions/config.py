@@ -106,6 +106,15 @@ def _optional(parse: Callable[[Any], Any]) -> Callable[[Any], Any]:
     return parse_optional
 
 
+def _playout(value: Any) -> str | float:
+    from rinions.net.client.playout import parse_playout
+
+    try:
+        return parse_playout(value)
+    except ConfigError as exc:
+        raise ValueError("must be auto, off or a delay in ms 0..5000") from exc
+
+
 def _choice(choices: tuple[str, ...]) -> Callable[[Any], str]:
     def parse(value: Any) -> str:
         text = _text(value).strip().lower()
@@ -342,6 +351,10 @@ class RunConfig:
                                "seconds between keep-alives to the relay", metavar="S")
     max_kbps: int = _option(formats.DEFAULT_MAX_KBPS, _ranged(int, 1, 2000),
                             "maximum incoming bandwidth, kbit/s", metavar="KBPS")
+    playout: str | float = _option("auto", _playout,
+                                   "remote avatars: auto (a playout buffer only when the "
+                                   "network's jitter needs one), off (shown on arrival), or "
+                                   "a fixed playout delay in ms", metavar="auto|off|MS")
 
     @property
     def relay_address(self) -> tuple[str, int] | None:

@@ -142,6 +142,7 @@ def client_config(cfg: RunConfig) -> Any:
         max_kbps=cfg.max_kbps,
         send_positions="all" if cfg.send_positions else "root",
         output="both" if cfg.effective_output == "both" else "net",
+        playout=cfg.playout,
     )
 
 
@@ -322,6 +323,7 @@ class Pipeline:
             status.rtt_ms = stats.rtt_ms
             status.channels_in_use = stats.channels_in_use + (1 if self.outputs.local else 0)
             status.drops = dict(stats.drops)
+            status.remotes = list(stats.remotes)
         else:
             status.channels_in_use = 1 if self.outputs.local else 0
         return status

@@ -38,6 +38,9 @@ class Status:
     rtt_ms: float | None = None
     channels_in_use: int = 0
     drops: dict[str, int] = field(default_factory=dict)
+    #: per remote channel: delay, jitter, loss, playout delay, histogram (the client's
+    #: status file records, rinions.net.client.status_file)
+    remotes: list[dict] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -46,7 +49,7 @@ class Status:
         """The figures as one plain-text line of at most ``width`` characters: when they do
         not all fit, the least telling ones are left out (solve time first, drops last)."""
         user = "-" if not self.tracking else ("yes" if self.user is None else str(self.user))
-        parts: list[tuple[int, str]] = [  # (rank: lower is kept longer, text), display order
+        parts: list[tuple[float, str]] = [  # (rank: lower is kept longer, text), display order
             (0, self.driver[:14]),
             (6, f"user {user}"),
             (1, f"in {self.input_fps:.1f} out {self.output_fps:.1f} fps"),
@@ -57,6 +60,9 @@ class Status:
                              f"down {self.net_in_kbps:.0f} kbit/s"))  # fmt: skip
             rtt = "-" if self.rtt_ms is None else f"{self.rtt_ms:.1f} ms"
             parts.append((5, f"rtt {rtt}"))
+            remote = _slowest(self.remotes)
+            if remote is not None:
+                parts.append((1.5, _remote_text(remote)))  # before kbit/s: what users feel
         parts.append((4, f"ch {self.channels_in_use}"))
         parts.append((3, f"drops {sum(self.drops.values())}"))
         for rank in range(8, 0, -1):
@@ -65,6 +71,21 @@ class Status:
                 return text
             parts = [part for part in parts if part[0] < rank]
         return " | ".join(p for _, p in parts)[:width]
+
+
+def _slowest(remotes: list[dict]) -> dict | None:
+    """The remote channel with the largest delay + playout delay (what users notice)."""
+    if not remotes:
+        return None
+    return max(remotes, key=lambda r: (r.get("delay_ms") or 0.0) + r.get("playout_ms", 0.0))
+
+
+def _remote_text(r: dict) -> str:
+    """``dly 150 jit 30 po 45 ms loss 1%`` (dly: minute-clock delay, one-way only
+    between synchronised clocks)."""
+    delay = "-" if r.get("delay_ms") is None else f"{r['delay_ms']:.0f}"
+    return (f"dly {delay} jit {r.get('jitter_ms', 0):.0f} po {r.get('playout_ms', 0):.0f} ms "
+            f"loss {100 * r.get('loss', 0):.0f}%")  # fmt: skip
 
 
 class StatusSink(Protocol):

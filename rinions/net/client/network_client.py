@@ -42,6 +42,7 @@ from rinions.net.client.playout_publisher import PlayoutPublisher
 from rinions.net.client.receive import ReceiveLoop
 from rinions.net.client.session import Session, join
 from rinions.net.client.stats import ClientStats, RateMeter, rate_request
+from rinions.net.client.status_file import StatusWriter, channel_record, status_path
 from rinions.net.minute_clock import minute_clock
 
 log = logging.getLogger(__name__)
@@ -101,10 +102,17 @@ class NetworkClient(ReceiveLoop):
         self.engine = engine = client_engine(engine, shm)
         self._codec = wire_codec.for_engine(engine)
         self._native: client_native.NativeRemoteChannels | None = None
-        self.playout: PlayoutPublisher | None = None
-        if config.playout != "off":
-            self.playout = PlayoutPublisher(config.playout, shm, chain=on_frame)
-            on_frame = self.playout.observe
+        # also under "off": it never defers a channel then, and only measures (status)
+        self.playout: PlayoutPublisher | None = PlayoutPublisher(
+            config.playout, shm, chain=on_frame
+        )
+        on_frame = self.playout.observe
+        prefix = getattr(shm, "prefix", None)
+        self._status_file = (
+            None
+            if not isinstance(prefix, str)
+            else StatusWriter(status_path(prefix), self.status_record)
+        )
         if engine == "c":
             self._native = client_native.NativeRemoteChannels(shm, self._drops, on_frame=on_frame)
             self._channels: RemoteChannels | client_native.NativeRemoteChannels = self._native
@@ -168,8 +176,10 @@ class NetworkClient(ReceiveLoop):
             self._state = "stopped"
             raise
         self._on_joined(session)
-        if self.playout is not None:
+        if self.playout is not None and self.config.playout != "off":
             self.playout.start()
+        if self._status_file is not None:
+            self._status_file.start()
         self._thread = threading.Thread(target=self._receive_loop, name="rinions-net", daemon=True)
         self._thread.start()
 
@@ -179,6 +189,8 @@ class NetworkClient(ReceiveLoop):
         self._stopping.set()
         if thread is not None:
             thread.join()
+        if self._status_file is not None:
+            self._status_file.stop()
         if self.playout is not None:
             self.playout.stop()
             self.playout.forget_all()
@@ -282,7 +294,27 @@ class NetworkClient(ReceiveLoop):
             malformed=malformed,
             drops=dict(drops),
             last_error=self._last_error,
+            remotes=self.remote_figures(),
         )
+
+    def remote_figures(self) -> tuple[dict, ...]:
+        """Per remote channel (our own echo included): delay, jitter, loss, playout delay,
+        latency histogram, as in the status file."""
+        if self.playout is None:
+            return ()
+        figures = self.playout.figures()
+        return tuple(
+            channel_record(ch, uuid, fig, buffering)
+            for ch, (uuid, fig, buffering) in sorted(figures.items())
+        )
+
+    def status_record(self) -> dict:
+        """What the status file holds (docs/guide.md, "Playing across the world")."""
+        return {
+            "uuid": self.config.uuid, "group": self.config.group, "state": self._state,
+            "playout": self.config.playout, "rtt_ms": self._rtt_ms,
+            "channels": list(self.remote_figures()),
+        }  # fmt: skip
 
     # -- helpers -------------------------------------------------------------------------
     def _join(self, previous: Session | None) -> Session:

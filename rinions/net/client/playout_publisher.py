@@ -140,10 +140,12 @@ class PlayoutPublisher:
             self._stop.wait(max(0.0, wait))
 
     # -- figures -------------------------------------------------------------------------
-    def figures(self) -> dict[int, tuple[str, ChannelFigures]]:
-        """Per channel: (uuid, figures), a snapshot."""
+    def figures(self) -> dict[int, tuple[str, ChannelFigures, bool]]:
+        """Per channel: (uuid, figures, buffering), a snapshot."""
         with self._lock:
-            return {ch: (uuid, p.figures()) for ch, (uuid, p) in self._channels.items()}
+            return {
+                ch: (uuid, p.figures(), p.buffering) for ch, (uuid, p) in self._channels.items()
+            }
 
 
 __all__ = ["TICK", "PlayoutPublisher"]

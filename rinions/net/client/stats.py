@@ -96,6 +96,8 @@ class ClientStats:
     malformed: int = 0
     drops: Mapping[str, int] = field(default_factory=dict)
     last_error: str | None = None
+    #: per remote channel: the status file's records (rinions.net.client.status_file)
+    remotes: tuple[dict, ...] = ()
 
     def status_line(self) -> str:
         """Short human summary, e.g. for the CLI: rates, delay, channels, drops."""
