@@ -143,8 +143,13 @@ class Monitor:
                 self._changed_at[channel] = now
             self._last[channel] = fingerprint
             changed = self._changed_at.get(channel)
-            view = _view(channel, uuid, visible.get(uuid.lower()) == channel, snap,
-                         None if changed is None else round(now - changed, 3))
+            view = _view(
+                channel,
+                uuid,
+                visible.get(uuid.lower()) == channel,
+                snap,
+                None if changed is None else round(now - changed, 3),
+            )
             self._views[channel] = view
             views.append(view)
         return views
@@ -186,24 +191,51 @@ def _view(channel: int, uuid: str, visible: bool, snap: Any, age: float | None) 
     )
 
 
+def network_figures(prefix: str | None) -> dict | None:
+    """What the network client writing this shared memory measured (its status file:
+    delay, jitter, loss, playout delay, latency histogram per remote channel), or None."""
+    from rinions.net.client.status_file import read_status
+    from rinions.shm.segments import default_prefix
+
+    return read_status(default_prefix() if prefix is None else prefix)
+
+
+def _net_of(network: dict | None, view: ChannelView) -> dict | None:
+    for record in (network or {}).get("channels", ()):
+        if record.get("channel") == view.channel and record.get("uuid") == view.uuid:
+            return record
+    return None
+
+
 def snapshot_dict(prefix: str | None, views: list[ChannelView]) -> dict:
     from rinions.shm.segments import default_prefix
 
+    network = network_figures(prefix)
+    channels = []
+    for v in views:
+        record = v.as_dict()
+        record["net"] = _net_of(network, v)  # with the latency histogram; None: not remote
+        channels.append(record)
     return {
         "prefix": default_prefix() if prefix is None else prefix,
         "time": time.time(),
-        "channels": [v.as_dict() for v in views],
-    }
+        "channels": channels,
+        "network": None if network is None else {
+            k: network.get(k) for k in ("uuid", "group", "state", "playout", "rtt_ms", "note")
+        },
+    }  # fmt: skip
 
 
 #: Shown under the table when an age is "-": what it means and what it does not.
-AGE_NOTE = ("age -: no change seen since the monitor started watching. Shared memory carries "
-            "no time stamp, so a writer that repeats the same pose (a still pose at 30 fps) "
-            "looks the same as one that stopped.")
+AGE_NOTE = (
+    "age -: no change seen since the monitor started watching. Shared memory carries "
+    "no time stamp, so a writer that repeats the same pose (a still pose at 30 fps) "
+    "looks the same as one that stopped."
+)
 
 
-def format_text(views: list[ChannelView]) -> str:
-    """Plain-text table of the channels in use."""
+def format_text(views: list[ChannelView], network: dict | None = None) -> str:
+    """Plain-text table of the channels in use (``network``: the client's status file)."""
     if not views:
         return "no channel in use (nothing is writing to this shared memory)"
     lines = []
@@ -221,6 +253,13 @@ def format_text(views: list[ChannelView]) -> str:
             f"arms L {a['mShoulderLeft']:.0f}/{a['mElbowLeft']:.0f} "
             f"R {a['mShoulderRight']:.0f}/{a['mElbowRight']:.0f} deg"
         )
+        net = _net_of(network, v)
+        if net is not None:
+            delay = "-" if net.get("delay_ms") is None else f"{net['delay_ms']:.0f} ms"
+            lines.append(
+                f"      net delay {delay} (minute clock) jitter {net['jitter_ms']:.1f} ms "
+                f"loss {100 * net['loss']:.1f}% playout {net['playout_ms']:.0f} ms"
+            )
     if unchanged:
         lines.append(AGE_NOTE)
     return "\n".join(lines)
@@ -244,7 +283,7 @@ def run(
                 print(f"rinions: error: {exc}", file=sys.stderr)
                 return 1
             out = snapshot_dict(prefix, views)
-            print(json.dumps(out) if as_json else format_text(views))
+            print(json.dumps(out) if as_json else format_text(views, network_figures(prefix)))
             return 0
         return _live(monitor, prefix, as_json, interval)
     finally:
@@ -260,11 +299,15 @@ def _live(monitor: Monitor, prefix: str | None, as_json: bool, interval: float) 
 
             with Live("", auto_refresh=False) as live:
                 while True:
-                    live.update(Text(format_text(monitor.sample())), refresh=True)
+                    text = format_text(monitor.sample(), network_figures(prefix))
+                    live.update(Text(text), refresh=True)
                     time.sleep(interval)
         while True:
             views = monitor.sample()
-            text = json.dumps(snapshot_dict(prefix, views)) if as_json else format_text(views)
+            if as_json:
+                text = json.dumps(snapshot_dict(prefix, views))
+            else:
+                text = format_text(views, network_figures(prefix))
             print(text, flush=True)
             time.sleep(interval)
     except KeyboardInterrupt:

@@ -82,3 +82,30 @@ def test_a_running_client_publishes_its_figures(shm_prefix) -> None:
         assert read_status(prefix) is None  # removed at stop
     finally:
         relay.stop()
+
+
+def test_monitor_json_carries_the_clients_figures(shm_prefix, tmp_path, monkeypatch) -> None:
+    from rinions import monitor
+    from rinions.shm.segments import SegmentSet
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    uuid = "5e5d0000-be0c-4e2e-8000-0000000000aa"
+    shm = SegmentSet(shm_prefix)
+    try:
+        channel = shm.allocate_channel(uuid, pose(0.2))
+        record = {"channel": channel, "uuid": uuid, "delay_ms": 150.0, "jitter_ms": 30.0,
+                  "loss": 0.01, "playout_ms": 45.0, "histogram": {"edges_ms": [1],
+                  "counts": [0, 3]}}  # fmt: skip
+        write_atomically(status_path(shm_prefix), {"channels": [record], "rtt_ms": 300})
+        mon = monitor.Monitor(shm_prefix)
+        try:
+            views = mon.watch(0.05)
+        finally:
+            mon.close()
+        out = monitor.snapshot_dict(shm_prefix, views)
+        (seen,) = [c for c in out["channels"] if c["uuid"] == uuid]
+        assert seen["net"]["histogram"]["counts"] == [0, 3]
+        assert out["network"]["rtt_ms"] == 300
+        assert "jitter 30.0 ms" in monitor.format_text(views, monitor.network_figures(shm_prefix))
+    finally:
+        shm.close()
