@@ -205,23 +205,50 @@ def _within(measured: float, configured: float, floor: float = 10.0) -> bool:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="per run (default 30)")
-    parser.add_argument("--pps", type=float, default=100.0,
-                        help="probe datagrams per second, --jitter-reorders runs (default 100)")
-    parser.add_argument("--kept-pps", type=float, default=30.0,
-                        help="the same for the order-kept runs (default 30: one sender's "
-                             "frame rate, whose spacing shapes the delays)")
+    parser.add_argument(
+        "--pps",
+        type=float,
+        default=100.0,
+        help="probe datagrams per second, --jitter-reorders runs (default 100)",
+    )
+    parser.add_argument(
+        "--kept-pps",
+        type=float,
+        default=30.0,
+        help="the same for the order-kept runs (default 30: one sender's "
+        "frame rate, whose spacing shapes the delays)",
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--only", help="run the conditions whose name contains this")
-    parser.add_argument("--e2e-seconds", type=float, default=30.0,
-                        help="end-to-end run per condition (0: skip; default 30)")
+    parser.add_argument("--e2e-only", action="store_true", help="only the end-to-end rows")
+    parser.add_argument(
+        "--playout",
+        default="off,auto",
+        help="receiver --playout values, comma-separated (default off,auto)",
+    )
+    parser.add_argument(
+        "--e2e-seconds",
+        type=float,
+        default=30.0,
+        help="end-to-end run per condition (0: skip; default 30)",
+    )
     args = parser.parse_args()
-    print(f"rinions netem accuracy on loopback: {args.pps:g} ('free') and {args.kept_pps:g} "
-          f"('kept') datagrams/s of {SIZE} bytes, {args.seconds:g} s per run, seed {args.seed}, "
-          f"load {os.getloadavg()[0]:.2f}")
-    print("  delay and sd in ms (configured / measured); loss and reorder in % "
-          "(configured / model / measured); error = |measured - model| per datagram, ms")
-    head = (f"  {'condition':46} {'order':5} {'delay':>13} {'sd':>11} {'loss %':>15} "
-            f"{'burst':>9} {'reorder %':>10} {'err p50/p99':>12}  within 10%")
+    if args.e2e_only:
+        end_to_end(args)
+        return
+    print(
+        f"rinions netem accuracy on loopback: {args.pps:g} ('free') and {args.kept_pps:g} "
+        f"('kept') datagrams/s of {SIZE} bytes, {args.seconds:g} s per run, seed {args.seed}, "
+        f"load {os.getloadavg()[0]:.2f}"
+    )
+    print(
+        "  delay and sd in ms (configured / measured); loss and reorder in % "
+        "(configured / model / measured); error = |measured - model| per datagram, ms"
+    )
+    head = (
+        f"  {'condition':46} {'order':5} {'delay':>13} {'sd':>11} {'loss %':>15} "
+        f"{'burst':>9} {'reorder %':>10} {'err p50/p99':>12}  within 10%"
+    )
     print(head)
     verdicts = []
     for cond in CONDITIONS:
@@ -251,8 +278,10 @@ def main() -> None:
                   f"{100 * reorder:3.1f}/{100 * f['reorder']:5.2f} "
                   f"{f['err_p50']:5.2f}/{f['err_p99']:5.2f}  "
                   f"{'yes' if not verdict else 'NO: ' + verdict}", flush=True)  # fmt: skip
-    print("  'free': --jitter-reorders, measured vs configured; 'kept': the default (order "
-          "kept), measured vs the model; loss: measured = model, datagram by datagram")
+    print(
+        "  'free': --jitter-reorders, measured vs configured; 'kept': the default (order "
+        "kept), measured vs the model; loss: measured = model, datagram by datagram"
+    )
     print(f"  target (proxy within 10%): {'met' if all(verdicts) else 'NOT met'}")
     if args.e2e_seconds > 0:
         end_to_end(args)
@@ -276,24 +305,55 @@ def _free_range(count: int) -> tuple[int, int]:
 
 
 def end_to_end(args: argparse.Namespace) -> None:
-    """Sender behind the proxy -> relay -> receiver's shared memory (benchmarks/netem_e2e.py)."""
+    """Sender behind the proxy -> relay -> receiver's shared memory (benchmarks/netem_e2e.py),
+    each condition with every --playout value side by side, and the issue's targets."""
     import netem_e2e
 
-    print(f"end to end: sender ({netem_e2e.FPS:g} fps, turning {netem_e2e.SPEED_DEG:g} deg/s) "
-          f"behind rinions netem -> relay -> receiver's shared memory, {args.e2e_seconds:g} s "
-          f"per row, load {os.getloadavg()[0]:.2f}")
-    print(f"  {'condition':46} {'playout':7} {'p50 ms':>7} {'p99 ms':>7} {'stalls/min':>10} "
-          f"{'error deg':>9} {'jump deg':>8} {'own step':>8} {'shown':>11}")
+    print(
+        f"end to end: sender ({netem_e2e.FPS:g} fps, turning {netem_e2e.SPEED_DEG:g} deg/s) "
+        f"behind rinions netem -> relay -> receiver's shared memory, {args.e2e_seconds:g} s "
+        f"per row, load {os.getloadavg()[0]:.2f}"
+    )
+    print(
+        f"  {'condition':46} {'playout':7} {'p50 ms':>7} {'p99 ms':>7} {'stalls/min':>10} "
+        f"{'error deg':>9} {'jump deg':>8} {'own step':>8} {'rx jit95':>8} {'rx po':>6} "
+        f"{'shown':>11}"
+    )
+    period_ms = 1000 / netem_e2e.FPS
+    verdicts: list[str] = []
     for cond in CONDITIONS:
         if args.only and args.only not in cond.name:
             continue
-        for playout in ("off",):  # "auto" when the client has its playout buffer
+        rows = {}
+        for playout in args.playout.split(","):
             f = netem_e2e.run(start_netem, cond.link, args.e2e_seconds, args.seed,
                               _free_range(20), playout)  # fmt: skip
+            rows[playout] = f
             print(f"  {cond.name:46} {playout:7} {f['p50']:7.1f} {f['p99']:7.1f} "
                   f"{f['stalls_min']:10.1f} {f['error']:9.2f} {f['jump']:8.1f} "
-                  f"{f['own_step']:8.1f} {f.get('shown', 0):5d}/{f.get('sent', 0):<5d}",
-                  flush=True)  # fmt: skip
+                  f"{f['own_step']:8.1f} {f.get('rx_jitter_p95', np.nan):8.1f} "
+                  f"{f.get('rx_playout', np.nan):6.1f} "
+                  f"{f.get('shown', 0):5d}/{f.get('sent', 0):<5d}", flush=True)  # fmt: skip
+        off, auto = rows.get("off"), rows.get("auto")
+        if auto is None:
+            continue
+        checks = {
+            "jump": auto["jump"] <= auto["own_step"] + 2.0,
+            "playout<=jit95+period": auto["rx_playout"] <= auto["rx_jitter_p95"] + period_ms,
+        }
+        if off is not None and ("intercontinental" in cond.name or "Wi-Fi" in cond.name):
+            checks["stalls 10x fewer"] = auto["stalls_min"] * 10 <= max(off["stalls_min"], 0.0)
+        if cond.name == "LAN":
+            checks["LAN p99 < 2 ms"] = auto["p99"] < 2.0
+        failed = [k for k, ok in checks.items() if not ok]
+        verdicts += failed
+        print(
+            f"    targets ({', '.join(checks)}): "
+            f"{'met' if not failed else 'NOT met: ' + ', '.join(failed)}",
+            flush=True,
+        )
+    if verdicts:
+        print(f"  end-to-end targets NOT met: {', '.join(verdicts)}")
 
 
 if __name__ == "__main__":

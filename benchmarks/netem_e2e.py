@@ -16,8 +16,11 @@ one-way figures. Figures per condition:
 * largest jump: the largest rotation between two successive shown poses, against the
   sender's own per-frame change.
 
-Today's client has no playout buffer, so these are the ``--playout off`` rows; the later
-step runs the same function with ``playout="auto"``.
+``playout`` is the receiver's ``--playout`` (off | auto | MS). With a playout buffer the
+shown root position is an interpolated frame number (motion time), so the delay of a
+read is its wall time minus the moment the sender sent that motion time (interpolated
+between its sends). The receiver's own figures for the sender's channel (its jitter p95
+and playout delay, from the client's status file) come with each row.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from rinions.errors import ShmBusy
 from rinions.formats import VIEWER_JOINT_NUMBERS, Flag
 from rinions.frame import PoseFrame
 from rinions.net.client.network_client import ClientConfig, NetworkClient
+from rinions.net.client.status_file import read_status
 from rinions.net.relay.config import RelayConfig
 from rinions.relay import RelayThread
 from rinions.shm.segments import SegmentSet, ViewerReader
@@ -93,10 +97,10 @@ def _sender_main(port, seconds, start_at, results) -> None:
     results.put(sent)
 
 
-def _receiver_main(port, prefix, stop) -> None:
+def _receiver_main(port, prefix, stop, playout) -> None:
     config = ClientConfig(host="127.0.0.1", port=port, group=GROUP, uuid=RECEIVER,
                           client_port=0, fps=FPS, max_kbps=FORWARD_ALL_KBPS,
-                          regist_wait=0.0)  # fmt: skip
+                          regist_wait=0.0, playout=playout)  # fmt: skip
     shm = SegmentSet(prefix)
     client = NetworkClient(config, shm)
     try:
@@ -110,9 +114,7 @@ def _receiver_main(port, prefix, stop) -> None:
 def run(start_netem, link: dict, seconds: float, seed: int, ports: tuple[int, int],
         playout: str = "off") -> dict:  # fmt: skip
     """One condition end to end; ``start_netem(to, link, seed, direction=...)`` as in
-    bench_netem. ``playout`` is for the later client (today only "off" exists)."""
-    if playout != "off":
-        raise ValueError("today's client has no playout buffer: only playout='off'")
+    bench_netem; ``playout`` is the receiver's --playout."""
     ctx = mp.get_context("spawn")
     ready, stop, results, rstop = ctx.Queue(), ctx.Event(), ctx.Queue(), ctx.Event()
     relay = ctx.Process(target=_relay_main, args=(ready, stop, ports), daemon=True)
@@ -123,7 +125,8 @@ def run(start_netem, link: dict, seconds: float, seed: int, ports: tuple[int, in
         login = ready.get(timeout=30)
         netem, proxy_port = start_netem(("127.0.0.1", login), link, seed, direction="up")
         prefix = f"nsr{os.getpid()}_"
-        receiver = ctx.Process(target=_receiver_main, args=(login, prefix, rstop), daemon=True)
+        receiver = ctx.Process(target=_receiver_main, args=(login, prefix, rstop, playout),
+                               daemon=True)  # fmt: skip
         receiver.start()
         start_at = time.time() + 3.0
         sender = ctx.Process(target=_sender_main, args=(proxy_port, seconds, start_at, results),
@@ -131,7 +134,7 @@ def run(start_netem, link: dict, seconds: float, seed: int, ports: tuple[int, in
         sender.start()
         procs += [receiver, sender]
         time.sleep(1.0)
-        reads = _watch(prefix, start_at + seconds + 1.0)
+        reads, net = _watch(prefix, start_at + seconds + 1.0)
         sent = results.get(timeout=60)
     finally:
         rstop.set()
@@ -143,14 +146,28 @@ def run(start_netem, link: dict, seconds: float, seed: int, ports: tuple[int, in
         if netem is not None:
             netem.terminate()
             netem.wait(15)
-    return figures(sent, reads)
+    out = figures(sent, reads)
+    settled = net[len(net) // 3 :]  # after the buffer has measured and slewed in
+    out["rx_jitter_p95"] = (
+        float(np.median([r["jitter_ms"] for r in settled])) if settled else np.nan
+    )
+    out["rx_playout"] = float(np.median([r["playout_ms"] for r in settled])) if settled else np.nan
+    out["rx_loss"] = float(settled[-1]["loss"]) if settled else np.nan
+    return out
 
 
-def _watch(prefix: str, end: float) -> list[tuple[float, float, np.ndarray]]:
-    """Read the sender's channel as the viewer does, about every millisecond, until ``end``."""
+def _watch(prefix: str, end: float) -> tuple[list, list[dict]]:
+    """Read the sender's channel as the viewer does, about every millisecond, until ``end``;
+    and the receiver's figures for it from its status file every half second."""
     reads: list[tuple[float, float, np.ndarray]] = []
+    net: list[dict] = []
+    next_status = 0.0
     with ViewerReader(prefix) as viewer:
         while time.time() < end:
+            if time.monotonic() >= next_status:
+                next_status = time.monotonic() + 0.5
+                record = read_status(prefix) or {}
+                net += [c for c in record.get("channels", ()) if c.get("uuid") == SENDER]
             try:
                 shown = viewer.read(SENDER)
             except ShmBusy:  # the writer was mid-frame on every retry: read again
@@ -159,7 +176,7 @@ def _watch(prefix: str, end: float) -> list[tuple[float, float, np.ndarray]]:
                 reads.append((time.monotonic(), float(shown.positions[0, 0]),
                               shown.rotations[1].copy()))  # fmt: skip
             time.sleep(0.001)
-    return reads
+    return reads, net
 
 
 def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> dict:
@@ -167,18 +184,19 @@ def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> d
         return {"p50": np.nan, "p99": np.nan, "stalls_min": np.nan, "error": np.nan,
                 "jump": np.nan, "own_step": SPEED_DEG / FPS}  # fmt: skip
     t = np.array([r[0] for r in reads])
-    n = np.array([r[1] for r in reads]).astype(int)
+    n = np.array([r[1] for r in reads])  # motion time in frames (fractional when interpolated)
     rot = np.array([r[2] for r in reads])
     change = np.flatnonzero(np.diff(n) != 0) + 1
     first = np.concatenate(([0], change))
     shown_n, shown_t = n[first], t[first]
-    valid = (shown_n >= 0) & (shown_n < len(sent))
-    delay = (shown_t[valid] - sent[shown_n[valid]]) * 1000
+    valid = (shown_n >= 0) & (shown_n <= len(sent) - 1)
+    frames = np.arange(len(sent))
+    delay = (shown_t[valid] - np.interp(shown_n[valid], frames, sent)) * 1000
     # stalls while the sender moves: from its first to its last frame as shown here
     gaps = np.diff(shown_t[(shown_t >= sent[0]) & (shown_t <= sent[-1])])
     stalls = int(np.sum(gaps > 2 / FPS))
     minutes = max((sent[-1] - sent[0]) / 60, 1e-9)
-    expected = np.array([pose(k) for k in shown_n[valid]])
+    expected = np.array([_pose_at(k) for k in shown_n[valid]])
     error = _angle_deg(rot[first][valid], expected)
     jumps = _angle_deg(rot[first][1:], rot[first][:-1])
     return {
@@ -187,3 +205,9 @@ def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> d
         "jump": float(jumps.max()) if len(jumps) else 0.0, "own_step": SPEED_DEG / FPS,
         "shown": len(shown_n), "sent": len(sent),
     }  # fmt: skip
+
+
+def _pose_at(n: float) -> np.ndarray:
+    """The sender's rotation at motion time ``n`` frames (fractional: between frames)."""
+    half = np.radians(SPEED_DEG * n / FPS) / 2
+    return np.array([0.0, 0.0, np.sin(half), np.cos(half)])
