@@ -99,3 +99,42 @@ def test_a_buffered_channel_changes_smoothly(shm_prefix) -> None:
     assert steps.max() <= 0.01 + 1e-6  # never more than the sender's own step
     moving = steps[steps > 0]
     assert np.median(moving) <= 0.01 * 0.008 / 0.033 * 1.15  # its speed, 10 % time stretch
+
+
+def test_what_the_engines_show_is_what_the_model_says(shm_prefix) -> None:
+    """The shared memory of a buffered channel against ChannelPlayout fed by hand."""
+    from rinions.net.client.playout import ChannelPlayout
+
+    rng = np.random.default_rng(5)
+    arrivals = np.arange(120) / FPS + np.abs(rng.normal(0, 0.05, 120))
+    model = ChannelPlayout(60.0)
+    out = PoseFrame()
+    expected = []
+    order = list(np.argsort(arrivals, kind="stable"))
+    last = -1
+    t, end = 0.0, float(arrivals.max()) + 0.5
+    while t < end:
+        while order and arrivals[order[0]] <= t:
+            n = int(order.pop(0))
+            if n > last:  # the engines' ordering rule
+                _, joints, _ = protocol.decode_packet(transfer("x" * 36, n * 33, n * 0.01))
+                frame = PoseFrame()
+                frame.flags[joints.numbers] = joints.modes
+                frame.positions[joints.numbers] = joints.positions
+                frame.rotations[joints.numbers] = joints.rotations
+                model.push(float(arrivals[n]), n * 33, frame)
+                model.update(float(arrivals[n]))
+                last = n
+        if model.update(t) and model.frame_at(t, out):
+            expected.append(np.concatenate([out.rotations.ravel(), out.positions.ravel()]))
+        t += 0.008
+    for engine in ("python", "c"):
+        reads = np.array(_run(engine, shm_prefix + engine[0], 60.0, arrivals))
+        joints = np.array([0, 1, 2, 4, 11, 16])  # the ones the frames carry
+        cols = np.concatenate(
+            [
+                (4 * joints[:, None] + np.arange(4)).ravel(),
+                (4 * JOINT_COUNT + 3 * joints[:, None] + np.arange(3)).ravel(),
+            ]
+        )
+        np.testing.assert_allclose(reads[-50:, cols], np.array(expected)[-50:, cols], atol=1e-6)
