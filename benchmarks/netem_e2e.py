@@ -199,7 +199,14 @@ def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> d
     expected = np.array([_pose_at(k) for k in shown_n[valid]])
     error = _angle_deg(rot[first][valid], expected)
     jumps = _angle_deg(rot[first][1:], rot[first][:-1])
+    at = int(np.argmax(jumps)) if len(jumps) else 0
+    where = (float(shown_n[at]), float(shown_n[at + 1]) if len(jumps) else 0.0,
+             float(shown_t[at] - sent[0]))  # fmt: skip
     return {
+        "jump_where": where,
+        # a loaded machine can stall the sender: it then sends the frames it owes in a
+        # burst, stamped (minute clock) within a few ms of one another
+        "sender_gap_ms": float(np.diff(sent).max() * 1000) if len(sent) > 1 else 0.0,
         "p50": float(np.percentile(delay, 50)), "p99": float(np.percentile(delay, 99)),
         "stalls_min": stalls / minutes, "error": float(error.max()),
         "jump": float(jumps.max()) if len(jumps) else 0.0, "own_step": SPEED_DEG / FPS,
