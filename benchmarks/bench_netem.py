@@ -352,6 +352,11 @@ def end_to_end(args: argparse.Namespace) -> None:
             f"{'met' if not failed else 'NOT met: ' + ', '.join(failed)}",
             flush=True,
         )
+        if "jump" in failed:
+            a, b, at = auto["jump_where"]
+            print(f"    largest jump: shown frame {a:.1f} -> {b:.1f}, {at:.2f} s after the "
+                  f"sender's first frame; the sender's longest pause between two sends "
+                  f"{auto['sender_gap_ms']:.0f} ms")  # fmt: skip
     if verdicts:
         print(f"  end-to-end targets NOT met: {', '.join(verdicts)}")
 
