@@ -30,7 +30,7 @@ def angle_deg(q: np.ndarray) -> float:
     return float(np.degrees(2 * np.arctan2(q[2], q[3])))
 
 
-def feed(playout: ChannelPlayout, arrivals: np.ndarray, keep=None, t0: float = 100.0):
+def feed(playout: ChannelPlayout, arrivals: np.ndarray, keep=None, t0: float = 100.0, tail=1.0):
     """Frames n at sender msec n*period, arriving at t0 + arrivals[n]; ticks of 8 ms
     in between; the (t, shown frame number, shown angle) of each tick after the first."""
     out = PoseFrame()
@@ -39,7 +39,7 @@ def feed(playout: ChannelPlayout, arrivals: np.ndarray, keep=None, t0: float = 1
     pending = list(order)
     last_msec = -1
     t = t0
-    end = t0 + arrivals.max() + 1.0
+    end = t0 + arrivals.max() + tail
     while t < end:
         while pending and t0 + arrivals[pending[0]] <= t:
             n = int(pending.pop(0))
@@ -67,7 +67,7 @@ def test_jitter_buffers_smoothly_within_target() -> None:
     rng = np.random.default_rng(2)
     arrivals = np.arange(600) * PERIOD + 0.150 + np.abs(rng.normal(0, 0.030, 600))
     playout = ChannelPlayout("auto")
-    shown = feed(playout, arrivals)
+    shown = feed(playout, arrivals, tail=0.0)  # figures while the sender still moves
     assert len(shown) > 100
     figures = playout.figures()
     assert figures.playout_ms <= figures.jitter_ms + 1000 * PERIOD
@@ -99,7 +99,7 @@ def test_lost_frame_is_bridged_and_stop_holds() -> None:
 def test_fixed_delay_is_that_delay() -> None:
     playout = ChannelPlayout(100.0)
     arrivals = np.arange(900) * PERIOD + 0.05
-    feed(playout, arrivals)
+    feed(playout, arrivals, tail=0.0)
     assert playout.playout_ms == pytest.approx(100.0, abs=1.0)
 
 
@@ -128,3 +128,14 @@ def test_shown_pose_stays_within_the_senders_motion(jitter, seed) -> None:
     if len(shown):
         assert shown[:, 1].min() >= -1e-9
         assert shown[:, 1].max() <= len(jitter) - 1 + 1.1 * MAX_EXTRAPOLATE
+
+
+def test_motion_resumes_from_a_hold_without_snapping() -> None:
+    """Frames 60..69 arrive 200 ms late: the show clock waits with the hold."""
+    playout = ChannelPlayout(40.0)
+    arrivals = np.arange(150) * PERIOD + 0.02
+    arrivals[60:70] += 0.2
+    arrivals = np.maximum.accumulate(arrivals)
+    shown = feed(playout, arrivals, tail=0.0)
+    steps = np.abs(np.diff(shown[10:, 1]))  # after the start (a single frame, then two)
+    assert steps.max() <= 3 * 0.008 / PERIOD  # never more than ~3x the sender's speed

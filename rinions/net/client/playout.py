@@ -22,7 +22,10 @@ transit above ``base``. Shown sender time is ``t - (base + delay)``:
 * a number of milliseconds: that fixed ``delay`` above ``base``.
 
 ``base + delay`` moves towards its target at most ``slew`` seconds per second (a 10 %
-time stretch), so a change of delay never makes the motion jump.
+time stretch), so a change of delay never makes the motion jump. During a hold (frames
+late past the extrapolation bound) the show clock waits too, for up to ``HOLD_ABSORB``
+beyond the target, so the motion resumes from the held pose instead of snapping ahead;
+the extra delay is then slewed off.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ WINDOW = 128  #: frames the jitter and loss figures are measured over
 BUFFER = 64  #: frames kept for interpolation
 MAX_EXTRAPOLATE = 1.5  #: frame periods shown past the newest frame before holding
 SLEW = 0.1  #: s of delay change per s of wall time
+HOLD_ABSORB = 0.25  #: s a hold may add to the delay (then slewed off) before the motion snaps
 ENTER = 1.0  #: auto buffers once jitter p95 exceeds this many frame periods ...
 LEAVE = 0.6  #: ... and goes straight through again below this many
 RESET_MS = 5000  #: a sender-time step back (or forward) this large restarts the channel
@@ -218,6 +222,14 @@ class ChannelPlayout:
             return False
         latency = self._latency if self._latency is not None else self._transits[-1]
         show = t - latency
+        limit = self._times[-1] + MAX_EXTRAPOLATE * self.period
+        if show > limit and self._latency is not None:
+            # a hold (late frames): the show clock waits with it, up to HOLD_ABSORB more
+            # than the target, so the motion resumes from the held pose instead of snapping
+            room = self._base + self.target_delay() + HOLD_ABSORB - self._latency
+            extra = min(show - limit, max(0.0, room))
+            self._latency += extra
+            show -= extra
         times, frames = self._times, self._frames
         newest = frames[-1]
         out.flags[:] = newest.flags
