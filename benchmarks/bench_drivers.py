@@ -51,11 +51,9 @@ def nite_per_joint(joints) -> tuple[np.ndarray, ...]:
 
 def nite_view(joints) -> tuple[np.ndarray, ...]:
     raw = openni2._joint_records(joints)
-    return (
-        raw["position"].astype(float),
-        raw["positionConfidence"].astype(float),
-        raw["orientation"].astype(float),
-    )
+    return raw["position"].astype(float), raw["positionConfidence"].astype(float), raw[
+        "orientation"
+    ].astype(float)
 
 
 def kinect_per_joint(body) -> tuple[np.ndarray, ...]:

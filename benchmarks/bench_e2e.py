@@ -243,14 +243,10 @@ def main() -> None:
     if not args.no_baseline:
         rows.append(("python path all", _client_main, FORWARD_ALL_KBPS, "python"))
         rows.append(("bare sockets all", _bare_main, FORWARD_ALL_KBPS))
-    print(
-        f"end-to-end delay, {args.clients} clients x {args.fps:g} fps in one group, loopback, "
-        f"{args.seconds:g} s per row (client A send_frame -> readable in client B's SHM)"
-    )
-    print(
-        f"  'all': each client receives all {args.clients * args.fps:g} datagrams/s; "
-        f"'300kbit/s': the default rate request, about 100/s (recv % = share forwarded)"
-    )
+    print(f"end-to-end delay, {args.clients} clients x {args.fps:g} fps in one group, loopback, "
+          f"{args.seconds:g} s per row (client A send_frame -> readable in client B's SHM)")
+    print(f"  'all': each client receives all {args.clients * args.fps:g} datagrams/s; "
+          f"'300kbit/s': the default rate request, about 100/s (recv % = share forwarded)")
     print(f"  {'':16} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'recv %':>7} "
           f"{'CPU/client %':>13} {'relay CPU %':>12}")  # fmt: skip
     results = {}

@@ -128,16 +128,12 @@ def main() -> int:
     stages["filters"] = inner["filters"] / frames
     stages["limits"] = inner["limits"] / frames
     stages["solver core"] = stages["solve"] - stages["filters"] - stages["limits"]
-    print(
-        f"bench_pipeline: file driver -> solver (filter {cfg.filter}, limits {cfg.limits}) "
-        f"-> shm channel 0; {pinned}"
-    )
+    print(f"bench_pipeline: file driver -> solver (filter {cfg.filter}, limits {cfg.limits}) "
+          f"-> shm channel 0; {pinned}")
     print(f"  positions file: {frames_in_file} frames of '{args.motion}' (nite2), looped")
-    print(
-        f"  frames: {frames} in {wall:.2f} s  ->  {fps:,.0f} frames/s  "
-        f"(target > {TARGET_FPS:,.0f}: {'met' if fps > TARGET_FPS else 'NOT met'}, "
-        f"{fps / TARGET_FPS:.2f}x)"
-    )
+    print(f"  frames: {frames} in {wall:.2f} s  ->  {fps:,.0f} frames/s  "
+          f"(target > {TARGET_FPS:,.0f}: {'met' if fps > TARGET_FPS else 'NOT met'}, "
+          f"{fps / TARGET_FPS:.2f}x)")
     print(f"  CPU at 30 fps: {30.0 * per_frame * 100:.3f} % of one core")
     print("  per-frame time by stage:")
     print(f"    {'stage':<10}{'us/frame':>10}{'share':>9}   (timer overhead included)")

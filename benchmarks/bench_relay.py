@@ -353,20 +353,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short steps")
     parser.add_argument("--no-native", action="store_true", help="relay without the C core")
-    parser.add_argument(
-        "--delay-at",
-        type=float,
-        metavar="RATE",
-        help="skip the ramp: only the delays at RATE TRANSFERs/s in",
-    )
+    parser.add_argument("--delay-at", type=float, metavar="RATE",
+                        help="skip the ramp: only the delays at RATE TRANSFERs/s in")
     parser.add_argument("--repeats", type=int, default=REPEATS, help="delay runs per forwarder")
-    parser.add_argument(
-        "--compare",
-        action="append",
-        default=[],
-        metavar="OPTIONS",
-        help="also run a relay with these options, e.g. '--split-min 42'",
-    )
+    parser.add_argument("--compare", action="append", default=[], metavar="OPTIONS",
+                        help="also run a relay with these options, e.g. '--split-min 42'")
     args = parser.parse_args()
     seconds = 0.5 if args.quick else 1.5
     rates = [1000.0 * k for k in range(2, 80)]
