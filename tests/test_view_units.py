@@ -159,8 +159,8 @@ def _dead_pid() -> int:
 
 def test_status_path_follows_the_prefix_and_the_env(monkeypatch, tmp_path):
     monkeypatch.setenv(status.STATUS_DIR_ENV, str(tmp_path))
-    assert status.status_path("") == tmp_path / "status-default.json"
-    assert status.status_path("t1x2_") == tmp_path / "status-t1x2_.json"
+    assert status.status_path("") == tmp_path / "rinions-status-default.json"
+    assert status.status_path("t1x2_") == tmp_path / "rinions-status-t1x2_.json"
     assert status.status_path("a/b").parent == tmp_path
 
 

@@ -3,9 +3,9 @@
 Shared memory carries poses only, so a client that receives remote channels (issue 17) publishes
 its network figures beside it, in one small JSON file per shared-memory prefix:
 
-    path:  $RINIONS_STATUS_DIR/status-<prefix>.json      (``<prefix>`` empty -> ``default``)
-           RINIONS_STATUS_DIR defaults to the user's runtime dir: platformdirs
-           ``user_runtime_dir("rinions")`` (``$XDG_RUNTIME_DIR/rinions`` on Linux)
+    path:  rinions.net.client.status_file.status_path(prefix): rinions-status-<prefix>.json
+           (``<prefix>`` empty -> ``default``) in $RINIONS_STATUS_DIR, else $XDG_RUNTIME_DIR,
+           else the temp directory
     write: whole file, atomically (write ``<path>.tmp``, then rename), at most a few times a second
     body:  {"version": 1, "time": <unix seconds when written>, "pid": <writer's pid>,
             "channels": [{"channel": 3, "uuid": "<36 chars>",
@@ -28,30 +28,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-STATUS_DIR_ENV = "RINIONS_STATUS_DIR"
+from rinions.net.client.status_file import STATUS_DIR_ENV, status_dir, status_path
+
+__all__ = ["STATUS_DIR_ENV", "StatusReader", "status_dir", "status_path", "write_status"]
+
 STATUS_VERSION = 1
 STALE_AFTER_S = 5.0
 #: The figures a status entry may carry (anything else in an entry is ignored).
 FIGURES = ("delay_ms", "rtt_ms", "jitter_ms", "drops", "loss", "playout_ms")
-
-
-def status_dir() -> Path:
-    """Where status files live: ``$RINIONS_STATUS_DIR``, else the user's runtime dir."""
-    if os.environ.get(STATUS_DIR_ENV):
-        return Path(os.environ[STATUS_DIR_ENV])
-    import warnings
-
-    import platformdirs
-
-    with warnings.catch_warnings():  # no XDG_RUNTIME_DIR: platformdirs warns, then falls back
-        warnings.simplefilter("ignore")
-        return Path(platformdirs.user_runtime_dir("rinions"))
-
-
-def status_path(prefix: str) -> Path:
-    """The status file of the client writing shared-memory prefix ``prefix``."""
-    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in prefix) or "default"
-    return status_dir() / f"status-{name}.json"
 
 
 def write_status(path: Path, channels: list[dict[str, Any]], now: float | None = None) -> None:

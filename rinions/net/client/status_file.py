@@ -30,15 +30,22 @@ DELAY_NOTE = (
 )
 
 
+STATUS_DIR_ENV = "RINIONS_STATUS_DIR"
+
+
 def status_dir() -> Path:
-    """``$XDG_RUNTIME_DIR`` when set, else the temp directory."""
+    """``$RINIONS_STATUS_DIR``, else ``$XDG_RUNTIME_DIR`` when set, else the temp directory."""
+    if os.environ.get(STATUS_DIR_ENV):
+        return Path(os.environ[STATUS_DIR_ENV])
     runtime = os.environ.get("XDG_RUNTIME_DIR")
     return Path(runtime) if runtime and os.path.isdir(runtime) else Path(tempfile.gettempdir())
 
 
 def status_path(prefix: str) -> Path:
-    """Where the client of shm prefix ``prefix`` writes its status ('' = 'default')."""
-    return status_dir() / f"rinions-status-{prefix or 'default'}.json"
+    """Where the client of shm prefix ``prefix`` writes its status ('' = 'default'); the one
+    definition, which ``rinions monitor`` and ``rinions view`` read too."""
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in prefix) or "default"
+    return status_dir() / f"rinions-status-{name}.json"
 
 
 def channel_record(channel: int, uuid: str, fig: ChannelFigures, buffering: bool) -> dict:
@@ -99,7 +106,7 @@ class StatusWriter:
 
     def write_once(self) -> None:
         record = self._snapshot()
-        record.update(version=SCHEMA_VERSION, time=time.time(), note=DELAY_NOTE)
+        record.update(version=SCHEMA_VERSION, time=time.time(), pid=os.getpid(), note=DELAY_NOTE)
         write_atomically(self.path, record)
 
     def _run(self) -> None:
