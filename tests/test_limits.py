@@ -63,13 +63,19 @@ needs_c = pytest.mark.skipif(
 )
 
 
-def _engines() -> list[JointLimits]:
-    """The built-in limits as each engine applies them (Python; C when built or in CI)."""
-    out = [DEFAULT_LIMITS]
+#: The spec 3.12 box clamp alone, without the twist-first step before it (issue 12).
+CLAMP_ONLY = JointLimits(
+    DEFAULT_LIMITS.low, DEFAULT_LIMITS.high, DEFAULT_LIMITS.enabled, twist_first=False
+)
+
+
+def _engines(base: JointLimits = CLAMP_ONLY) -> list[JointLimits]:
+    """The built-in boxes as each engine applies them (Python; C when built or in CI)."""
+    out = [base]
     if _native.available("solver") or os.environ.get("CI") == "true":
         from rinions.motion.solver_native import NativeLimits
 
-        out.append(NativeLimits.like(DEFAULT_LIMITS))
+        out.append(NativeLimits.like(base))
     return out
 
 
@@ -168,7 +174,7 @@ def test_the_nearer_of_the_two_clamped_solutions_is_chosen() -> None:
     elbow = JOINT["mElbowLeft"]
     order = JOINT_EULER_ORDERS[elbow]
     q = _random_rotations(300, 3)
-    out = DEFAULT_LIMITS.apply(q)[:, elbow]
+    out = CLAMP_ONLY.apply(q)[:, elbow]
     cols = ["xyz".index(c) for c in order]
     lo, hi = DEFAULT_LIMITS.low[elbow][cols], DEFAULT_LIMITS.high[elbow][cols]
     first, second = quat.to_euler_pair(q[:, elbow], order)

@@ -79,6 +79,7 @@ class JointLimits:
     low: np.ndarray  #: (34, 3) x y z minimum
     high: np.ndarray  #: (34, 3) x y z maximum
     enabled: np.ndarray  #: (34,) bool
+    twist_first: bool = True  #: turn about the bone before clamping (``twist_limits``)
 
     @classmethod
     def from_degrees(cls, table: Mapping[str, tuple[float, ...]]) -> JointLimits:
@@ -136,6 +137,13 @@ class JointLimits:
             out = rotations.copy()
         elif out is not rotations:
             out[...] = rotations
+        if self.twist_first:
+            from rinions.motion.twist_limits import TwistFirst
+
+            flat = out.reshape(-1, JOINT_COUNT, 4)
+            TwistFirst(self.low, self.high, self.enabled, JOINT_EULER_ORDERS).apply(flat)
+            out[...] = flat.reshape(out.shape)
+        rotations = out.copy()
         for order, joints in ORDER_GROUPS:
             joints = joints[self.enabled[joints]]
             if joints.size == 0:

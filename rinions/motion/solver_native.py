@@ -398,7 +398,7 @@ class NativeLimits(JointLimits):
     @classmethod
     def like(cls, other: JointLimits) -> NativeLimits:
         """The C twin of a Python ``JointLimits`` (the same boxes)."""
-        return cls(other.low, other.high, other.enabled)
+        return cls(other.low, other.high, other.enabled, other.twist_first)
 
     def apply(self, rotations: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         rotations = np.asarray(rotations, dtype=float)
@@ -406,6 +406,12 @@ class NativeLimits(JointLimits):
             out = rotations.copy()
         elif out is not rotations:
             out[...] = rotations
+        if self.twist_first:  # no C twin yet: the Python reference step, then the C clamp
+            from rinions.motion.twist_limits import TwistFirst
+
+            flat = out.reshape(-1, JOINT_COUNT, 4)
+            TwistFirst(self.low, self.high, self.enabled, JOINT_EULER_ORDERS).apply(flat)
+            out[...] = flat.reshape(out.shape)
         data = out if _contiguous(out) else np.ascontiguousarray(out)
         frames = data.size // (JOINT_COUNT * 4)
         # One frame (the live path) reuses its pointer; a recording is not kept alive.

@@ -1,0 +1,107 @@
+"""Motion-fidelity figures for issue 12 (default chain, ``--filter none`` unless said).
+
+Run: ``python benchmarks/bench_fidelity.py [--quick]``. Prints:
+
+* noise-free error of the bones between the viewer joints on poses uniform in the spec 3.12
+  boxes, free and hinge elbows, NiTE2 / Kinect v1 / SL-frame input, twist-first limits
+  against the plain box clamp;
+* 1.5 cm noise, each pose held 30 frames, full default chain: the largest frame-to-frame
+  bone step and the error in the settled frames 10-29;
+* single-frame dropouts of each SDK joint: the largest bone change in that frame;
+* solve_batch speed with the default chain, twist-first against the plain clamp, one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from rinions.motion import fidelity
+from rinions.motion.filters import build_filters
+from rinions.motion.limits import DEFAULT_LIMITS, JointLimits
+from rinions.motion.solver import Solver
+
+SETS = ("nite2", "kinect_v1", "generic")
+CLAMP_ONLY = JointLimits(DEFAULT_LIMITS.low, DEFAULT_LIMITS.high, DEFAULT_LIMITS.enabled, False)
+
+
+def noise_free(n: int) -> None:
+    print(f"\n== Noise-free, filter none, {n} poses uniform in the boxes: degrees ==")
+    print(f"{'input':10s} {'elbows':6s} | {'twist-first mean':>16s} {'p95':>6s} {'max':>6s} |"
+          f" {'clamp-only mean':>15s} {'p95':>6s} {'max':>6s}")  # fmt: skip
+    for name in SETS:
+        for elbows in ("free", "hinge"):
+            cells = []
+            for limits in (None, CLAMP_ONLY):
+                s = Solver(name, filters=build_filters("none"), limits=limits)
+                local, root = fidelity.uniform_poses(s, n, np.random.default_rng(1), elbows=elbows)
+                cells.append(fidelity.summary(fidelity.pose_errors(s, local, root)[0]))
+            (a, b, c), (d, e, f) = cells
+            print(f"{name:10s} {elbows:6s} | {a:16.3f} {b:6.3f} {c:6.2f} |"
+                  f" {d:15.3f} {e:6.3f} {f:6.2f}")  # fmt: skip
+
+
+def held_noise(n: int) -> None:
+    print(f"\n== 1.5 cm noise, {n} poses held 30 frames, full default chain ==")
+    print(f"{'input':10s} | {'max step 10-29':>14s} {'settled mean':>12s} {'p95':>6s}")
+    for name in SETS:
+        s = Solver(name)
+        local, root = fidelity.uniform_poses(s, n, np.random.default_rng(4), elbows="hinge")
+        err, dirs = fidelity.pose_errors(s, local, root, hold=30, noise=0.015,
+                                         rng=np.random.default_rng(5))  # fmt: skip
+        cos = np.sum(dirs[:, 11:30] * dirs[:, 10:29], axis=-1)
+        step = np.degrees(np.arccos(np.clip(cos, -1, 1))).max()
+        m, p, _ = fidelity.summary(err[:, 10:30])
+        print(f"{name:10s} | {step:14.2f} {m:12.3f} {p:6.3f}")
+
+
+def dropouts(n: int) -> None:
+    print(f"\n== Single-frame dropout of each SDK joint, {n} poses held 6 frames ==")
+    for name in SETS:
+        s = Solver(name, filters=build_filters("none"))
+        local, root = fidelity.uniform_poses(s, n, np.random.default_rng(6), elbows="hinge")
+        base, dirs0 = fidelity.pose_errors(s, local, root, hold=6)
+        worst = 0.0
+        for k in range(len(s.joint_set)):
+            _, dirs = fidelity.pose_errors(s, local, root, hold=6, drop=(3, k))
+            cos = np.sum(dirs[:, 3] * dirs0[:, 3], axis=-1)
+            worst = max(worst, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()))
+        print(f"{name:10s} largest bone change in the dropped frame: {worst:.2f} degrees")
+
+
+def speed(frames: int) -> None:
+    print(f"\n== solve_batch speed, default chain, {frames} frames of uniform poses (frames/s) ==")
+    for engine in ("c", "python"):
+        row = []
+        for limits in (CLAMP_ONLY, None):
+            s = Solver("nite2", limits=limits, engine=engine)
+            local, root = fidelity.uniform_poses(s, frames, np.random.default_rng(7))
+            truth = fidelity.SL_SKELETON.forward_kinematics(local, root)[0]
+            sdk = s.joint_set.from_sl(truth, s.mirror)
+            best = np.inf
+            for _ in range(3):
+                t0 = time.perf_counter()
+                s.solve_batch(sdk)
+                best = min(best, time.perf_counter() - t0)
+            row.append(frames / best)
+        print(
+            f"{engine:7s} clamp-only {row[0]:9.0f}  twist-first {row[1]:9.0f}"
+            f"  ratio {row[0] / row[1]:.2f}x"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer poses")
+    args = parser.parse_args()
+    n = 100 if args.quick else 300
+    noise_free(n)
+    held_noise(n)
+    dropouts(30 if args.quick else 100)
+    speed(1000 if args.quick else 3000)
+
+
+if __name__ == "__main__":
+    main()

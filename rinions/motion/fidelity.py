@@ -1,0 +1,90 @@
+"""Fidelity harness (issue 12): poses uniform in the limit boxes, scored bone by bone.
+
+Independent of the solver's rules: ground truth on the SL default skeleton, forward
+kinematics, the joint set's sensor coordinates, the default chain, forward kinematics as the
+viewer composes, and the angle between true and solved directions of the bones between the
+19 viewer joints. Used by tests/test_fidelity.py and benchmarks/bench_fidelity.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rinions.formats import JOINT
+from rinions.motion import ground_truth as gt
+from rinions.motion.skeleton import SL_SKELETON
+
+#: The 19 joints the viewer applies (spec: the SL joints with a rotation in the viewer).
+VIEWER_JOINTS: tuple[str, ...] = (
+    "mPelvis", "mTorso", "mChest", "mNeck", "mHead", "mCollarLeft", "mShoulderLeft",
+    "mElbowLeft", "mWristLeft", "mCollarRight", "mShoulderRight", "mElbowRight",
+    "mWristRight", "mHipLeft", "mKneeLeft", "mAnkleLeft", "mHipRight", "mKneeRight",
+    "mAnkleRight",
+)  # fmt: skip
+
+_ELBOWS = (JOINT["mElbowLeft"], JOINT["mElbowRight"])
+
+
+def viewer_bones(measured: np.ndarray) -> np.ndarray:
+    """(K, 2) bones between measured viewer joints (each to its nearest measured ancestor)."""
+    mask = np.zeros_like(measured)
+    mask[[JOINT[n] for n in VIEWER_JOINTS]] = True
+    return gt.compared_bones(measured & mask)
+
+
+def uniform_poses(
+    solver: object, n: int, rng: np.random.Generator, *, elbows: str = "free"
+) -> tuple[np.ndarray, np.ndarray]:
+    """n poses uniform in the full limit boxes of the joints the solver rotates.
+
+    elbows: "free" (all three elbow angles across the box) or "hinge" (flexion and forearm
+    twist only). Turns about bones positions cannot show are kept: they move no bone.
+    """
+    rotated = {SL_SKELETON.names[j] for j in solver.rotated_joints}  # type: ignore[attr-defined]
+    joints = tuple(name for name in gt.RANDOM_JOINTS if name in rotated)
+    angles = gt.random_angles(n, rng, joints=joints, scale=1.0, twist=True)
+    limits = gt.DEFAULT_LIMITS
+    for j in _ELBOWS:
+        if elbows == "free" and SL_SKELETON.names[j] in joints:
+            lo, hi = np.degrees(limits.low[j, 0]), np.degrees(limits.high[j, 0])
+            angles[:, j, 0] = rng.uniform(lo, hi, size=n)
+    root = np.tile([0.0, 0.0, gt.REST_HEIGHT], (n, 1))
+    return gt.euler_to_local(angles), root
+
+
+def pose_errors(
+    solver: object,
+    local: np.ndarray,
+    root: np.ndarray,
+    *,
+    hold: int = 1,
+    noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+    drop: tuple[int, int] | None = None,
+    fps: float = 30.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each pose held ``hold`` frames through ``solve_batch``: errors (P, hold, K) degrees
+    and solved viewer-bone directions (P, hold, K, 3). drop=(frame, sdk index) zeroes the
+    confidence of one SDK joint in that frame of every held pose."""
+    js = solver.joint_set  # type: ignore[attr-defined]
+    truth, _ = SL_SKELETON.forward_kinematics(local, root)
+    sdk = np.repeat(js.from_sl(truth, solver.mirror), hold, axis=0)  # type: ignore[attr-defined]
+    if noise:
+        rng = rng or np.random.default_rng(0)
+        sdk = sdk + rng.normal(0.0, noise / js.scale, sdk.shape)
+    conf = np.ones(sdk.shape[:2])
+    if drop is not None:
+        conf.reshape(len(local), hold, -1)[:, drop[0], drop[1]] = 0.0
+    rotations, _, _ = solver.solve_batch(sdk, conf, fps=fps)  # type: ignore[attr-defined]
+    solved, _ = SL_SKELETON.forward_kinematics(rotations, np.repeat(root, hold, axis=0))
+    bones = viewer_bones(js.measured_mask())
+    truth = np.repeat(truth, hold, axis=0)
+    err = gt.direction_errors(truth, solved, bones).reshape(len(local), hold, -1)
+    dirs = gt.bone_directions(solved, bones).reshape(len(local), hold, -1, 3)
+    return err, dirs
+
+
+def summary(errors: np.ndarray) -> tuple[float, float, float]:
+    """(mean, p95, max) in degrees."""
+    e = np.asarray(errors).ravel()
+    return float(e.mean()), float(np.percentile(e, 95)), float(e.max())
