@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from rinions.motion import fidelity
+from rinions.motion import ground_truth as gt
 from rinions.motion.filters import build_filters
 from rinions.motion.limits import DEFAULT_LIMITS, JointLimits
 from rinions.motion.solver import Solver
@@ -71,25 +72,31 @@ def dropouts(n: int) -> None:
         print(f"{name:10s} largest bone change in the dropped frame: {worst:.2f} degrees")
 
 
+def _fps(solver: Solver, sdk: np.ndarray) -> float:
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        solver.solve_batch(sdk)
+        best = min(best, time.perf_counter() - t0)
+    return len(sdk) / best
+
+
 def speed(frames: int) -> None:
-    print(f"\n== solve_batch speed, default chain, {frames} frames of uniform poses (frames/s) ==")
-    for engine in ("c", "python"):
-        row = []
-        for limits in (CLAMP_ONLY, None):
-            s = Solver("nite2", limits=limits, engine=engine)
-            local, root = fidelity.uniform_poses(s, frames, np.random.default_rng(7))
-            truth = fidelity.SL_SKELETON.forward_kinematics(local, root)[0]
-            sdk = s.joint_set.from_sl(truth, s.mirror)
-            best = np.inf
-            for _ in range(3):
-                t0 = time.perf_counter()
-                s.solve_batch(sdk)
-                best = min(best, time.perf_counter() - t0)
-            row.append(frames / best)
-        print(
-            f"{engine:7s} clamp-only {row[0]:9.0f}  twist-first {row[1]:9.0f}"
-            f"  ratio {row[0] / row[1]:.2f}x"
-        )
+    print(f"\n== solve_batch speed, default chain, NiTE2, {frames} frames (frames/s, best of 3):"
+          " the spec box clamp alone (today's rule) against twist first, one run ==")  # fmt: skip
+    js = Solver("nite2").joint_set
+    walk, walk_root = gt.procedural_motion("walking", np.arange(frames) / 30.0)
+    inputs = {"walking (bench_solver)": (walk, walk_root)}
+    inputs["uniform in the boxes"] = fidelity.uniform_poses(
+        Solver("nite2"), frames, np.random.default_rng(7)
+    )
+    for label, (local, root) in inputs.items():
+        sdk = js.from_sl(fidelity.SL_SKELETON.forward_kinematics(local, root)[0], True)
+        for engine in ("c", "python"):
+            old = _fps(Solver("nite2", limits=CLAMP_ONLY, engine=engine), sdk)
+            new = _fps(Solver("nite2", engine=engine), sdk)
+            print(f"{label:24s} {engine:7s} clamp only {old:9.0f}  twist first {new:9.0f}"
+                  f"  slowdown {old / new:.2f}x")  # fmt: skip
 
 
 def main() -> None:

@@ -55,3 +55,17 @@ def test_engines_agree_on_the_twist_first_limits() -> None:
         out.append(solver.solve_batch(solver.joint_set.from_sl(truth, solver.mirror))[0])
     dot = np.abs(np.sum(out[0] * out[1], axis=-1))
     assert np.all(dot > 1 - 1e-9)
+
+
+@pytest.mark.skipif(len(ENGINES) < 2, reason="C solver not built")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_c_twist_first_matches_python_on_any_rotations(seed: int) -> None:
+    from rinions.motion.solver_native import NativeLimits
+
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(400, 34, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    a = DEFAULT_LIMITS.apply(q)
+    b = NativeLimits.like(DEFAULT_LIMITS).apply(q)
+    dot = np.abs(np.sum(a * b, axis=-1))
+    assert np.mean(dot > 1 - 1e-9) == 1.0, np.mean(dot > 1 - 1e-9)

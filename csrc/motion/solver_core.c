@@ -401,6 +401,175 @@ void rn_limit_rotations(int frames, double *rotations,
     }
 }
 
+/* ------------------------------------------------------------------ twist first */
+/* rinions/motion/twist_limits.py, rule by rule: turn a joint about its own bone (children
+ * counter-turned) before the box clamp, first candidate within tol of the least violation. */
+
+static void tf_axis_angle(const double *axis, double angle, double *out) {
+    double n = sqrt(dot3(axis, axis));
+    if (n <= EPS) { qset(out, Q_IDENTITY); return; }
+    double s = sin(0.5 * angle) / n;
+    out[0] = axis[0] * s; out[1] = axis[1] * s; out[2] = axis[2] * s; out[3] = cos(0.5 * angle);
+}
+
+static double turned_angle(double e, double middle) {
+    return e - 2.0 * PI * nearbyint((e - middle) / (2.0 * PI));
+}
+
+static double box_violation(const double *q, const int32_t *order, const double *lo,
+                            const double *hi) {
+    double e[2][3], best = 0.0;
+    euler_pair(q, order, e[0], e[1]);
+    for (int s = 0; s < 2; s++) {
+        double v = 0.0;
+        for (int n = 0; n < 3; n++) {
+            double t = turned_angle(e[s][n], 0.5 * (lo[n] + hi[n]));
+            v += fmax(lo[n] - t, 0.0) + fmax(t - hi[n], 0.0);
+        }
+        if (s == 0 || v < best) best = v;
+    }
+    return best;
+}
+
+static double twist_angle(const double *q, const double *axis) {
+    return wrap(2.0 * atan2(dot3(q, axis), q[3]));
+}
+
+static void euler_turns(const double *q, const int32_t *order, const double *lo,
+                        const double *hi, const double *axis, double *out) {
+    double e[2][3];
+    double sign = axis[order[0]] >= 0 ? 1.0 : -1.0;
+    euler_pair(q, order, e[0], e[1]);
+    for (int s = 0; s < 2; s++) {
+        double first = turned_angle(e[s][0], 0.5 * (lo[0] + hi[0]));
+        out[s] = sign * (clampd(first, lo[0], hi[0]) - first);
+    }
+}
+
+static void turned(const double *q, const double *axis, double phi, double *out) {
+    double t[4];
+    tf_axis_angle(axis, phi, t);
+    qmul(q, t, out);
+}
+
+static double child_violation(const double *qc, const int32_t *order, const double *lo,
+                              const double *hi, const double *axis) {
+    double turns[3], cand[4];
+    turns[0] = -twist_angle(qc, axis);
+    euler_turns(qc, order, lo, hi, axis, turns + 1);
+    double best = box_violation(qc, order, lo, hi);
+    for (int n = 0; n < 3; n++) {
+        turned(qc, axis, turns[n], cand);
+        best = fmin(best, box_violation(cand, order, lo, hi));
+    }
+    return best;
+}
+
+static void hinge_turns(const double *qc, const double *a, const double *ac, const double *h,
+                        double *out) {
+    double d[3], ad_cross[3];
+    qrotate(qc, ac, d);
+    double ad = dot3(d, a), ha = dot3(h, a);
+    double big_a = dot3(d, h) - ad * ha;
+    cross3(a, d, ad_cross);
+    double big_b = -dot3(ad_cross, h);
+    double c = ad * ha;
+    double r = hypot(big_a, big_b);
+    double base = atan2(big_b, big_a);
+    double off = acos(clampd(-c / fmax(r, 1e-12), -1.0, 1.0));
+    out[0] = wrap(base + off);
+    out[1] = wrap(base - off);
+}
+
+#define TWIST_MAX_CANDIDATES 128
+
+static double twist_score(const double *rot, int j, int c, const double *phi_q,
+                          const double *cand, const int32_t *orders, const double *lo_j,
+                          const double *hi_j, const double *lo_c, const double *hi_c,
+                          const double *axis_c) {
+    double score = box_violation(cand, orders + 3 * j, lo_j, hi_j);
+    if (c >= 0) {
+        double inv[4], qc[4];
+        qconj(phi_q, inv);
+        qmul(inv, rot + c * 4, qc);
+        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c);
+    }
+    return score;
+}
+
+void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
+                     const int32_t *orders, const double *low, const double *high,
+                     int n_joints, const int32_t *joints, const double *axes,
+                     const int32_t *primary, const double *hinge, const int32_t *parents,
+                     int n_grid, const double *grid, double tol, double inside_tol) {
+    for (int f = 0; f < frames; f++) {
+        double *rot = rotations + (size_t)f * NJ * 4;
+        for (int n = 0; n < n_joints; n++) {
+            int j = joints[n], c = primary[j];
+            if (c >= 0 && !enabled[c]) c = -1;
+            const double *a = axes + 3 * j;
+            double lo_j[3], hi_j[3], lo_c[3] = {0}, hi_c[3] = {0};
+            for (int k = 0; k < 3; k++) {
+                lo_j[k] = low[3 * j + orders[3 * j + k]];
+                hi_j[k] = high[3 * j + orders[3 * j + k]];
+                if (c >= 0) {
+                    lo_c[k] = low[3 * c + orders[3 * c + k]];
+                    hi_c[k] = high[3 * c + orders[3 * c + k]];
+                }
+            }
+            double *q = rot + j * 4;
+            /* The skip test of the reference, cheapest terms first: the child's turned
+             * candidates are only needed when the child as given is not inside. */
+            double score0 = box_violation(q, orders + 3 * j, lo_j, hi_j);
+            if (score0 <= inside_tol && c >= 0) {
+                double given = box_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c);
+                if (score0 + given > inside_tol)
+                    score0 += child_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c, axes + 3 * c);
+            }
+            if (!(score0 > inside_tol)) continue;
+            double phi[TWIST_MAX_CANDIDATES], score[TWIST_MAX_CANDIDATES];
+            int m = 0;
+            phi[m++] = 0.0;
+            const double *h = c >= 0 ? hinge + 3 * c : NULL;
+            if (h && (h[0] != 0.0 || h[1] != 0.0 || h[2] != 0.0)) {
+                hinge_turns(rot + c * 4, a, axes + 3 * c, h, phi + m);
+                m += 2;
+            }
+            euler_turns(q, orders + 3 * j, lo_j, hi_j, a, phi + m);
+            m += 2;
+            phi[m++] = -twist_angle(q, a);
+            for (int g = 0; g < n_grid && m < TWIST_MAX_CANDIDATES; g++) phi[m++] = grid[g];
+            double least = INFINITY;
+            int inside = -1;
+            for (int k = 0; k < m; k++) {
+                double t[4], cand[4];
+                tf_axis_angle(a, phi[k], t);
+                qmul(q, t, cand);
+                score[k] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
+                                       c >= 0 ? axes + 3 * c : a);
+                if (score[k] < least) least = score[k];
+                if (score[k] <= inside_tol) { inside = k; break; } /* the first inside wins */
+            }
+            int pick = inside;
+            if (pick < 0) {
+                pick = 0;
+                while (pick < m - 1 && !(score[pick] <= least + tol)) pick++;
+            }
+            double t[4], cand[4], back[4];
+            tf_axis_angle(a, phi[pick], t);
+            qmul(q, t, cand);
+            qset(q, cand);
+            tf_axis_angle(a, -phi[pick], back);
+            for (int k = 0; k < NJ; k++) {
+                if (parents[k] != j || !enabled[k]) continue;
+                double moved[4];
+                qmul(back, rot + k * 4, moved);
+                qset(rot + k * 4, moved);
+            }
+        }
+    }
+}
+
 /* ------------------------------------------------------------------------ One Euro */
 
 static double euro_alpha(double cutoff, double dt) {

@@ -37,6 +37,15 @@ int rn_solve_poses(int frames, const double *positions, const uint8_t *valid,
 void rn_limit_rotations(int frames, double *rotations,
                         const uint8_t *enabled, const int32_t *orders,
                         const double *low, const double *high, double keep_tol);
+/* Twist first (rinions/motion/twist_limits.py) over `frames` frames of (34, 4) rotations in
+ * place: joints (n_joints) in skeleton order, axes (34, 3) bone axes, primary (34) child or -1,
+ * hinge (34, 3) hinge axes (0: none), parents (34), grid (n_grid) turns in radians;
+ * tol: equally good candidates, inside_tol: violation that counts as inside. */
+void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
+                     const int32_t *orders, const double *low, const double *high,
+                     int n_joints, const int32_t *joints, const double *axes,
+                     const int32_t *primary, const double *hinge, const int32_t *parents,
+                     int n_grid, const double *grid, double tol, double inside_tol);
 
 /* One Euro filter (rinions.motion.filters.OneEuro, least-squares speed form) over `frames`
  * frames of (34, 3) positions in place. valid (F, 34); times (F). State kept by the caller:

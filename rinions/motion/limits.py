@@ -7,8 +7,13 @@ rotation if either already lies in the box, otherwise clamp both and keep the cl
 rotation closer to the original. Two of the original's bugs are fixed: the file is really
 applied (9.2.2) and the closer candidate is chosen by the true rotation angle (9.2.4).
 
+Before the clamp, ``twist_first`` (default on, issue 12) turns each joint about its own
+bone into its box where a turn can (``twist_limits``): positions do not show that turn, so
+the clamp then only moves a bone whose direction is out of reach. The boxes and orders are
+unchanged, so ``joint_restriction.txt`` files keep their meaning.
+
 This module is the pure-Python reference and never calls C; ``solver_native.NativeLimits``
-is the same ``JointLimits`` clamped by ``rn_limit_rotations``.
+is the same ``JointLimits`` run by ``rn_twist_limits`` and ``rn_limit_rotations``.
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ import numpy as np
 
 from rinions import _native
 from rinions.formats import JOINT, JOINT_COUNT
+from rinions.motion import twist_limits as twist
 from rinions.motion.filters import BoneLengthCheck, OneEuro
 from rinions.motion.frame_steps import FrameSteps
 from rinions.motion.jointsets import JointSet
@@ -379,7 +380,7 @@ class NativeBoneLengthCheck(BoneLengthCheck):
 
 @dataclass(frozen=True, eq=False)
 class NativeLimits(JointLimits):
-    """``JointLimits`` whose ``apply`` clamps with ``rn_limit_rotations``."""
+    """``JointLimits`` whose ``apply`` runs ``rn_twist_limits`` then ``rn_limit_rotations``."""
 
     def __post_init__(self) -> None:
         ffi, lib = _kernel()
@@ -391,8 +392,22 @@ class NativeLimits(JointLimits):
         )
         kinds = ("uint8_t[]", "int32_t[]", "double[]", "double[]")
         args = tuple(ffi.from_buffer(k, a) for k, a in zip(kinds, tables))
+        rules = twist.TwistFirst(self.low, self.high, self.enabled, JOINT_EULER_ORDERS)
+        twist_tables = (
+            np.array(rules.joints, dtype=np.int32),
+            np.ascontiguousarray(twist.AXES, dtype=float),
+            np.ascontiguousarray(twist.PRIMARY, dtype=np.int32),
+            np.ascontiguousarray(twist.HINGE_AXES, dtype=float),
+            np.ascontiguousarray(twist.PARENTS, dtype=np.int32),
+            np.ascontiguousarray(rules.grid, dtype=float),
+        )
+        twist_kinds = ("int32_t[]", "double[]", "int32_t[]", "double[]", "int32_t[]", "double[]")
+        twist_ptrs = [ffi.from_buffer(k, a) for k, a in zip(twist_kinds, twist_tables)]
+        twist_args = (len(rules.joints), *twist_ptrs[:5], len(rules.grid), twist_ptrs[5])
+        tables = tables + twist_tables
         for name, value in (("_ffi", ffi), ("_lib", lib), ("_tables", tables), ("_args", args),
-                            ("_out_ptr", _Pointer(ffi, "double[]"))):  # fmt: skip
+                            ("_out_ptr", _Pointer(ffi, "double[]")),
+                            ("_twist_args", twist_args)):  # fmt: skip
             object.__setattr__(self, name, value)
 
     @classmethod
@@ -406,16 +421,13 @@ class NativeLimits(JointLimits):
             out = rotations.copy()
         elif out is not rotations:
             out[...] = rotations
-        if self.twist_first:  # no C twin yet: the Python reference step, then the C clamp
-            from rinions.motion.twist_limits import TwistFirst
-
-            flat = out.reshape(-1, JOINT_COUNT, 4)
-            TwistFirst(self.low, self.high, self.enabled, JOINT_EULER_ORDERS).apply(flat)
-            out[...] = flat.reshape(out.shape)
         data = out if _contiguous(out) else np.ascontiguousarray(out)
         frames = data.size // (JOINT_COUNT * 4)
         # One frame (the live path) reuses its pointer; a recording is not kept alive.
         ptr = self._out_ptr(data) if frames == 1 else self._ffi.from_buffer("double[]", data)
+        if self.twist_first:
+            tols = (twist.TOL, twist.INSIDE)
+            self._lib.rn_twist_limits(frames, ptr, *self._args, *self._twist_args, *tols)
         self._lib.rn_limit_rotations(frames, ptr, *self._args, KEEP_TOL)
         if data is not out:
             out[...] = data

@@ -24,7 +24,10 @@ from rinions.motion.plan import HINGES, PRIMARY_CHILD
 from rinions.motion.skeleton import SL_SKELETON
 
 STEPS = 36  #: grid turns: +-5, +-10 ... +-175 and 180 degrees
-TOL = 1e-9  #: radians of box violation that still count as inside
+TOL = 1e-9  #: radians of violation within which two candidates are equally good
+#: Radians of violation that still count as inside: the search stops there and the box
+#: clamp after it removes the rest (a hinge axis is not quite square to its rest bone).
+INSIDE = 1e-2
 
 
 def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -123,7 +126,7 @@ class TwistFirst:
             score0 = violation(rot[:, j], order, lo, hi)
             if has_child:
                 score0 = score0 + self._child_violation(rot[:, c], c)
-            todo = np.flatnonzero(score0 > TOL)
+            todo = np.flatnonzero(score0 > INSIDE)
             if todo.size == 0:
                 continue
             q = rot[todo, j]
@@ -140,9 +143,11 @@ class TwistFirst:
             if has_child:
                 qc = quat.multiply(quat.conjugate(turn), rot[todo, c][:, None])
                 score = score + self._child_violation(qc, c)
-            # First candidate within TOL of the least violation (0 when one is inside): a turn
+            # The first inside; with none, the first within TOL of the least violation: a turn
             # that gains nothing leaves the rotation alone, and rounding never picks.
-            pick = np.argmax(score <= score.min(axis=1, keepdims=True) + TOL, axis=1)
+            inside = score <= INSIDE
+            near = np.argmax(score <= score.min(axis=1, keepdims=True) + TOL, axis=1)
+            pick = np.where(inside.any(axis=1), np.argmax(inside, axis=1), near)
             chosen = phi[np.arange(todo.size), pick]
             rot[todo, j] = cand[np.arange(todo.size), pick]
             back = quat.from_axis_angle(a, -chosen)
