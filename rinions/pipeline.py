@@ -78,6 +78,8 @@ def driver_options(cls: type[Driver], cfg: RunConfig) -> dict[str, Any]:
     for plugins that name it so. A live run loops a file unless ``loop=false`` is given.
     """
     options = dict(cfg.driver_option)
+    if "mirror" in cls.options:  # one setting for the SDK switch and the solver (issue 12)
+        options.setdefault("mirror", cfg.mirror)
     if cls.kind == FILE and "loop" in cls.options:
         options.setdefault("loop", True)
     if cfg.input is not None:

@@ -69,3 +69,14 @@ def test_c_twist_first_matches_python_on_any_rotations(seed: int) -> None:
     b = NativeLimits.like(DEFAULT_LIMITS).apply(q)
     dot = np.abs(np.sum(a * b, axis=-1))
     assert np.mean(dot > 1 - 1e-9) == 1.0, np.mean(dot > 1 - 1e-9)
+
+
+@pytest.mark.parametrize("mirror", [True, False])
+def test_the_mirror_setting_reaches_the_driver_switch(mirror: bool) -> None:
+    from rinions import config, pipeline
+    from rinions.drivers.synthetic import SyntheticDriver
+
+    cfg = config.load({"mirror": mirror, "driver": "synthetic"}, environ={}).config
+    options = pipeline.driver_options(SyntheticDriver, cfg)
+    assert options["mirror"] is mirror
+    assert SyntheticDriver(**options).mirror is mirror
