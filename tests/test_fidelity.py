@@ -80,3 +80,12 @@ def test_the_mirror_setting_reaches_the_driver_switch(mirror: bool) -> None:
     options = pipeline.driver_options(SyntheticDriver, cfg)
     assert options["mirror"] is mirror
     assert SyntheticDriver(**options).mirror is mirror
+
+
+@pytest.mark.parametrize("mirror", [True, False])
+def test_both_mirror_settings_keep_the_pose(mirror: bool) -> None:
+    """Sensor data made in the solver's mirror setting comes back as the pose itself."""
+    solver = Solver("nite2", mirror=mirror, filters=build_filters("none"))
+    local, root = fidelity.uniform_poses(solver, 200, np.random.default_rng(8))
+    mean, p95, worst = fidelity.summary(fidelity.pose_errors(solver, local, root)[0])
+    assert mean < 0.3 and p95 < 1.0 and worst < 5.0, (mean, p95, worst)
