@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from test_e2e import (
@@ -62,6 +63,11 @@ def test_a_client_behind_the_proxy_and_a_direct_one_see_each_other(tmp_path, shm
                 return now is not None and now["rotations"] != before
 
             wait_for(moved, 10, f"{other} moving in {prefix}", logs)
+        # let the two stream through the proxy for a while: >100 datagrams each way at 30 fps
+        streamed_until = time.monotonic() + 5.0
+        while time.monotonic() < streamed_until:
+            assert run_a.poll() is None and run_b.poll() is None, "a client stopped"
+            time.sleep(0.2)
     finally:
         for proc in reversed(procs):
             stop(proc)
