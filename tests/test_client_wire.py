@@ -61,7 +61,7 @@ def _start_expecting(relay, shm_prefix, error, **changes):
         (Reply.FORBIDDEN, Reply.OK, "FORBIDDEN"),
         (Reply.NG, Reply.OK, "no free data port"),
         (Reply.ERROR, Reply.OK, "login port"),
-        (Reply.OK, Reply.REGIST_DUPLI, "already registered"),
+        (Reply.OK, Reply.REGIST_DUPLI, "is taken"),
     ],
 )
 def test_every_refusal_becomes_a_clear_error(relay, shm_prefix, login, regist, words):

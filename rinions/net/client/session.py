@@ -60,8 +60,8 @@ def refusal_message(code: int, *, stage: str, group: str, uuid: str, where: str)
         return f"relay {where} has no free data port for a new group (NG); try again later"
     if code == Reply.REGIST_DUPLI:
         return (
-            f"animation UUID {uuid} is already registered in group {group!r} (REGIST_DUPLI): "
-            "another client uses it; choose another UUID"
+            f"animation UUID {uuid} is taken in group {group!r} (REGIST_DUPLI even after "
+            "logging our old registration out): another client uses it; choose another UUID"
         )
     if code == Reply.ERROR:
         return f"relay {where} answered {stage} with ERROR: is this its login port?"
@@ -82,8 +82,10 @@ def join(
 ) -> Session:
     """LOGIN to ``host:port`` for ``group``, then REGIST ``uuid``; returns the session.
 
-    ``previous`` is the session being resumed: if the relay still knows us (same key and
-    data port), its REGIST_DUPLI answer means "still registered" rather than a clash.
+    A REGIST_DUPLI answer may be our own stale registration (``previous``, the session
+    being resumed, or a REGIST whose answer was lost) or a squatter: we LOGOUT our old
+    registration and REGIST once more; a second DUPLI is a RelayRefused ("taken"), never
+    "joined", so a squatter cannot leave us silently unregistered.
     Raises RelayRefused or RelayUnreachable; setting ``cancel`` ends the wait early
     (RelayUnreachable).
     """
@@ -114,18 +116,37 @@ def join(
             f"relay {where} gave data port {header.port} but did not answer REGIST "
             f"within {reply_timeout:g} s"
         )
-    reg, resent = answer
+    reg, _ = answer
     resumed = previous is not None and previous.key == key and previous.data_addr == data_addr
-    ok = reg.reply in (Reply.OK, Reply.REGIST_ALRDY)
-    if reg.reply == Reply.REGIST_DUPLI and (resumed or resent):
-        # our own earlier REGIST got through (its answer was lost) or we never left
-        log.info("relay %s still has %s registered; continuing", where, uuid)
-        ok = True
-    if not ok:
+    if reg.reply == Reply.REGIST_DUPLI:
+        # ambiguous: our own stale entry (an old socket, a lost answer) or a squatter. Log
+        # our previous registration out and ask once more; DUPLI then means "taken".
+        stale_ports = {reg.port, sock.getsockname()[1]}
+        if resumed and previous is not None:
+            stale_ports.add(previous.nat_port)
+        for stale in sorted(p for p in stale_ports if p):
+            _send(sock, protocol.logout(key, uuid, stale), data_addr)
+        log.info("relay %s answered REGIST_DUPLI for %s; logged out, asking again", where, uuid)
+        answer = _request(
+            sock, protocol.regist(key, uuid), data_addr, Command.REGIST, key, reply_timeout, cancel
+        )
+        if answer is None:
+            raise RelayUnreachable(
+                f"relay {where} did not answer the second REGIST within {reply_timeout:g} s"
+            )
+        reg, _ = answer
+    if reg.reply not in (Reply.OK, Reply.REGIST_ALRDY):
         message = refusal_message(reg.reply, stage="REGIST", group=group, uuid=uuid, where=where)
         raise RelayRefused(message, reg.reply)
     nat_port = reg.port or (previous.nat_port if resumed and previous else sock.getsockname()[1])
     return Session(login_addr, data_addr, key, nat_port, time.monotonic())
+
+
+def _send(sock: socket.socket, datagram: bytes, to: Address) -> None:
+    try:
+        sock.sendto(datagram, to)
+    except OSError as exc:
+        log.debug("sending to %s failed: %s", to, exc)
 
 
 def _request(
