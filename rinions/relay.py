@@ -239,6 +239,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-file", help="hosts allow list (Hosts_Allow_File)")
     parser.add_argument("--max-registrants", type=int, help="members per group (default 64)")
     parser.add_argument(
+        "--pending-timeout", type=float, metavar="SECONDS",
+        help="close a group nobody REGISTered into after this long (default 4)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-groups-per-source", type=int, metavar="N",
+        help="groups one source address may have opened at once (default 8)",
+    )  # fmt: skip
+    parser.add_argument(
         "-l", "--log-file", nargs="?", const="", metavar="FILE",
         help="event log file (default <Temp_File_Dir>/anm_server.log)",
     )  # fmt: skip
@@ -277,6 +285,7 @@ def config_from_args(args: argparse.Namespace) -> RelayConfig:
         ("max_port", "max_data_port"), ("max_idle_time", "max_idle_time"),
         ("registrant_timeout", "registrant_timeout"), ("allow_file", "hosts_allow_file"),
         ("max_registrants", "max_registrants"), ("data_log", "datalog_dir"),
+        ("pending_timeout", "pending_timeout"), ("max_groups_per_source", "max_groups_per_source"),
     ):  # fmt: skip
         value = getattr(args, option, None)
         if value is not None:

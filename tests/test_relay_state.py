@@ -253,7 +253,7 @@ def test_expiry_by_time_announced_with_server_delete():
 
 
 def test_idle_empty_group_closed_and_port_reused():
-    w = World(min_data_port=9001, max_data_port=9001, max_idle_time=300)
+    w = World(min_data_port=9001, max_data_port=9001, max_idle_time=300, pending_timeout=1e6)
     first = w.login()
     transport = w.ports[first.port]
     w.core.housekeeping(w.now + 299)

@@ -51,6 +51,15 @@ class RelayConfig:
     datalog_dir: str | None = None  #: the original's ``-ld``
     housekeeping_interval: float = 1.0  #: seconds between expiry/idle checks
     reply_rate: float = 200.0  #: FORBIDDEN/ERROR/NG replies per second at most (9.3.7)
+    #: Login budgets (issue 13): a group nobody has REGISTered into is "pending"; it is
+    #: closed after ``pending_timeout`` s (original clients REGIST 0.5 s after LOGIN), at
+    #: most ``max_pending_groups`` exist (None: as many as data ports), at most
+    #: ``max_pending_per_prefix`` come from one /24, and one source address keeps at most
+    #: ``max_groups_per_source`` groups it opened (pending or not) alive.
+    pending_timeout: float = 4.0
+    max_pending_groups: int | None = None
+    max_pending_per_prefix: int = 16
+    max_groups_per_source: int = 8
 
     def __post_init__(self) -> None:
         if not 0 <= self.login_port <= 0xFFFF:
@@ -78,6 +87,21 @@ class RelayConfig:
         if self.max_registrants < 1:
             raise ConfigError(f"--max-registrants {self.max_registrants}: a group needs room "
                               "for at least 1 member")  # fmt: skip
+        if self.pending_timeout <= 0:
+            raise ConfigError(f"--pending-timeout {self.pending_timeout:g}: give seconds above 0")
+        budgets = (self.max_pending_per_prefix, self.max_groups_per_source)
+        if min(budgets) < 1 or (self.max_pending_groups or 1) < 1:
+            raise ConfigError(
+                "max_pending_groups / max_pending_per_prefix / max_groups_per_source "
+                "(--max-groups-per-source): give at least 1"
+            )
+
+    @property
+    def pending_cap(self) -> int:
+        """Pending groups allowed at once: the setting, or every data port."""
+        if self.max_pending_groups is not None:
+            return self.max_pending_groups
+        return self.max_data_port - self.min_data_port + 1
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> RelayConfig:

@@ -116,8 +116,11 @@ class Group:
         config: RelayConfig,
         now: float,
         datalog: DataLogSink | None = None,
+        opener: int = 0,
     ) -> None:
         self.name = name
+        self.opener = opener  #: host-order IPv4 of the LOGIN that opened it (budgets)
+        self.pending = True  #: nobody has REGISTered yet (closed after pending_timeout)
         self.key = key
         self.port = port
         self.transport = transport
@@ -248,6 +251,7 @@ class Group:
             member = Registrant(ip, sport, uuid_field, int_to_ip(ip))
             self._add(member, now)
             code = Reply.OK
+            self.pending = False
             self.stats.registrations += 1
             log.info(
                 "regist group=%s uuid=%s from=%s:%d members=%d",
@@ -374,7 +378,13 @@ class RelayCore:
             return self._refuse(data, Reply.ERROR, now)
         nul = name_field.find(b"\0")
         name = name_field if nul < 0 else name_field[:nul]
-        group = self.groups.get(name) or self._open_group(name, ip, now)
+        group = self.groups.get(name)
+        if group is None:
+            refusal = self._make_room(ip, now)
+            if refusal is not None:
+                self.drop(refusal, ip, now)
+                return self._refuse(data, Reply.NG, now)
+            group = self._open_group(name, ip, now)
         if group is None:
             self.drop("no_free_port", ip, now)
             return self._refuse(data, Reply.NG, now)
@@ -393,6 +403,33 @@ class RelayCore:
             return None
         return self._count(protocol.patch_reply(data, code))
 
+    def _make_room(self, ip: int, now: float) -> str | None:
+        """Login budgets before a new group opens: a drop reason to refuse with, or None.
+        At the pending cap (or with every port taken) the oldest pending group of the /24
+        with the most pending groups, if more than the newcomer's, is closed: a flood can
+        only push out its own kind, never starve a newcomer."""
+        config = self.config
+        opened_here = sum(1 for g in self.groups.values() if g.opener == ip)
+        if opened_here >= config.max_groups_per_source:
+            return "source_budget"
+        pending = [g for g in self.groups.values() if g.pending]
+        by_prefix: dict[int, list[Group]] = {}
+        for g in pending:
+            by_prefix.setdefault(g.opener >> 8, []).append(g)
+        mine = len(by_prefix.get(ip >> 8, ()))
+        if mine >= config.max_pending_per_prefix:
+            return "source_budget"
+        ports = config.max_data_port - config.min_data_port + 1
+        if len(pending) < config.pending_cap and len(self.by_port) < ports:
+            return None
+        heaviest = max(by_prefix.values(), key=len, default=[])
+        if len(heaviest) <= mine:
+            return "no_free_port" if len(self.by_port) >= ports else "source_budget"
+        victim = min(heaviest, key=lambda g: g.created)
+        self.stats.pending_reclaimed += 1
+        self.close_group(victim, "evicted")
+        return None
+
     def _open_group(self, name: bytes, ip: int, now: float) -> Group | None:
         low, high = self.config.min_data_port, self.config.max_data_port
         span = high - low + 1
@@ -405,7 +442,7 @@ class RelayCore:
             if transport is None:
                 continue
             key = new_relay_key().encode("ascii")
-            group = Group(name, key, port, transport, self.config, now, self.datalog)
+            group = Group(name, key, port, transport, self.config, now, self.datalog, ip)
             self.groups[name] = group
             self.by_port[port] = group
             self.stats.groups_opened += 1
@@ -419,7 +456,11 @@ class RelayCore:
             with group.transport.hold():
                 group.expire(now)
                 idle = group.idle(now)
-            if idle:
+                unclaimed = group.pending and now - group.created > self.config.pending_timeout
+            if unclaimed:
+                self.stats.pending_reclaimed += 1
+                self.close_group(group, "unclaimed")
+            elif idle:
                 self.close_group(group, "idle")
 
     def close_group(self, group: Group, why: str = "closed") -> None:

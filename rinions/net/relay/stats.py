@@ -22,6 +22,7 @@ DROP_REASONS: tuple[str, ...] = (
     "bad_prefix",
     "not_login",
     "no_free_port",
+    "source_budget",
     "group_full",
     "oversize",
     "send_failed",
@@ -31,6 +32,7 @@ DROP_REASONS: tuple[str, ...] = (
 _SUMS = (
     "datagrams_in", "bytes_in", "datagrams_out", "bytes_out", "logins",
     "groups_opened", "groups_closed", "registrations", "expired", "replies_suppressed",
+    "pending_reclaimed",
 )  # fmt: skip
 
 
@@ -53,6 +55,7 @@ class Stats:
     registrations: int = 0
     expired: int = 0
     replies_suppressed: int = 0
+    pending_reclaimed: int = 0  #: groups closed unREGISTered (timeout or fair-share eviction)
     drops: Counter = field(default_factory=Counter)
 
     def add(self, other: Stats) -> None:
@@ -75,6 +78,7 @@ class Stats:
             "registrations": self.registrations,
             "expired": self.expired,
             "replies_suppressed": self.replies_suppressed,
+            "pending_reclaimed": self.pending_reclaimed,
             "drops": dict(self.drops),
             "dropped": sum(self.drops.values()),
         }
