@@ -254,6 +254,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "-ld", "--data-log", nargs="?", const=DEFAULT_DATALOG_DIR, metavar="DIR",
         help=f"log TRANSFER_LOG/LOG frames under DIR (default {DEFAULT_DATALOG_DIR})",
     )  # fmt: skip
+    parser.add_argument(
+        "--data-log-max-files", type=int, metavar="N", dest="datalog_max_files",
+        help="files the data log may create per run (default 1000)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--data-log-max-folders", type=int, metavar="N", dest="datalog_max_folders",
+        help="folders the data log may create per run (default 200)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--data-log-max-mb", type=float, metavar="MB", dest="datalog_max_mb",
+        help="megabytes the data log may write per run (default 1024)",
+    )  # fmt: skip
     parser.add_argument("--stats", type=float, metavar="SECONDS", help="print counters every N s")
     parser.add_argument("--pid-file", "-pid", metavar="FILE", help="write the process id here")
     parser.add_argument("-u", "--user", help="drop privileges to this user after binding")
@@ -286,10 +298,13 @@ def config_from_args(args: argparse.Namespace) -> RelayConfig:
         ("registrant_timeout", "registrant_timeout"), ("allow_file", "hosts_allow_file"),
         ("max_registrants", "max_registrants"), ("data_log", "datalog_dir"),
         ("pending_timeout", "pending_timeout"), ("max_groups_per_source", "max_groups_per_source"),
+        ("datalog_max_files", "datalog_max_files"), ("datalog_max_folders", "datalog_max_folders"),
     ):  # fmt: skip
         value = getattr(args, option, None)
         if value is not None:
             overrides[name] = value
+    if getattr(args, "datalog_max_mb", None) is not None:
+        overrides["datalog_max_bytes"] = int(args.datalog_max_mb * (1 << 20))
     if getattr(args, "prefix", None) is not None:
         overrides["group_key_prefix"] = args.prefix.encode("latin-1")
     path = getattr(args, "config", None)

@@ -118,3 +118,18 @@ def test_prefix_masks_match_ipaddress(net, bits, probe):
     assert allow.allows(str(ipaddress.IPv4Address(probe))) == (
         ipaddress.IPv4Address(probe) in network
     )
+
+
+def test_budget_options_reach_the_config(tmp_path):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(
+        ["-f", str(tmp_path / "none.conf"), "--data-log-max-files", "5",
+         "--data-log-max-folders", "3", "--data-log-max-mb", "2", "--pending-timeout", "2.5",
+         "--max-groups-per-source", "4"]
+    )  # fmt: skip
+    (tmp_path / "none.conf").write_text("")
+    cfg = config_from_args(args)
+    assert (cfg.datalog_max_files, cfg.datalog_max_folders) == (5, 3)
+    assert cfg.datalog_max_bytes == 2 << 20
+    assert (cfg.pending_timeout, cfg.max_groups_per_source) == (2.5, 4)

@@ -103,3 +103,34 @@ def test_relay_writes_data_log_for_registrants(tmp_path, engine):
     (path,) = tmp_path.rglob("*.txt")
     assert path.parent == tmp_path / "NSL_TEST" / "alice"
     assert path.read_text().splitlines()[1:3] == ["alice, 127.0.0.1", "42"]
+
+
+def _files_and_folders(root) -> tuple[int, int]:
+    paths = list(root.rglob("*"))
+    return sum(x.is_file() for x in paths), sum(x.is_dir() for x in paths)
+
+
+def test_one_member_cannot_fill_the_disk_with_files_and_folders(tmp_path):
+    dl = DataLog(tmp_path, max_files=50, max_folders=20)
+    for i in range(2000):  # a fresh user name (and folder) per LOG_START, as the flood did
+        dl.handle(b"NSL_G", log_start(b"user%04d" % i), "10.0.0.1")
+        dl.handle(b"NSL_G", log_start(b"same"), "10.0.0.1")  # a new file in one folder
+    dl.close()
+    files, folders = _files_and_folders(tmp_path)
+    assert files <= 50 and folders <= 20
+    assert dl.refused >= 4000 - 50
+
+
+def test_data_log_stops_writing_at_its_byte_budget(tmp_path):
+    dl = DataLog(tmp_path, max_bytes=10_000)
+    dl.handle(b"NSL_G", log_start(b"bob"), "10.0.0.1")
+    for lap in range(1000):
+        dl.handle(b"NSL_G", log_frame(b"bob", lap), "10.0.0.1")
+    dl.close()
+    assert sum(f.stat().st_size for f in tmp_path.rglob("*.txt")) <= 10_000
+    assert dl.refused > 900
+
+
+def test_data_log_defaults_are_bounded(tmp_path):
+    dl = DataLog(tmp_path)
+    assert (dl.max_files, dl.max_folders, dl.max_bytes) == (1000, 200, 1 << 30)

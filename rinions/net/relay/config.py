@@ -60,6 +60,10 @@ class RelayConfig:
     max_pending_groups: int | None = None
     max_pending_per_prefix: int = 16
     max_groups_per_source: int = 8
+    #: Data-log budgets per run (``-ld``): files, folders, bytes; see relay/datalog.py
+    datalog_max_files: int = 1000
+    datalog_max_folders: int = 200
+    datalog_max_bytes: int = 1 << 30
 
     def __post_init__(self) -> None:
         if not 0 <= self.login_port <= 0xFFFF:

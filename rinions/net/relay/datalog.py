@@ -38,6 +38,11 @@ DATALOG_JOINT_NAMES: tuple[str, ...] = (
 assert len(DATALOG_JOINT_NAMES) == JOINT_COUNT
 JTEXT_MAGIC = "NI_JOINTS_TEXT_FILE"
 MAX_OPEN_FILES = 256
+#: Budgets of one relay run (issue 13: one member made 1,739 files in 13 s); files and
+#: folders already on disk from earlier runs are not counted.
+DEFAULT_MAX_FILES = 1000
+DEFAULT_MAX_FOLDERS = 200
+DEFAULT_MAX_BYTES = 1 << 30
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.@-]")
 
@@ -51,12 +56,27 @@ def safe_component(raw: bytes, fallback: str = "_") -> str:
 
 class DataLog:
     """Per-user JText files under ``directory``; ``handle`` takes datagrams as received
-    (LOG_START, LOG, TRANSFER_LOG, LOG_STOP) with the sender's address."""
+    (LOG_START, LOG, TRANSFER_LOG, LOG_STOP) with the sender's address. Files, folders
+    and bytes written are bounded per run; beyond a budget nothing more is written and
+    ``refused`` counts what was left out."""
 
-    def __init__(self, directory: str | Path) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        max_files: int = DEFAULT_MAX_FILES,
+        max_folders: int = DEFAULT_MAX_FOLDERS,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> None:
         self.directory = Path(directory).resolve()
         self.files: dict[tuple[bytes, bytes, str], TextIO] = {}
         self.errors = 0
+        self.refused = 0  #: datagrams not logged because a budget was spent
+        self.max_files, self.max_folders, self.max_bytes = max_files, max_folders, max_bytes
+        self.files_made = 0
+        self.folders_made: set[Path] = set()
+        self.bytes_written = 0
+        self._warned = False
         self._lock = threading.Lock()  # groups may run on their own threads
 
     def handle(self, group: bytes, data: bytes, ip: str) -> None:
@@ -84,7 +104,20 @@ class DataLog:
         elif joints is not None:
             out = self.files.get(key)
             if out is not None:
-                out.write(format_block(joints, records))
+                self._write(out, format_block(joints, records))
+
+    def _write(self, out: TextIO, text: str) -> None:
+        if self.bytes_written + len(text) > self.max_bytes:
+            return self._refuse("max_bytes")
+        out.write(text)
+        self.bytes_written += len(text)
+        return None
+
+    def _refuse(self, budget: str) -> None:
+        self.refused += 1
+        if not self._warned:
+            self._warned = True
+            log.warning("data log: %s reached; logging less until the relay restarts", budget)
 
     def _open(self, key: tuple[bytes, bytes, str]) -> None:
         group, name, ip = key
@@ -98,7 +131,14 @@ class DataLog:
         if not folder.resolve().is_relative_to(self.directory):
             self.errors += 1
             return
+        if self.files_made >= self.max_files:
+            return self._refuse("max_files")
+        new_folders = [f for f in (folder.parent, folder) if not f.is_dir()]
+        if len(self.folders_made) + len(new_folders) > self.max_folders:
+            return self._refuse("max_folders")
         folder.mkdir(parents=True, exist_ok=True)
+        self.folders_made.update(new_folders)
+        self.files_made += 1
         stamp = time.strftime("%Y%m%d-%H%M%S")
         path = folder / f"{stamp}.txt"
         serial = 1
@@ -107,8 +147,8 @@ class DataLog:
             path = folder / f"{stamp}-{serial}.txt"
         out = path.open("w", encoding="ascii", errors="replace", newline="\n")
         printable = "".join(chr(b) if 32 <= b < 127 else "?" for b in name)
-        out.write(f"{JTEXT_MAGIC}\n{printable}, {ip}\n")
         self.files[key] = out
+        self._write(out, f"{JTEXT_MAGIC}\n{printable}, {ip}\n")
         log.info("data log open %s", path)
 
     def close(self) -> None:

@@ -74,7 +74,16 @@ class RelayServer:
         self.spin_us = spin_us
         self.split_min = max(0, SPLIT_MIN_SENDS if split_min is None else split_min)
         self.loop = asyncio.get_running_loop()
-        datalog = DataLog(config.datalog_dir) if config.datalog_dir else None
+        datalog = (
+            DataLog(
+                config.datalog_dir,
+                max_files=config.datalog_max_files,
+                max_folders=config.datalog_max_folders,
+                max_bytes=config.datalog_max_bytes,
+            )
+            if config.datalog_dir
+            else None
+        )
         self.datalog = datalog
         self.core = RelayCore(config, self._open_port, datalog=datalog)
         self.login_port = 0
