@@ -101,6 +101,9 @@ STATE_MASK = 0xFF00
 # --------------------------------------------------------------------------------------
 
 HEADER_SIZE = 64
+#: The original relay reads datagrams into a 2048-byte buffer: larger ones are forwarded cut
+#: to this size (C: RN_FANOUT_SLOT).
+RELAY_DATAGRAM_MAX = 2048
 KEY_FIELD_SIZE = 17  #: 16 characters + NUL
 KEY_LENGTH = 16
 UUID_FIELD_SIZE = 37  #: 36 characters + NUL

@@ -275,12 +275,11 @@ class NativeDataPort:
                 try:
                     size = lens[i]
                     ip = socket.ntohl(ips[i])
-                    if size < 0:
-                        group.stats.datagrams_in += 1
-                        group.drop("oversize", ip, now)
-                    else:
-                        data = view[i * slot : i * slot + size]
-                        group.handle(data, ip, socket.ntohs(ports[i]), now)
+                    if size < 0:  # over the slot: its first 2048 bytes, as the original
+                        group.stats.truncated += 1
+                        size = slot
+                    data = view[i * slot : i * slot + size]
+                    group.handle(data, ip, socket.ntohs(ports[i]), now)
                 finally:
                     self._push()
                 i += 1

@@ -33,6 +33,7 @@ from rinions.formats import (
     HDR_OFF_UUID,
     HEADER_SIZE,
     KEY_LENGTH,
+    RELAY_DATAGRAM_MAX,
     UUID_LENGTH,
     Command,
     Reply,
@@ -146,6 +147,9 @@ class Group:
         stats = self.stats
         stats.datagrams_in += 1
         n = len(data)
+        if n > RELAY_DATAGRAM_MAX:  # as the original: what fits its buffer goes on
+            data, n = data[:RELAY_DATAGRAM_MAX], RELAY_DATAGRAM_MAX
+            stats.truncated += 1
         stats.bytes_in += n
         if n < HEADER_SIZE:
             return self.drop("runt", ip, now)
@@ -487,14 +491,6 @@ class RelayCore:
 
 
 __all__ = [
-    "DROP_REASONS",
-    "Destinations",
-    "Group",
-    "RelayCore",
-    "Registrant",
-    "Stats",
-    "Transport",
-    "int_to_ip",
-    "new_relay_key",
-    "uuid_key",
-]
+    "DROP_REASONS", "Destinations", "Group", "RelayCore", "Registrant", "Stats", "Transport",
+    "int_to_ip", "new_relay_key", "uuid_key",
+]  # fmt: skip

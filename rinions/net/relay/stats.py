@@ -32,7 +32,7 @@ DROP_REASONS: tuple[str, ...] = (
 _SUMS = (
     "datagrams_in", "bytes_in", "datagrams_out", "bytes_out", "logins",
     "groups_opened", "groups_closed", "registrations", "expired", "replies_suppressed",
-    "pending_reclaimed",
+    "pending_reclaimed", "truncated",
 )  # fmt: skip
 
 
@@ -56,6 +56,7 @@ class Stats:
     expired: int = 0
     replies_suppressed: int = 0
     pending_reclaimed: int = 0  #: groups closed unREGISTered (timeout or fair-share eviction)
+    truncated: int = 0  #: datagrams over 2048 bytes, handled cut to 2048 as the original
     drops: Counter = field(default_factory=Counter)
 
     def add(self, other: Stats) -> None:
@@ -79,6 +80,7 @@ class Stats:
             "expired": self.expired,
             "replies_suppressed": self.replies_suppressed,
             "pending_reclaimed": self.pending_reclaimed,
+            "truncated": self.truncated,
             "drops": dict(self.drops),
             "dropped": sum(self.drops.values()),
         }
