@@ -239,12 +239,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-file", help="hosts allow list (Hosts_Allow_File)")
     parser.add_argument("--max-registrants", type=int, help="members per group (default 64)")
     parser.add_argument(
+        "--pending-timeout", type=float, metavar="SECONDS",
+        help="close a group nobody REGISTered into after this long (default 4)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-groups-per-source", type=int, metavar="N",
+        help="groups one source address may have opened at once (default 8)",
+    )  # fmt: skip
+    parser.add_argument(
         "-l", "--log-file", nargs="?", const="", metavar="FILE",
         help="event log file (default <Temp_File_Dir>/anm_server.log)",
     )  # fmt: skip
     parser.add_argument(
         "-ld", "--data-log", nargs="?", const=DEFAULT_DATALOG_DIR, metavar="DIR",
         help=f"log TRANSFER_LOG/LOG frames under DIR (default {DEFAULT_DATALOG_DIR})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--data-log-max-files", type=int, metavar="N", dest="datalog_max_files",
+        help="files the data log may create per run (default 1000)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--data-log-max-folders", type=int, metavar="N", dest="datalog_max_folders",
+        help="folders the data log may create per run (default 200)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--data-log-max-mb", type=float, metavar="MB", dest="datalog_max_mb",
+        help="megabytes the data log may write per run (default 1024)",
     )  # fmt: skip
     parser.add_argument("--stats", type=float, metavar="SECONDS", help="print counters every N s")
     parser.add_argument("--pid-file", "-pid", metavar="FILE", help="write the process id here")
@@ -277,10 +297,14 @@ def config_from_args(args: argparse.Namespace) -> RelayConfig:
         ("max_port", "max_data_port"), ("max_idle_time", "max_idle_time"),
         ("registrant_timeout", "registrant_timeout"), ("allow_file", "hosts_allow_file"),
         ("max_registrants", "max_registrants"), ("data_log", "datalog_dir"),
+        ("pending_timeout", "pending_timeout"), ("max_groups_per_source", "max_groups_per_source"),
+        ("datalog_max_files", "datalog_max_files"), ("datalog_max_folders", "datalog_max_folders"),
     ):  # fmt: skip
         value = getattr(args, option, None)
         if value is not None:
             overrides[name] = value
+    if getattr(args, "datalog_max_mb", None) is not None:
+        overrides["datalog_max_bytes"] = int(args.datalog_max_mb * (1 << 20))
     if getattr(args, "prefix", None) is not None:
         overrides["group_key_prefix"] = args.prefix.encode("latin-1")
     path = getattr(args, "config", None)
