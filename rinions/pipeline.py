@@ -27,7 +27,7 @@ from typing import IO, Any, Callable
 
 import numpy as np
 
-from rinions.config import Effective, RunConfig
+from rinions.config import DEFAULT, Effective, RunConfig
 from rinions.drivers.base import FILE, Driver
 from rinions.errors import DriverError
 from rinions.frame import PoseFrame, SensorFrame
@@ -77,14 +77,19 @@ def choose_driver(
     return cls
 
 
-def driver_options(cls: type[Driver], cfg: RunConfig) -> dict[str, Any]:
+def driver_options(
+    cls: type[Driver], cfg: RunConfig, *, mirror_given: bool = False
+) -> dict[str, Any]:
     """``--driver-option`` values plus ``--input`` as the driver's file option.
 
     The file option is called ``path`` by the built-in file driver; ``input`` is accepted
     for plugins that name it so. A live run loops a file unless ``loop=false`` is given.
+    A ``--mirror``/``--no-mirror`` the user gave reaches the driver's own mirror switch too
+    (one setting for the SDK and the solver); without it each driver keeps its own default
+    (on for depth sensors, off for rotation files and streams such as VMC).
     """
     options = dict(cfg.driver_option)
-    if "mirror" in cls.options:  # one setting for the SDK switch and the solver (issue 12)
+    if mirror_given and "mirror" in cls.options:
         options.setdefault("mirror", cfg.mirror)
     if cls.kind == FILE and "loop" in cls.options:
         options.setdefault("loop", True)
@@ -403,7 +408,8 @@ def run(effective: Effective) -> int:
     say = (lambda text: None) if cfg.quiet else notice  # -q: errors only
     name = "file" if cfg.driver == "auto" and cfg.input else cfg.driver
     cls = choose_driver(name, say=say, options=cfg.driver_option)
-    driver = cls(**driver_options(cls, cfg))
+    mirror_given = effective.sources.get("mirror", DEFAULT) != DEFAULT
+    driver = cls(**driver_options(cls, cfg, mirror_given=mirror_given))
     if cfg.relay and cfg.effective_output == "shm":
         say("--output shm: not joining the relay (use --output both to do both)")
     board = StatusBoard.for_options(quiet=cfg.quiet, json_path=cfg.json_status)

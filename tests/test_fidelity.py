@@ -76,10 +76,22 @@ def test_the_mirror_setting_reaches_the_driver_switch(mirror: bool) -> None:
     from rinions import config, pipeline
     from rinions.drivers.synthetic import SyntheticDriver
 
-    cfg = config.load({"mirror": mirror, "driver": "synthetic"}, environ={}).config
-    options = pipeline.driver_options(SyntheticDriver, cfg)
+    effective = config.load({"mirror": mirror, "driver": "synthetic"}, environ={})
+    given = effective.sources["mirror"] != config.DEFAULT
+    options = pipeline.driver_options(SyntheticDriver, effective.config, mirror_given=given)
     assert options["mirror"] is mirror
     assert SyntheticDriver(**options).mirror is mirror
+
+
+def test_without_a_mirror_option_each_driver_keeps_its_default() -> None:
+    """VMC and rotation files are not mirrored unless the user says so (issue 15)."""
+    from rinions import config, pipeline
+    from rinions.drivers.vmc import VmcDriver
+
+    effective = config.load({"driver": "vmc"}, environ={})
+    assert effective.sources["mirror"] == config.DEFAULT
+    assert "mirror" not in pipeline.driver_options(VmcDriver, effective.config)
+    assert VmcDriver().config["mirror"] is False
 
 
 @pytest.mark.parametrize("mirror", [True, False])

@@ -98,7 +98,7 @@ def test_drivers_lists_every_option_with_default_and_meaning() -> None:
     from rinions.drivers import registry
     from rinions.drivers.options import spec
 
-    for name in ("file", "synthetic", "openni2", "kinect", "demo"):
+    for name in ("file", "synthetic", "openni2", "kinect", "demo", "vmc"):
         cls = registry.load_driver(name)
         for key, entry in cls.options.items():
             option = spec(entry)
@@ -159,7 +159,7 @@ def test_the_guide_lists_every_built_in_driver_option() -> None:
 
     guide = (ROOT / "docs" / "guide.md").read_text()
     table = guide[guide.index("## Driver options") :]
-    for name in ("file", "synthetic", "openni2", "kinect", "demo"):
+    for name in ("file", "synthetic", "openni2", "kinect", "demo", "vmc"):
         for key in registry.load_driver(name).options:
             assert f"`{key}`" in table, (name, key)
 

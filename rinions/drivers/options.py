@@ -85,6 +85,14 @@ def number_in(low: float, high: float) -> Parse:
     return parse
 
 
+def udp_port(value: Any) -> int:
+    """A UDP port number 0..65535 (0: any free one)."""
+    text = str(value).strip()
+    if not text.isdigit() or not 0 <= int(text) <= 65535:
+        raise ValueError("expected a UDP port from 0 to 65535")
+    return int(text)
+
+
 def choice(*choices: str) -> Parse:
     def parse(value: Any) -> str:
         text = str(value).strip().lower()

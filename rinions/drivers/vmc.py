@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from rinions.drivers.base import DEVICE, Driver
+from rinions.drivers.options import Option, boolean, choice, positive_number, udp_port
 from rinions.errors import DriverError
 from rinions.frame import SensorFrame
 from rinions.vmc import DEFAULT_PORT
@@ -36,44 +37,33 @@ RATE_MODE_AFTER = 0.25
 IDLE_TICK = 0.5  #: seconds between "no user" frames while nothing is tracked
 
 
-def _positive(driver: str, key: str, value: Any) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = float("nan")
-    if not number > 0:
-        raise DriverError(f"driver {driver!r}: {key} must be a positive number, not {value!r}")
-    return number
-
-
 class VmcDriver(Driver):
     """Receive a VMC performer's bones and turn them into SL joint rotations."""
 
     name = "vmc"
     kind = DEVICE
     options = {
-        "port": f"UDP port to listen on (default {DEFAULT_PORT}, the VMC convention)",
-        "bind": "address to listen on (default 0.0.0.0: any; 127.0.0.1: this machine only)",
-        "rate": "frames per second for senders without /VMC/Ext/T (default 60)",
-        "silence": "seconds without data before the sender counts as gone (default 2)",
-        "mirror": "mirror the motion left <-> right (default off)",
-        "calibrate": "off (normalised rigs: VRM) or tpose: the first frame is the T-pose",
-    }
+        "port": Option("UDP port to listen on (39539 is the VMC convention)", DEFAULT_PORT,
+                       udp_port),
+        "bind": Option("address to listen on (0.0.0.0: any; 127.0.0.1: this machine only)",
+                       "0.0.0.0"),
+        "rate": Option("frames per second for senders without /VMC/Ext/T", 60.0,
+                       positive_number),
+        "silence": Option("seconds without data before the sender counts as gone", 2.0,
+                          positive_number),
+        "mirror": Option("mirror the motion left <-> right", False, boolean),
+        "calibrate": Option("off (normalised rigs: VRM) or tpose: the first frame is the T-pose",
+                            "off", choice(*_CALIBRATE)),
+    }  # fmt: skip
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        port = self.config.get("port", DEFAULT_PORT)
-        if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
-            raise DriverError(f"driver 'vmc': port must be a UDP port 0..65535, not {port!r}")
-        self.port = port
-        self.bind = str(self.config.get("bind", "0.0.0.0"))
-        self.rate = _positive(self.name, "rate", self.config.get("rate", 60.0))
-        self.silence = _positive(self.name, "silence", self.config.get("silence", 2.0))
-        calibrate = str(self.config.get("calibrate", "off")).lower()
-        if calibrate not in _CALIBRATE:
-            raise DriverError(f"driver 'vmc': calibrate must be off or tpose, not {calibrate!r}")
-        self.mapper = PoseMapper(mirror=bool(self.config.get("mirror", False)),
-                                 calibrate=calibrate == "tpose")  # fmt: skip
+        self.port = int(self.config["port"])
+        self.bind = str(self.config["bind"])
+        self.rate = float(self.config["rate"])
+        self.silence = float(self.config["silence"])
+        self.mapper = PoseMapper(mirror=self.config["mirror"],
+                                 calibrate=self.config["calibrate"] == "tpose")  # fmt: skip
         self.state = VmcState()
         self.silent = False  #: the sender went quiet (reported once)
         self._sock: socket.socket | None = None
