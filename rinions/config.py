@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import re
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -25,7 +24,9 @@ from typing import Any, Callable
 
 import platformdirs
 
+from rinions import config_values as values
 from rinions import formats
+from rinions.config_values import parse_bool, parse_relay, parse_uuid
 from rinions.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -43,228 +44,6 @@ FILTERS = ("oneeuro", "sma", "wma", "ema", "none")
 
 DEFAULT = "default"
 COMMAND_LINE = "command line"
-
-_UUID_RE = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$", re.I)
-_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]*$")
-_TRUE = {"1", "true", "yes", "on"}
-_FALSE = {"0", "false", "no", "off"}
-
-
-# -- value parsers: each takes a str (env, command line) or a TOML value -----------------
-
-
-def _text(value: Any) -> str:
-    if not isinstance(value, str):
-        raise ValueError(f"expected text, got {type(value).__name__}")
-    return value
-
-
-def _optional_text(value: Any) -> str | None:
-    text = _text(value).strip()
-    return text or None
-
-
-def parse_bool(value: Any) -> bool:
-    if isinstance(value, bool):
-        return value
-    text = _text(value).strip().lower()
-    if text in _TRUE:
-        return True
-    if text in _FALSE:
-        return False
-    raise ValueError("expected true or false")
-
-
-def _number(value: Any, kind: type) -> float:
-    if isinstance(value, bool):
-        raise ValueError("expected a number, got a boolean")
-    try:
-        number = kind(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"expected {'an integer' if kind is int else 'a number'}") from None
-    if kind is float and number != number:  # NaN
-        raise ValueError("expected a number")
-    return number
-
-
-def _ranged(kind: type, low: float, high: float) -> Callable[[Any], Any]:
-    def parse(value: Any) -> Any:
-        number = _number(value, kind)
-        if not low <= number <= high:
-            raise ValueError(f"must be between {low:g} and {high:g}")
-        return number
-
-    return parse
-
-
-def _optional(parse: Callable[[Any], Any]) -> Callable[[Any], Any]:
-    def parse_optional(value: Any) -> Any:
-        if value is None or (isinstance(value, str) and value.strip().lower() in {"", "none"}):
-            return None
-        return parse(value)
-
-    return parse_optional
-
-
-def _playout(value: Any) -> str | float:
-    from rinions.net.client.playout import parse_playout
-
-    try:
-        return parse_playout(value)
-    except ConfigError as exc:
-        raise ValueError("must be auto, off or a delay in ms 0..5000") from exc
-
-
-def _choice(choices: tuple[str, ...]) -> Callable[[Any], str]:
-    def parse(value: Any) -> str:
-        text = _text(value).strip().lower()
-        if text not in choices:
-            raise ValueError(f"must be one of {', '.join(choices)}")
-        return text
-
-    return parse
-
-
-def parse_uuid(value: Any) -> str:
-    """An animation asset UUID: 36 characters, 8-4-4-4-12 hex digits."""
-    text = _text(value).strip()
-    if len(text) != formats.UUID_LENGTH or not _UUID_RE.match(text):
-        raise ValueError(
-            "must be the 36-character animation UUID, e.g. " + formats.DEFAULT_UUID
-        )
-    return text.lower()
-
-
-def _group(value: Any) -> str:
-    text = _text(value).strip()
-    if not 1 <= len(text) <= formats.KEY_LENGTH or not text.isascii() or not text.isprintable():
-        raise ValueError(f"must be 1 to {formats.KEY_LENGTH} printable ASCII characters")
-    return text
-
-
-def _user_name(value: Any) -> str:
-    text = _text(value).strip()
-    if not 1 <= len(text) <= formats.MAX_USER_NAME or not text.isascii():
-        raise ValueError(f"must be 1 to {formats.MAX_USER_NAME} ASCII characters")
-    return text
-
-
-def _name(value: Any) -> str:
-    text = _text(value).strip()
-    if not text or not _NAME_RE.match(text):
-        raise ValueError("must be a name of letters, digits, '_', '.' or '-'")
-    return text
-
-
-def _shm_prefix(value: Any) -> str:
-    text = _text(value).strip()
-    if len(text) > 64 or not _NAME_RE.match(text):
-        raise ValueError("must be at most 64 letters, digits, '_', '.' or '-'")
-    return text
-
-
-def parse_relay(value: Any) -> tuple[str, int]:
-    """``HOST[:PORT]`` (IPv6 as ``[::1]:8200``) -> (host, port); port defaults to 8200."""
-    text = _text(value).strip()
-    port_text = ""
-    if text.startswith("["):
-        host, sep, rest = text[1:].partition("]")
-        if not sep or (rest and not rest.startswith(":")):
-            raise ValueError("expected HOST[:PORT], IPv6 as [ADDR]:PORT")
-        port_text = rest[1:]
-    elif text.count(":") == 1:
-        host, port_text = text.split(":")
-    else:
-        host = text
-    if not host or any(c.isspace() for c in host):
-        raise ValueError("expected HOST[:PORT]")
-    port = formats.DEFAULT_LOGIN_PORT
-    if port_text:
-        if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
-            raise ValueError("port must be 1..65535")
-        port = int(port_text)
-    return host, port
-
-
-def _relay(value: Any) -> str:
-    host, port = parse_relay(value)
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
-def _existing_file(value: Any) -> str:
-    text = _text(value).strip()
-    if Path(text).expanduser().is_dir():
-        raise ValueError(f"{text} is a folder: give a motion file in it")
-    if not Path(text).expanduser().is_file():
-        raise ValueError(f"no such file: {text}")
-    return str(Path(text).expanduser())
-
-
-def _bvh_output(value: Any) -> str:
-    text = _text(value).strip()
-    path = Path(text).expanduser()
-    if path.suffix.lower() != ".bvh":
-        raise ValueError("must be a file name ending in .bvh")
-    if not path.parent.is_dir():
-        raise ValueError(f"folder does not exist: {path.parent}")
-    return str(path)
-
-
-def _output_file(value: Any) -> str:
-    path = Path(_text(value).strip()).expanduser()
-    if not path.parent.is_dir():
-        raise ValueError(f"folder does not exist: {path.parent}")
-    return str(path)
-
-
-def _vmc_targets(value: Any) -> tuple[str, ...]:
-    """``HOST[:PORT]`` targets (port 39539): a TOML list, repeated flags or commas."""
-    from rinions.vmc import parse_target
-
-    parts = value if isinstance(value, (list, tuple)) else _text(value).split(",")
-    targets = (parse_target(_text(p)) for p in parts if _text(p).strip())
-    return tuple(f"{host}:{port}" for host, port in targets)
-
-
-def _limits(value: Any) -> str:
-    text = _text(value).strip()
-    if text.lower() in {"default", "off"}:
-        return text.lower()
-    return _existing_file(text)
-
-
-def _driver_options(value: Any) -> dict[str, str]:
-    """``{"k": "v"}`` (TOML table) or ``"k=v,k2=v2"`` / a list of ``"k=v"`` strings."""
-    if isinstance(value, Mapping):
-        items = [(str(k), v) for k, v in value.items()]
-    else:
-        parts = value if isinstance(value, (list, tuple)) else _text(value).split(",")
-        items = []
-        for part in parts:
-            key, sep, val = _text(part).partition("=")
-            if not sep or not key.strip():
-                raise ValueError(f"expected KEY=VALUE, got {part!r}")
-            items.append((key.strip(), _literal(val.strip())))
-    return {k: v if isinstance(v, (bool, int, float)) else str(v) for k, v in items}
-
-
-def _literal(text: str) -> bool | int | float | str:
-    """``on``/``off``/``true``/``3``/``2.5`` typed as TOML would; anything else stays text."""
-    lowered = text.lower()
-    if lowered in _TRUE - {"1"}:
-        return True
-    if lowered in _FALSE - {"0"}:
-        return False
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
-# -- the table -----------------------------------------------------------------------------
-
 
 def _option(
     default: Any,
@@ -285,90 +64,91 @@ def _option(
 class RunConfig:
     """Every setting of ``rinions run``; see ``rinions config show`` for the effective values."""
 
-    driver: str = _option("auto", _name, "input driver: auto (a sensor, else the demo), "
+    driver: str = _option("auto", values.name, "input driver: auto (a sensor, else the demo), "
                           "demo, synthetic, file, vmc, openni2, kinect, a plugin, or none "
                           "(watch a group only)", metavar="NAME")
-    input: str | None = _option(None, _optional(_existing_file),
+    input: str | None = _option(None, values.optional(values.existing_file),
                                 "motion file for the file driver (.bvh or positions file)",
                                 metavar="PATH")
-    driver_option: dict = _option({}, _driver_options,
+    driver_option: dict = _option({}, values.driver_options,
                                   "driver option KEY=VALUE (repeatable; see 'rinions drivers "
                                   "NAME')", metavar="KEY=VALUE")
     uuid: str = _option(formats.DEFAULT_UUID, parse_uuid,
                         "UUID of your uploaded target animation (36 characters)")
-    relay: str | None = _option(None, _optional(_relay),
+    relay: str | None = _option(None, values.optional(values.relay),
                                 "animation relay server to join, HOST[:PORT] (port 8200)",
                                 metavar="HOST[:PORT]")
-    group: str = _option("NSL_TEST", _group, "group key shared by everyone who should see "
+    group: str = _option("NSL_TEST", values.group, "group key shared by everyone who should see "
                          "each other (up to 16 characters)", metavar="KEY")
-    user_name: str = _option("Rinions_User", _user_name, "your name in the group's logs",
+    user_name: str = _option("Rinions_User", values.user_name, "your name in the group's logs",
                              metavar="NAME")
-    output: str = _option("auto", _choice(OUTPUTS),
+    output: str = _option("auto", values.choice(OUTPUTS),
                           "where frames go: shm (this viewer), net (relay only; the viewer "
                           "sees the echo), both; auto = net with --relay, else shm",
                           metavar="auto|shm|net|both")
-    fps: float = _option(30.0, _ranged(float, 0.0, 1000.0),
+    fps: float = _option(30.0, values.ranged(float, 0.0, 1000.0),
                          "output frame-rate cap, frames per second (0 = no cap)")
     mirror: bool = _option(True, parse_bool, "mirror the motion like a mirror image")
-    vmc_out: tuple = _option((), _vmc_targets, "also send the motion to a VMC receiver "
+    vmc_out: tuple = _option((), values.vmc_targets, "also send the motion to a VMC receiver "
                              "(VSeeFace, Warudo, EVMC4U), HOST[:PORT] (repeatable)",
                              metavar="HOST[:PORT]")
     send_positions: bool = _option(False, parse_bool,
                                    "also send joint positions other than the root")
-    filter: str = _option("oneeuro", _choice(FILTERS),
+    filter: str = _option("oneeuro", values.choice(FILTERS),
                           "position smoothing: oneeuro, sma/wma/ema moving averages, none",
                           metavar="NAME")
-    window: int = _option(3, _ranged(int, 1, 15), "moving-average window, frames (1-15)",
+    window: int = _option(3, values.ranged(int, 1, 15), "moving-average window, frames (1-15)",
                           metavar="N")
-    min_cutoff: float = _option(1.2, _ranged(float, 1e-3, 100.0),
+    min_cutoff: float = _option(1.2, values.ranged(float, 1e-3, 100.0),
                                 "One Euro minimum cut-off frequency, Hz", metavar="HZ")
-    beta: float = _option(6.0, _ranged(float, 0.0, 1000.0), "One Euro speed coefficient",
+    beta: float = _option(6.0, values.ranged(float, 0.0, 1000.0), "One Euro speed coefficient",
                           metavar="B")
-    rotation_smoothing: str = _option("none", _choice(("none", "ema", "sma", "wma")),
+    rotation_smoothing: str = _option("none", values.choice(("none", "ema", "sma", "wma")),
                                       "quaternion smoothing over 'window' frames: none, "
                                       "ema, sma, wma", metavar="NAME")
     bone_lengths: bool = _option(True, parse_bool,
                                  "drop joints at impossible bone lengths (learned per user)")
-    confidence: float | None = _option(None, _optional(_ranged(float, 0.0, 1.0)),
+    confidence: float | None = _option(None, values.optional(values.ranged(float, 0.0, 1.0)),
                                        "joint confidence threshold 0-1 (default: the "
                                        "SDK's own, 0.7 for NiTE)", metavar="C")
-    hold: float = _option(0.5, _ranged(float, 0.0, 60.0),
+    hold: float = _option(0.5, values.ranged(float, 0.0, 60.0),
                           "seconds a lost joint keeps its last value", metavar="S")
     canceller: bool = _option(True, parse_bool, "vibration canceller (joint constraints)")
-    limits: str = _option("default", _limits,
+    limits: str = _option("default", values.limits,
                           "joint rotation limits: default, off or a joint_restriction.txt file",
                           metavar="default|off|FILE")
-    frame: str = _option("parent", _choice(("parent", "root")),
+    frame: str = _option("parent", values.choice(("parent", "root")),
                          "rotations relative to the parent joint (viewer) or the root (the "
                          "original's exact form)", metavar="parent|root")
-    record: str | None = _option(None, _optional(_bvh_output), "record the motion to a BVH file "
-                                 "(split into 60 s parts; only joints that move after the first "
-                                 "frame are kept by the uploader)", metavar="OUT.bvh")
-    record_names: str = _option("sl", _choice(("sl", "qavimator")),
+    record: str | None = _option(None, values.optional(values.bvh_output),
+                                 "record the motion to a BVH file (split into 60 s parts; only "
+                                 "joints that move after the first frame are kept by the "
+                                 "uploader)", metavar="OUT.bvh")
+    record_names: str = _option("sl", values.choice(("sl", "qavimator")),
                                 "joint names of --record files: sl (mPelvis..., current viewers) "
                                 "or qavimator (root 'hip', for the importers of 2012-13 viewers)",
                                 metavar="sl|qavimator")
-    seconds: float | None = _option(None, _optional(_ranged(float, 0.0, 1e9)),
+    seconds: float | None = _option(None, values.optional(values.ranged(float, 0.0, 1e9)),
                                     "stop after this many seconds", metavar="N")
     quiet: bool = _option(False, parse_bool, "no status line, only errors")
-    json_status: str | None = _option(None, _optional(_output_file),
+    json_status: str | None = _option(None, values.optional(values.output_file),
                                       "append the status figures as JSON lines to FILE",
                                       metavar="FILE")
-    engine: str = _option("auto", _choice(("auto", "c", "python")),
+    engine: str = _option("auto", values.choice(("auto", "c", "python")),
                           "implementation of the solver, wire codec and receive path: auto (C "
                           "where built), c, or python (the pure-Python reference: same results, "
                           "slower)", metavar="auto|c|python")
-    shm_prefix: str = _option("", _shm_prefix,
+    shm_prefix: str = _option("", values.shm_prefix,
                               "shared-memory name prefix (empty = the viewer's names)",
                               metavar="PREFIX")
-    client_port: int = _option(formats.DEFAULT_CLIENT_PORT, _ranged(int, 0, 65535),
+    client_port: int = _option(formats.DEFAULT_CLIENT_PORT, values.ranged(int, 0, 65535),
                                "local UDP port for relay data (0 = any free port)",
                                metavar="PORT")
-    keepalive: float = _option(20.0, _ranged(float, 1.0, 600.0),
+    keepalive: float = _option(20.0, values.ranged(float, 1.0, 600.0),
                                "seconds between keep-alives to the relay", metavar="S")
-    max_kbps: int = _option(formats.DEFAULT_MAX_KBPS, _ranged(int, 1, 2000),
+    max_kbps: int = _option(formats.DEFAULT_MAX_KBPS, values.ranged(int, 1, 2000),
                             "maximum incoming bandwidth, kbit/s", metavar="KBPS")
-    playout: str | float = _option("auto", _playout,
+    playout: str | float = _option("auto", values.playout,
                                    "remote avatars: auto (a playout buffer only when the "
                                    "network's jitter needs one), off (shown on arrival), or "
                                    "a fixed playout delay in ms", metavar="auto|off|MS")

@@ -212,7 +212,7 @@ def prefix(shm_prefix):
 def run_with(monkeypatch, prefix, driver_options, cli=None):
     """pipeline.run with the scripted driver and solver on a private prefix."""
     monkeypatch.setattr(pipeline, "choose_driver", lambda name, **kw: ScriptedDriver)
-    monkeypatch.setattr(pipeline, "driver_options", lambda cls, cfg: driver_options)
+    monkeypatch.setattr(pipeline, "driver_options", lambda cls, cfg, **_: driver_options)
     monkeypatch.setattr(pipeline, "make_solver", lambda cfg, joint_set: AngleSolver(joint_set))
     values = {"shm_prefix": prefix, "quiet": "true", "fps": "0", **(cli or {})}
     return pipeline.run(config.load(values, environ={}))

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable, Union
 
-from rinions.config import parse_bool
+from rinions.config_values import parse_bool
 from rinions.errors import DriverOptionError
 
 Parse = Callable[[Any], Any]  #: raises ValueError whose text says what the option expects
