@@ -10,17 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from rinions.formats import JOINT
+from rinions.formats import JOINT, VIEWER_JOINTS
 from rinions.motion import ground_truth as gt
 from rinions.motion.skeleton import SL_SKELETON
-
-#: The 19 joints the viewer applies (spec: the SL joints with a rotation in the viewer).
-VIEWER_JOINTS: tuple[str, ...] = (
-    "mPelvis", "mTorso", "mChest", "mNeck", "mHead", "mCollarLeft", "mShoulderLeft",
-    "mElbowLeft", "mWristLeft", "mCollarRight", "mShoulderRight", "mElbowRight",
-    "mWristRight", "mHipLeft", "mKneeLeft", "mAnkleLeft", "mHipRight", "mKneeRight",
-    "mAnkleRight",
-)  # fmt: skip
 
 _ELBOWS = (JOINT["mElbowLeft"], JOINT["mElbowRight"])
 
