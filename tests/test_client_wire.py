@@ -312,7 +312,9 @@ def test_both_receive_paths_share_one_channel_table_and_the_stats(relay, shm_pre
         relay.inject(transfer(sender, 550, 0.1))  # older than the TRANSFER_LOG
         assert wait_for(lambda: client.stats().drops.get("stale") == 2)
         relay.inject(transfer(config.uuid, minute_clock(), 0.2))  # our own echo
+        # the echo's round trip is known on arrival; its channel may be published a tick later
         assert wait_for(lambda: client.stats().rtt_ms is not None)
+        assert wait_for(lambda: client.stats().channels_in_use == 2)
         stats = client.stats()
         assert stats.rtt_ms < 1000 and stats.channels_in_use == 2
         assert stats.own_channel == shm.find_channel(config.uuid)
