@@ -247,6 +247,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="groups one source address may have opened at once (default 8)",
     )  # fmt: skip
     parser.add_argument(
+        "--max-members-per-source", type=int, metavar="N",
+        help="members of a plain group behind one source address (default 24)",
+    )  # fmt: skip
+    parser.add_argument(
         "-l", "--log-file", nargs="?", const="", metavar="FILE",
         help="event log file (default <Temp_File_Dir>/anm_server.log)",
     )  # fmt: skip
@@ -298,6 +302,7 @@ def config_from_args(args: argparse.Namespace) -> RelayConfig:
         ("registrant_timeout", "registrant_timeout"), ("allow_file", "hosts_allow_file"),
         ("max_registrants", "max_registrants"), ("data_log", "datalog_dir"),
         ("pending_timeout", "pending_timeout"), ("max_groups_per_source", "max_groups_per_source"),
+        ("max_members_per_source", "max_members_per_source"),
         ("datalog_max_files", "datalog_max_files"), ("datalog_max_folders", "datalog_max_folders"),
     ):  # fmt: skip
         value = getattr(args, option, None)

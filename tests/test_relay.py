@@ -81,9 +81,14 @@ class Client:
         self.key, self.data_port = h.key, h.port
         return h
 
-    def regist(self) -> p.Header:
+    def regist(self, *, alive: bool = True) -> p.Header:
+        """REGIST, then (on OK) an ALIVE from this socket, as an original client's receive
+        thread sends at once: the relay forwards to a member only after that."""
         self.sock.sendto(p.regist(self.key, self.uuid), (HOST, self.data_port))
-        return p.decode_header(self.sock.recv(2048))
+        h = p.decode_header(self.sock.recv(2048))
+        if alive and h.reply == Reply.OK:
+            self.sock.sendto(p.alive(self.key, self.uuid, h.port, 0), (HOST, self.data_port))
+        return h
 
     def send(self, data: bytes) -> None:
         self.sock.sendto(data, (HOST, self.data_port))

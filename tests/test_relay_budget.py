@@ -31,6 +31,8 @@ def _legit_group_works(w: World, name: bytes = b"NSL_LEGIT") -> None:
     g.handle(p.regist(h.key, UA), LEGIT, 5001, w.now + 0.5)
     g.handle(p.regist(h.key, UB), LEGIT + 1, 5002, w.now + 0.5)
     assert [p.decode_header(d).reply for d, _ in g.transport.take()] == [Reply.OK, Reply.OK]
+    for uuid, ip, port in ((UA, LEGIT, 5001), (UB, LEGIT + 1, 5002)):
+        g.handle(p.alive(h.key, uuid, port, 0), ip, port, w.now + 0.5)  # proves it receives
     g.handle(transfer(g), LEGIT, 5001, w.now + 0.6)
     assert [to for _, to in g.transport.take()] == [("192.168.5.7", 5001), ("192.168.5.8", 5002)]
 

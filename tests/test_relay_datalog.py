@@ -97,7 +97,7 @@ def test_relay_writes_data_log_for_registrants(tmp_path, engine):
         c.send(frame)
         assert c.recv() == frame[: p.decode_header(frame).tsz]  # forwarded cut to tsz
         c.send(mine(log_stop(b"alice")))
-        wait_until(lambda: relay.stats()["datagrams_in"] == 5)  # login, regist, 3 log datagrams
+        wait_until(lambda: relay.stats()["datagrams_in"] == 6)  # login, regist, alive, 3 log
     finally:
         relay.stop()
     (path,) = tmp_path.rglob("*.txt")

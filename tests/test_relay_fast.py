@@ -121,6 +121,12 @@ def rig(kind):
     r.close()
 
 
+def _enrol(k: int, members) -> list:
+    """Member k's REGIST and the ALIVE from the same socket that lets data reach it."""
+    sport = members[k].getsockname()[1]
+    return [(p.regist(KEY, uuid(k)), sport), (p.alive(KEY, uuid(k), sport, 0), sport)]
+
+
 def _transfer(k: int, seq: int, members, *, upper=False, key=KEY, header_port=None,
               text=None) -> bytes:  # fmt: skip
     frame = PoseFrame()
@@ -230,7 +236,7 @@ def test_a_mixed_batch_is_relayed_exactly_as_the_python_logic_relays_it(kind, me
     _received(members)  # nothing left from an earlier example
     rig = Rig(kind)
     try:
-        first = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(MEMBERS - 1)]
+        first = [d for k in range(MEMBERS - 1) for d in _enrol(k, members)]
         rig.feed(first, 0.0)
         now, seq = 0.0, 0
         chunks = np.array_split(np.arange(len(ops)), len(steps))
@@ -254,7 +260,7 @@ def test_a_member_address_with_another_members_uuid_is_dropped(rig, members):
     """Source IP and header port of member 0 but the UUID of member 1 (any case), or of
     nobody: the sender is not member 0, so nothing is forwarded and nobody's time moves
     (mutation check: relay_path.c accepting on address and port alone fails this)."""
-    setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
+    setup = [d for k in range(3) for d in _enrol(k, members)]
     rig.feed(setup, 0.0)
     _received(members, _sent(rig))
     sport = members[0].getsockname()[1]
@@ -277,9 +283,9 @@ def test_a_member_address_with_another_members_uuid_is_dropped(rig, members):
 
 
 def test_transfers_after_a_regist_in_the_same_batch_reach_the_new_member(rig, members):
-    batch = [(p.regist(KEY, uuid(0)), members[0].getsockname()[1]),
+    batch = [*_enrol(0, members),
              (_transfer(0, 1, members), members[0].getsockname()[1]),
-             (p.regist(KEY, uuid(1)), members[1].getsockname()[1]),
+             *_enrol(1, members),
              (_transfer(0, 2, members), members[0].getsockname()[1])]  # fmt: skip
     rig.feed(batch, 0.0)
     got = _received(members, _sent(rig))
@@ -287,14 +293,14 @@ def test_transfers_after_a_regist_in_the_same_batch_reach_the_new_member(rig, me
             for addr, data in got.items()}  # fmt: skip
     assert seqs[members[0].getsockname()] == [1, 2]
     assert seqs[members[1].getsockname()] == [2]
-    assert rig.group.stats.datagrams_in == 4 and rig.group.stats.datagrams_out == 2 + 3
+    assert rig.group.stats.datagrams_in == 6 and rig.group.stats.datagrams_out == 2 + 3
     assert rig.group.last_seen[0] == 0.0
     _same_state(rig.group, rig.twin)
 
 
 def test_the_fast_path_follows_membership_changes(rig, members):
     """A LOGOUT replaces the group's tables: the C engine must not keep the old ones."""
-    setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
+    setup = [d for k in range(3) for d in _enrol(k, members)]
     rig.feed(setup, 0.0)
     _received(members, _sent(rig))
     sport = members[2].getsockname()[1]
@@ -314,7 +320,7 @@ def test_the_fast_path_follows_membership_changes(rig, members):
 
 
 def test_fast_path_counters_fold_into_the_group_stats(rig, members):
-    setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(2)]
+    setup = [d for k in range(2) for d in _enrol(k, members)]
     rig.feed(setup, 0.0)
     before = Stats()
     before.add(rig.group.stats)
@@ -332,7 +338,7 @@ def test_fast_path_counters_fold_into_the_group_stats(rig, members):
 def test_the_throttle_and_alive_times_cross_between_c_and_the_logic(rig, members):
     """An ALIVE (the logic) sets a rate, TRANSFERs (C) then follow it, an ALIVE after them
     sees the times C wrote: both groups agree after every batch."""
-    setup = [(p.regist(KEY, uuid(k)), members[k].getsockname()[1]) for k in range(3)]
+    setup = [d for k in range(3) for d in _enrol(k, members)]
     rig.feed(setup, 0.0)
     s0, s1 = members[0].getsockname()[1], members[1].getsockname()[1]
     rig.feed([(p.alive(KEY, uuid(1), s1, 10), s1)], 0.5)

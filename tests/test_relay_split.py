@@ -24,6 +24,7 @@ def engine(request) -> str:
 
 def big_group(engine: str, extra: int = 0):
     return group_of(engine, RECEIVERS, size=2, max_registrants=RECEIVERS + extra,
+                    max_members_per_source=RECEIVERS + extra,
                     split_min=SPLIT_ALWAYS)  # fmt: skip
 
 
@@ -116,6 +117,7 @@ def test_split_membership_change_inside_one_batch(engine):
         for data in first:  # back to back: one or two receive batches
             a.send(data)
         late.send(p.regist(late.key, late.uuid))
+        late.send(p.alive(late.key, late.uuid, late.port, 0))  # data reach it from here on
         for data in second:
             a.send(data)
         leaving.send(p.logout(leaving.key, leaving.uuid, leaving.port))

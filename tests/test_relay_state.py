@@ -77,8 +77,9 @@ def joined(**config):
     w = World(**config)
     h = w.login()
     g = w.group()
-    g.handle(p.regist(h.key, UA), A, 5001, w.now)
-    g.handle(p.regist(h.key, UB), B, 5002, w.now)
+    for uuid, ip, port in ((UA, A, 5001), (UB, B, 5002)):
+        g.handle(p.regist(h.key, uuid), ip, port, w.now)
+        g.handle(p.alive(h.key, uuid, port, 0), ip, port, w.now)  # proves it receives
     g.transport.take()
     return w, g
 
@@ -284,7 +285,7 @@ def test_counters_snapshot():
     g.handle(transfer(g), A, 40000, w.now)
     snap = w.core.snapshot()
     assert snap["groups"] == 1 and snap["registrants"] == 2 and snap["logins"] == 1
-    assert snap["datagrams_in"] == 1 + 2 + 1  # login, 2 regists, transfer
+    assert snap["datagrams_in"] == 1 + 2 + 2 + 1  # login, 2 regists, 2 alives, transfer
     assert snap["datagrams_out"] == 1 + 2 + 2
 
 

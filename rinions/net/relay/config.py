@@ -60,6 +60,9 @@ class RelayConfig:
     max_pending_groups: int | None = None
     max_pending_per_prefix: int = 16
     max_groups_per_source: int = 8
+    #: Members of one group behind one source address (plain groups; carrier-grade NAT puts
+    #: 21 or more behind one): bounds what forged REGISTs can point at one victim (finding 4).
+    max_members_per_source: int = 24
     #: Data-log budgets per run (``-ld``): files, folders, bytes; see relay/datalog.py
     datalog_max_files: int = 1000
     datalog_max_folders: int = 200
@@ -93,11 +96,13 @@ class RelayConfig:
                               "for at least 1 member")  # fmt: skip
         if self.pending_timeout <= 0:
             raise ConfigError(f"--pending-timeout {self.pending_timeout:g}: give seconds above 0")
-        budgets = (self.max_pending_per_prefix, self.max_groups_per_source)
+        budgets = (
+            self.max_pending_per_prefix, self.max_groups_per_source, self.max_members_per_source
+        )  # fmt: skip
         if min(budgets) < 1 or (self.max_pending_groups or 1) < 1:
             raise ConfigError(
                 "max_pending_groups / max_pending_per_prefix / max_groups_per_source "
-                "(--max-groups-per-source): give at least 1"
+                "(--max-groups-per-source) / --max-members-per-source: give at least 1"
             )
 
     @property

@@ -339,8 +339,8 @@ class NativeDataPort:
             return
         dests = group.dests
         tables = self._tables_for(dests)
-        if dests.count == 0 or len(group.key) != KEY_LENGTH:
-            g.members = 0  # every datagram goes to the relay logic
+        if dests.count == 0 or len(group.key) != KEY_LENGTH or group.ident != group.name:
+            g.members = 0  # every datagram goes to the relay logic (authenticated groups too)
         else:
             np.copyto(tables.period, group.period)
             np.copyto(tables.last_seen, group.last_seen)

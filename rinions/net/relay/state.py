@@ -22,7 +22,7 @@ import secrets
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from rinions.formats import (
     Reply,
 )
 from rinions.net import codec as protocol
+from rinions.net.group_auth import login_verify_key
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.stats import DROP_REASONS, DropLog, Stats, TokenBucket, int_to_ip
 
@@ -50,6 +51,7 @@ _PORT_HI, _PORT_LO = HDR_OFF_PORT, HDR_OFF_PORT + 1
 _TSZ_HI, _TSZ_LO = HDR_OFF_TSZ, HDR_OFF_TSZ + 1
 _TRANSFER = int(Command.TRANSFER)
 _TRANSFER_LOG = int(Command.TRANSFER_LOG)
+_UNPROVEN = np.inf  #: ``due`` of a member that has not proven it receives
 _LOG_FAMILY = frozenset({int(Command.LOG), int(Command.LOG_START), int(Command.LOG_STOP)})
 
 
@@ -138,6 +140,7 @@ class Group:
         self.period = np.zeros(0)  #: seconds between forwards per receiver (0 = all)
         self.due = np.zeros(0)  #: next time a forward to the receiver is allowed
         self.throttled = False
+        self.unproven = 0  #: members that have not yet sent an ALIVE from their address
         self.dests = Destinations()
 
     # -- datagrams ---------------------------------------------------------------------
@@ -157,7 +160,7 @@ class Group:
             return self.drop("bad_key", ip, now)
         command = data[0]
         if command in (_TRANSFER, _TRANSFER_LOG):
-            member = self._sender(data, ip, now)
+            member = self._sender(data, ip, sport, now)
             if member is None:
                 return None
             self.last_seen[member.index] = now
@@ -171,17 +174,17 @@ class Group:
                 data = data[:tsz]
             return self._forward(data, now)
         if command == Command.ALIVE:
-            return self._alive(data, ip, now)
+            return self._alive(data, ip, sport, now)
         if command == Command.REGIST:
             return self._regist(data, ip, sport, now)
         if command == Command.DELETE:
-            member = self._sender(data, ip, now)
+            member = self._controller(data, ip, sport, now)
             if member is not None:
                 self.last_activity = now
-                self._count_out(self.transport.fanout(data, self.dests, None), len(data))
+                self._announce(data)
             return None
         if command == Command.LOGOUT:
-            member = self._sender(data, ip, now)
+            member = self._controller(data, ip, sport, now)
             if member is not None:
                 self.last_activity = now
                 self._remove(member, "logout")
@@ -189,14 +192,17 @@ class Group:
         if command in _LOG_FAMILY:
             if self.datalog is None:
                 return self.drop("no_data_log", ip, now)
-            member = self._sender(data, ip, now)
+            member = self._sender(data, ip, sport, now)
             if member is not None:
                 self._to_datalog(data, member)
             return None
         return self.drop("unknown_command", ip, now)
 
-    def _sender(self, data: bytes | memoryview, ip: int, now: float) -> Registrant | None:
-        """The registrant (source IP, header port) whose UUID matches, else drop."""
+    def _sender(
+        self, data: bytes | memoryview, ip: int, sport: int, now: float
+    ) -> Registrant | None:
+        """The registrant (source IP, header port) whose UUID matches, else drop (the
+        original rule: its clients send TRANSFER, DELETE and LOGOUT from other sockets)."""
         member = self.by_ident.get((ip, (data[_PORT_HI] << 8) | data[_PORT_LO]))
         if member is None:
             self.drop("not_registered", ip, now)
@@ -206,6 +212,20 @@ class Group:
             self.drop("uuid_mismatch", ip, now)
             return None
         return member
+
+    #: ALIVE, DELETE, LOGOUT: the sender as for data (authenticated groups check a proof too)
+    _controller = _sender
+
+    def _announce(self, data: bytes | memoryview) -> None:
+        """A DELETE to every member that has proven it receives (see :meth:`_add`)."""
+        idx = None if not self.unproven else np.flatnonzero(np.isfinite(self.due))
+        sent = self.transport.fanout(data, self.dests, idx) if idx is None or len(idx) else 0
+        self._count_out(sent, len(data))
+
+    @property
+    def ident(self) -> bytes:
+        """The key of the relay's group registry (an authenticated group adds its key's)."""
+        return self.name
 
     def _count_out(self, sent: int, size: int) -> None:
         self.stats.datagrams_out += sent
@@ -223,16 +243,23 @@ class Group:
             sent = self.transport.fanout(data, self.dests, idx)
         self._count_out(sent, len(data))
 
-    def _alive(self, data: bytes | memoryview, ip: int, now: float) -> None:
-        member = self._sender(data, ip, now)
+    def _alive(self, data: bytes | memoryview, ip: int, sport: int, now: float) -> None:
+        member = self._controller(data, ip, sport, now)
         if member is None:
             return
-        self.last_seen[member.index] = now
+        i = member.index
+        self.last_seen[i] = now
         self.last_activity = now
+        if sport == member.nat_port and self.due[i] == _UNPROVEN:  # from where data go
+            self.due[i] = now
+            self.unproven -= 1
         fps = data[_TSZ_HI] | (data[_TSZ_LO] << 8)  # host (little-endian) order, 5.2
         if fps:
-            self.period[member.index] = (1000 // fps) / 1000.0
-            self.throttled = bool(np.any(self.period > 0))
+            self.period[i] = (1000 // fps) / 1000.0
+        self._rethrottle()
+
+    def _rethrottle(self) -> None:
+        self.throttled = bool(self.unproven or np.any(self.period > 0))
 
     def _regist(self, data: bytes | memoryview, ip: int, sport: int, now: float) -> None:
         allow = self.config.allow
@@ -250,6 +277,9 @@ class Group:
             code = Reply.REGIST_DUPLI
         elif len(self.members) >= self.config.max_registrants:
             self.drop("group_full", ip, now)
+            code = Reply.NG
+        elif sum(m.ip == ip for m in self.members) >= self.config.max_members_per_source:
+            self.drop("source_budget", ip, now)
             code = Reply.NG
         else:
             member = Registrant(ip, sport, uuid_field, int_to_ip(ip))
@@ -272,17 +302,24 @@ class Group:
     # -- membership --------------------------------------------------------------------
 
     def _add(self, member: Registrant, now: float) -> None:
+        """A new member receives nothing until an ALIVE comes from the address it
+        registered from (original clients send one from there at once): a forged REGIST
+        alone never turns the group's traffic on a victim (issue 13, finding 4). Until then
+        its ``due`` is infinite, which both engines' throttle read as "not yet"."""
         member.index = len(self.members)
         self.members.append(member)
         self.by_ident[(member.ip, member.nat_port)] = member
         self.by_uuid[uuid_key(member.uuid_field)] = member
         self.last_seen = np.append(self.last_seen, now)
         self.period = np.append(self.period, 0.0)
-        self.due = np.append(self.due, now)
+        self.due = np.append(self.due, _UNPROVEN)
+        self.unproven += 1
+        self.throttled = True
         self.dests.rebuild(self.members)
 
     def _remove(self, member: Registrant, why: str) -> None:
         keep = np.array([m is not member for m in self.members], bool)
+        self.unproven -= int(self.due[member.index] == _UNPROVEN)
         self.members = [m for m in self.members if m is not member]
         for i, m in enumerate(self.members):
             m.index = i
@@ -291,7 +328,7 @@ class Group:
         self.last_seen = self.last_seen[keep]
         self.period = self.period[keep]
         self.due = self.due[keep]
-        self.throttled = bool(np.any(self.period > 0))
+        self._rethrottle()
         self.dests.rebuild(self.members)
         log.info(
             "%s group=%s uuid=%s from=%s:%d members=%d",
@@ -304,8 +341,7 @@ class Group:
         group (itself included) with a server DELETE, as the original does."""
         stale = np.flatnonzero(self.last_seen < now - self.config.registrant_timeout)
         for member in [self.members[i] for i in stale]:
-            announce = protocol.server_delete(self.key, member.uuid)
-            self._count_out(self.transport.fanout(announce, self.dests, None), len(announce))
+            self._announce(protocol.server_delete(self.key, member.uuid))
             self._remove(member, "expired")
             self.stats.expired += 1
         return len(stale)
@@ -313,6 +349,12 @@ class Group:
     def idle(self, now: float) -> bool:
         """Empty and without a handled command for ``max_idle_time``: close it."""
         return not self.members and now - self.last_activity > self.config.max_idle_time
+
+
+def _auth() -> Any:
+    from rinions.net.relay import auth_group  # it builds on this module
+
+    return auth_group
 
 
 def uuid_key(field: bytes | memoryview) -> bytes:
@@ -382,13 +424,15 @@ class RelayCore:
             return self._refuse(data, Reply.ERROR, now)
         nul = name_field.find(b"\0")
         name = name_field if nul < 0 else name_field[:nul]
-        group = self.groups.get(name)
+        verify_key = login_verify_key(data)  # an authenticated group's LOGIN (group_auth)
+        ident = name if verify_key is None else _auth().group_ident(name, verify_key)
+        group = self.groups.get(ident)
         if group is None:
             refusal = self._make_room(ip, now)
             if refusal is not None:
                 self.drop(refusal, ip, now)
                 return self._refuse(data, Reply.NG, now)
-            group = self._open_group(name, ip, now)
+            group = self._open_group(name, ip, now, verify_key)
         if group is None:
             self.drop("no_free_port", ip, now)
             return self._refuse(data, Reply.NG, now)
@@ -434,7 +478,9 @@ class RelayCore:
         self.close_group(victim, "evicted")
         return None
 
-    def _open_group(self, name: bytes, ip: int, now: float) -> Group | None:
+    def _open_group(
+        self, name: bytes, ip: int, now: float, verify_key: bytes | None = None
+    ) -> Group | None:
         low, high = self.config.min_data_port, self.config.max_data_port
         span = high - low + 1
         start = self._rng.randrange(span)
@@ -446,8 +492,12 @@ class RelayCore:
             if transport is None:
                 continue
             key = new_relay_key().encode("ascii")
-            group = Group(name, key, port, transport, self.config, now, self.datalog, ip)
-            self.groups[name] = group
+            args = (name, key, port, transport, self.config, now, self.datalog, ip)
+            if verify_key is None:
+                group = Group(*args)
+            else:
+                group = _auth().AuthGroup(*args, verify_key=verify_key)
+            self.groups[group.ident] = group
             self.by_port[port] = group
             self.stats.groups_opened += 1
             log.info("group open name=%s port=%d", _text(name), port)
@@ -468,7 +518,7 @@ class RelayCore:
                 self.close_group(group, "idle")
 
     def close_group(self, group: Group, why: str = "closed") -> None:
-        self.groups.pop(group.name, None)
+        self.groups.pop(group.ident, None)
         self.by_port.pop(group.port, None)
         group.transport.close()
         with group.transport.hold():  # the I/O layer's last counts are in

@@ -27,6 +27,8 @@ DROP_REASONS: tuple[str, ...] = (
     "oversize",
     "send_failed",
     "internal_error",
+    "bad_proof",  # authenticated group: no valid signature
+    "replayed",  # authenticated group: a counter not above the member's last
 )
 
 _SUMS = (
