@@ -51,8 +51,8 @@ first steps:
 #: Help sections of ``rinions run`` (every RunConfig key belongs to one).
 RUN_SECTIONS: dict[str, tuple[str, ...]] = {
     "input": ("driver", "input", "driver_option", "mirror"),
-    "avatar and group": ("uuid", "relay", "group", "user_name", "output", "send_positions",
-                         "vmc_out"),
+    "avatar and group": ("uuid", "relay", "group", "group_secret", "user_name", "output",
+                         "send_positions", "vmc_out"),
     "motion processing": ("filter", "window", "min_cutoff", "beta", "rotation_smoothing",
                           "bone_lengths", "confidence", "hold", "canceller", "limits",
                           "frame", "fps"),

@@ -80,6 +80,11 @@ class RunConfig:
                                 metavar="HOST[:PORT]")
     group: str = _option("NSL_TEST", values.group, "group key shared by everyone who should see "
                          "each other (up to 16 characters)", metavar="KEY")
+    group_secret: str | None = _option(None, values.optional(values.group_secret),
+                                       "secret shared by an authenticated group's members: "
+                                       "only they can send frames into it or control their "
+                                       "membership (docs/guide.md, 'Authenticated groups')",
+                                       metavar="SECRET")
     user_name: str = _option("Rinions_User", values.user_name, "your name in the group's logs",
                              metavar="NAME")
     output: str = _option("auto", values.choice(OUTPUTS),
@@ -322,6 +327,9 @@ def _toml_value(value: Any) -> str:
     return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
+SECRET_KEYS = frozenset({"group_secret"})  #: settings `config show` never prints
+
+
 def render(effective: Effective) -> str:
     """The effective configuration as TOML (a valid config file), each key's source noted."""
     lines = [f"# config file: {effective.file or f'none (default place: {default_config_path()})'}"]
@@ -330,6 +338,8 @@ def render(effective: Effective) -> str:
         source = effective.sources[key]
         if value is None:
             lines.append(f"# {key} is not set ({source})")
+        elif key in SECRET_KEYS:  # never printed
+            lines.append(f"# {key} is set ({source}; not shown)")
         else:
             lines.append(f"{key} = {_toml_value(value)}  # {source}")
     return "\n".join(lines) + "\n"
@@ -339,6 +349,10 @@ def as_dict(effective: Effective) -> dict[str, Any]:
     """JSON-friendly view: values and sources."""
     return {
         "file": str(effective.file) if effective.file else None,
-        "values": {k: getattr(effective.config, k) for k in KEYS},
+        "values": {
+            k: "<set>" if k in SECRET_KEYS and getattr(effective.config, k) else
+            getattr(effective.config, k)
+            for k in KEYS
+        },
         "sources": dict(effective.sources),
     }

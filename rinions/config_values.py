@@ -109,6 +109,15 @@ def group(value: Any) -> str:
     return text
 
 
+def group_secret(value: Any) -> str:
+    from rinions.net.group_auth import MIN_SECRET_LENGTH
+
+    text = _text(value)
+    if len(text) < MIN_SECRET_LENGTH:
+        raise ValueError(f"must be at least {MIN_SECRET_LENGTH} characters (a long random phrase)")
+    return text
+
+
 def user_name(value: Any) -> str:
     text = _text(value).strip()
     if not 1 <= len(text) <= formats.MAX_USER_NAME or not text.isascii():

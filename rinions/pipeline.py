@@ -157,6 +157,7 @@ def client_config(cfg: RunConfig) -> Any:
         send_positions="all" if cfg.send_positions else "root",
         output="both" if cfg.effective_output == "both" else "net",
         playout=cfg.playout,
+        group_secret=cfg.group_secret,
     )
 
 
@@ -310,6 +311,7 @@ class Pipeline:
             if t_prev >= next_status:
                 next_status = t_prev + STATUS_INTERVAL
                 self.show_status(t_prev)
+                self.check_client()
             if (deadline is not None and t_prev >= deadline) or self.stop_requested.is_set():
                 break
         self.elapsed = clock() - start
@@ -323,6 +325,7 @@ class Pipeline:
         while not self.stop_requested.wait(STATUS_INTERVAL):
             now = self.clock()
             self.show_status(now)
+            self.check_client()
             if deadline is not None and now >= deadline:
                 break
         self.elapsed = self.clock() - start
@@ -371,6 +374,12 @@ class Pipeline:
         """Hand the figures to the status board (if any)."""
         if self.board is not None:
             self.board.show(self.status(now, whole_run=whole_run))
+
+    def check_client(self) -> None:
+        """End the run with the network client's error once it persists (our UUID taken)."""
+        failure = getattr(self.outputs.client, "failure", None)
+        if failure is not None:
+            raise failure
 
     def stage_times(self) -> dict[str, float]:
         """Mean seconds per frame spent in each stage."""

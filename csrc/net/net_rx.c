@@ -51,6 +51,7 @@ struct rn_rx {
     char own[RN_WIRE_UUID_LENGTH];
     int own_len;
     int observe;
+    int hand_over; /* 1: TRANSFERs go to the caller too (authenticated sessions) */
     unsigned char defer[RN_RX_CHANNELS]; /* 1: the playout buffer publishes this channel */
     rx_remote remotes[RN_RX_REMOTES];
     rx_refused refused[RN_RX_REFUSED];
@@ -289,6 +290,12 @@ void rn_rx_observe(rn_rx *rx, int on)
         rx->observe = on != 0;
 }
 
+void rn_rx_hand_over(rn_rx *rx, int on)
+{
+    if (rx != NULL)
+        rx->hand_over = on != 0;
+}
+
 int rn_rx_defer(rn_rx *rx, int channel, int on)
 {
     if (rx == NULL || channel < 0 || channel >= RN_RX_CHANNELS)
@@ -349,7 +356,7 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
     c->datagrams++;
     c->bytes += len;
     c->last_rx_ns = now;
-    if (d[RN_WIRE_OFF_COM] != RN_WIRE_CMD_TRANSFER) {
+    if (d[RN_WIRE_OFF_COM] != RN_WIRE_CMD_TRANSFER || rx->hand_over) {
         if (out == NULL || cap < (size_t)len)
             return RN_RX_IDLE;
         memcpy(out, d, (size_t)len);

@@ -85,6 +85,11 @@ void rn_rx_observe(rn_rx *rx, int on);
  * for a channel outside 0..RN_RX_CHANNELS-1. */
 int rn_rx_defer(rn_rx *rx, int channel, int on);
 
+/* Hand-over (on != 0): every datagram that passes the address and key checks, TRANSFERs too,
+ * comes back as RN_RX_OTHER; the caller checks and writes them (authenticated groups verify
+ * frames in Python, so this library links no crypto). */
+void rn_rx_hand_over(rn_rx *rx, int on);
+
 /* Receive from fd (non-blocking or not) for up to timeout_ms, handling TRANSFERs; returns
  * RN_RX_IDLE when the time is up, RN_RX_OTHER with a datagram for the caller (out must have
  * RN_RX_SLOT bytes), RN_RX_PUBLISHED (observe mode), or -errno. Datagrams received but not

@@ -153,6 +153,12 @@ class NativeRemoteChannels:
         port = socket.htons(relay[1])
         self._lib.rn_rx_set_session(self._rx, ip, port, key, len(key), own_uuid, len(own_uuid))
 
+    def hand_over(self, on: bool) -> None:
+        """TRANSFERs come back from :meth:`poll` too, unwritten (authenticated groups: Python
+        checks each frame's proof, then calls :meth:`write`)."""
+        self._require_open()
+        self._lib.rn_rx_hand_over(self._rx, 1 if on else 0)
+
     def poll(self, fd: int, timeout_ms: int) -> bytes | None:
         """Receive for up to ``timeout_ms``; a non-TRANSFER datagram for the caller, or None.
 

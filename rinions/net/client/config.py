@@ -8,7 +8,7 @@ names the option instead.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from rinions.errors import ConfigError
 from rinions.formats import (
@@ -76,6 +76,9 @@ class ClientConfig:
     #: remote channels: "auto" (a playout buffer when the jitter needs one), "off" (each
     #: frame written on arrival, as before), or a fixed playout delay in ms
     playout: str | float = "auto"
+    #: shared by an authenticated group's members (``--group-secret``): frames and control
+    #: messages carry proofs (rinions.net.group_auth); None: the original protocol
+    group_secret: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         _check_text("host", self.host, max_len=253, exact=False)
@@ -99,6 +102,10 @@ class ClientConfig:
         from rinions.net.client.playout import parse_playout
 
         object.__setattr__(self, "playout", parse_playout(self.playout))
+        if self.group_secret is not None:
+            from rinions.net.group_auth import check_secret
+
+            check_secret(self.group_secret)
         if self.silence_timeout is not None and not self.silence_timeout > 0:
             raise ConfigError("silence_timeout must be positive")
 

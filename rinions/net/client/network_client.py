@@ -37,6 +37,7 @@ from rinions.net import codec as wire_codec
 from rinions.net.client import channels_native as client_native
 from rinions.net.client.channels import ChannelStore, FrameObserver, RemoteChannels
 from rinions.net.client.config import ClientConfig
+from rinions.net.client.group_auth import ClientAuth
 from rinions.net.client.pacing import Backoff, FrameRateCap
 from rinions.net.client.playout_publisher import PlayoutPublisher
 from rinions.net.client.receive import ReceiveLoop
@@ -102,6 +103,9 @@ class NetworkClient(ReceiveLoop):
         self.engine = engine = client_engine(engine, shm)
         self._codec = wire_codec.for_engine(engine)
         self._native: client_native.NativeRemoteChannels | None = None
+        self._auth = (
+            None if config.group_secret is None else ClientAuth(config.group_secret, config.group)
+        )
         # also under "off": it never defers a channel then, and only measures (status)
         self.playout: PlayoutPublisher | None = PlayoutPublisher(
             config.playout, shm, chain=on_frame
@@ -146,6 +150,8 @@ class NetworkClient(ReceiveLoop):
         self._alives_sent = 0
         self._malformed = 0
         self._last_error: str | None = None
+        self._taken_since = 0.0
+        self.failure: RelayError | None = None
         self._silence = config.effective_silence_timeout
         self._tick = min(0.1, config.keepalive / 4, self._silence / 4)
         self._tick_ms = max(1, int(self._tick * 1000))
@@ -196,12 +202,13 @@ class NetworkClient(ReceiveLoop):
             self.playout.stop()
             self.playout.forget_all()
         session, self._session = self._session, None
-        if session is not None and self._send_sock is not None:
+        leave_from = self._send_sock if self._auth is None else self._sock  # the bound one
+        if session is not None and leave_from is not None:
             for message in (
                 self._codec.delete(session.key, self._uuid_b, session.nat_port),
                 self._codec.logout(session.key, self._uuid_b, session.nat_port),
             ):
-                self._send_quietly(self._send_sock, message, session.data_addr)
+                self._send_quietly(leave_from, self._control(message), session.data_addr)
         if self._state != "stopped":
             self._channels.clear()
             if self.config.output == "net":
@@ -242,6 +249,8 @@ class NetworkClient(ReceiveLoop):
             session.key, self._uuid_b, session.nat_port, minute_clock(), out
         )
         sock = self._send_sock
+        if self._auth is not None:  # sealed, and from the socket the relay bound us to
+            datagram, sock = self._auth.seal(datagram), self._sock
         try:
             sock.sendto(datagram, session.data_addr)  # type: ignore[union-attr]
         except BlockingIOError:
@@ -331,6 +340,7 @@ class NetworkClient(ReceiveLoop):
             regist_wait=cfg.regist_wait,
             previous=previous,
             cancel=self._stopping,
+            auth=self._auth,
         )
 
     def _on_joined(self, session: Session) -> None:
@@ -342,6 +352,7 @@ class NetworkClient(ReceiveLoop):
         self._last_rx = session.joined_at
         if self._native is not None:
             self._native.set_session(session.data_addr, session.key, self._uuid_b)
+            self._native.hand_over(self._auth is not None)  # frames checked in Python
         if self.config.output == "net":
             self._shm.set_local_uuid(None)  # spec 1.6: we see ourselves through the echo
         self._last_error = None
@@ -361,6 +372,10 @@ class NetworkClient(ReceiveLoop):
                 "(another client running? use client port 0 for any free port)"
             ) from exc
         return sock
+
+    def _control(self, message: bytes) -> bytes:
+        """A control message as this group sends it: signed in an authenticated group."""
+        return message if self._auth is None else self._auth.control(message)
 
     @staticmethod
     def _send_quietly(sock: socket.socket, message: bytes, to: tuple[str, int]) -> bool:

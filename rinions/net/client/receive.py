@@ -20,7 +20,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING
 
-from rinions.errors import ProtocolError, RelayError
+from rinions.errors import ProtocolError, RelayError, RelayRefused
 from rinions.formats import (
     HDR_OFF_COM,
     HDR_OFF_KEY,
@@ -32,6 +32,7 @@ from rinions.formats import (
     KEY_LENGTH,
     UUID_LENGTH,
     Command,
+    Reply,
 )
 from rinions.net.client.pacing import Backoff
 from rinions.net.client.stats import RateMeter, rate_request
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
     from rinions.net.client.channels import RemoteChannels
     from rinions.net.client.channels_native import NativeRemoteChannels
     from rinions.net.client.config import ClientConfig
+    from rinions.net.client.group_auth import ClientAuth
     from rinions.net.client.playout_publisher import PlayoutPublisher
     from rinions.net.client.session import Session
     from rinions.net.codec import Codec
@@ -51,6 +53,10 @@ _TRANSFER = int(Command.TRANSFER)
 _DELETE = int(Command.DELETE)
 _REGIST = int(Command.REGIST)
 _JOINT_DATA = (int(Command.TRANSFER_LOG), int(Command.LOG))
+_FRAMES = (_TRANSFER, *_JOINT_DATA)
+PROBE_AFTER = 2.0  #: s of silence before a REGIST probe (a live relay answers it at once)
+PROBE_TIMEOUT = 2.0  #: s without any answer after a probe: the relay is gone, join again
+TAKEN_FATAL_AFTER = 30.0  #: s our UUID stays taken before the run ends with that error
 _KEY_END = HDR_OFF_KEY + KEY_LENGTH
 _UUID_END = HDR_OFF_UUID + UUID_LENGTH
 
@@ -105,6 +111,12 @@ class ReceiveLoop:
     _own_key: bytes
     _key_field: bytes
     _key_field_lower: bytes
+    _auth: ClientAuth | None
+    _taken_since: float
+    failure: RelayError | None  #: set when an error persists: the run ends with it
+
+    def _control(self, message: bytes) -> bytes:
+        raise NotImplementedError
 
     def _join(self, previous: Session | None) -> Session:
         raise NotImplementedError
@@ -208,6 +220,9 @@ class ReceiveLoop:
         fields in place, with the formats' offsets, as the relay does; everything else goes
         through the codec."""
         command = data[HDR_OFF_COM]
+        auth = self._auth
+        if auth is not None and command in _FRAMES and not auth.admit(data, self._drops):
+            return  # an authenticated group: no proof of the secret, or a replay
         try:
             if command == _TRANSFER:
                 uuid = bytes(data[HDR_OFF_UUID:_UUID_END]).split(b"\0", 1)[0]
@@ -220,7 +235,7 @@ class ReceiveLoop:
                 if command in _JOINT_DATA:
                     _, joints, _ = self._codec.decode_packet(data)
                 elif command == _DELETE:
-                    self._on_delete(uuid, now)
+                    self._on_delete(uuid, now, proven=auth is not None and auth.proves(data))
                     return
                 elif command == _REGIST:
                     return  # late answer to a retransmitted REGIST
@@ -241,14 +256,18 @@ class ReceiveLoop:
         self._malformed += 1
         self._drops[f"malformed:{reason}"] += 1
 
-    def _on_delete(self, uuid: bytes, now: float) -> None:
+    def _on_delete(self, uuid: bytes, now: float, *, proven: bool = False) -> None:
+        """A DELETE clears that UUID's channel. For our own UUID only a proven one (signed
+        by a member of our authenticated group) may make us leave; an unproven one (the
+        relay's expiry DELETE, or anyone's forgery) means join again, whatever
+        ``rejoin_on_delete`` says."""
         if self.playout is not None:  # first: the playout thread must not refill it
             self.playout.forget(self._channels.channel_of(uuid))
         channel = self._channels.delete(uuid)
         if uuid.lower() != self._own_key:
             log.debug("DELETE for %r cleared channel %s", uuid, channel)
             return
-        if self.config.rejoin_on_delete:
+        if self.config.rejoin_on_delete or not proven:
             log.warning(
                 "relay removed us (%s) from group %r; leaving it and joining again",
                 self.config.uuid,
@@ -269,26 +288,46 @@ class ReceiveLoop:
             self._alive_requested = False
             self._send_alive(session, now)
         quiet = now - max(self._last_rx, session.joined_at)
-        if quiet > self._silence / 3 and now - self._last_probe > self._silence / 3:
+        probe_after = min(self._silence / 3, PROBE_AFTER)
+        if quiet > probe_after and now - self._last_probe > probe_after:
             # nothing heard (a watcher has no echo of its own): REGIST again, which a live
             # relay answers (REGIST_ALRDY, or the original's REGIST_DUPLI), so only a dead
             # relay stays silent
             self._last_probe = now
             if self._sock is not None:
-                probe = self._codec.regist(session.key, self._uuid_b)
+                probe = self._control(self._codec.regist(session.key, self._uuid_b))
                 self._send_quietly(self._sock, probe, session.data_addr)
-        if quiet > self._silence:
-            log.warning(
-                "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
-            )
-            self._lose_session(f"relay silent for {self._silence:g} s", now)
+        if quiet > self._silence or self._probe_unanswered(session, now):
+            log.warning("relay %s silent for %.1f s; joining again", session.data_addr, quiet)
+            self._lose_session(f"relay silent for {quiet:.1f} s", now)
+
+    def _probe_unanswered(self, session: Session, now: float) -> bool:
+        """A REGIST probe went out and nothing at all came back within ``PROBE_TIMEOUT``: a
+        live relay answers every REGIST, so it died or forgot its groups (restart)."""
+        probe = self._last_probe
+        return (
+            probe > max(self._last_rx, session.joined_at)
+            and now - probe > min(self._silence / 3, PROBE_TIMEOUT)
+        )
 
     def _send_alive(self, session: Session, now: float) -> None:
         fps = rate_request(self._max_kbps, self._in.kbpf)
-        message = self._codec.alive(session.key, self._uuid_b, session.nat_port, fps)
+        message = self._control(self._codec.alive(session.key, self._uuid_b, session.nat_port, fps))
         if self._sock is not None and self._send_quietly(self._sock, message, session.data_addr):
             self._alives_sent += 1
         self._last_alive = now
+
+    def _note_refusal(self, exc: RelayError, now: float) -> None:
+        """Our UUID taken (REGIST_DUPLI after logging our old entry out): the state says so,
+        and after ``TAKEN_FATAL_AFTER`` s of it :attr:`failure` holds the error to exit with."""
+        if isinstance(exc, RelayRefused) and exc.reply == Reply.REGIST_DUPLI:
+            if self._state != "taken":
+                self._taken_since = now
+            self._state = "taken"
+            if now - self._taken_since >= TAKEN_FATAL_AFTER:
+                self.failure = exc
+        else:
+            self._state = "rejoining"
 
     def _lose_session(self, reason: str, now: float) -> None:
         self._session = None
@@ -307,6 +346,7 @@ class ReceiveLoop:
             if self._stopping.is_set():
                 return
             delay = self._backoff.next_delay()
+            self._note_refusal(exc, now)
             self._last_error = str(exc)
             self._next_join_at = time.monotonic() + delay
             log.warning("%s; next attempt in %.1f s", exc, delay)

@@ -13,11 +13,16 @@ import logging
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from rinions.errors import ProtocolError, RelayRefused, RelayUnreachable
 from rinions.formats import HEADER_SIZE, KEY_LENGTH, Command, Reply
 from rinions.net import codec as protocol
+
+if TYPE_CHECKING:
+    from rinions.net.client.group_auth import ClientAuth
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +84,7 @@ def join(
     regist_wait: float,
     previous: Session | None = None,
     cancel: threading.Event | None = None,
+    auth: ClientAuth | None = None,
 ) -> Session:
     """LOGIN to ``host:port`` for ``group``, then REGIST ``uuid``; returns the session.
 
@@ -87,14 +93,18 @@ def join(
     registration and REGIST once more; a second DUPLI is a RelayRefused ("taken"), never
     "joined", so a squatter cannot leave us silently unregistered.
     Raises RelayRefused or RelayUnreachable; setting ``cancel`` ends the wait early
-    (RelayUnreachable).
+    (RelayUnreachable). With ``auth`` (an authenticated group) the LOGIN carries the group's
+    verify key and every REGIST and LOGOUT is signed, each send with a fresh counter.
     """
+    login_message = protocol.login(group) if auth is None else auth.login(protocol.login(group))
+
+    def signed(make: Callable[[], bytes]) -> Callable[[], bytes]:
+        return make if auth is None else lambda: auth.control(make())
+
     cancel = cancel or threading.Event()
     login_addr = resolve(host, port)
     where = f"{host}:{port}"
-    answer = _request(
-        sock, protocol.login(group), login_addr, Command.LOGIN, None, reply_timeout, cancel
-    )
+    answer = _request(sock, login_message, login_addr, Command.LOGIN, None, reply_timeout, cancel)
     if answer is None:
         raise RelayUnreachable(
             f"relay {where} did not answer LOGIN within {reply_timeout:g} s "
@@ -108,9 +118,8 @@ def join(
     data_addr = (login_addr[0], header.port)
     if regist_wait > 0:
         cancel.wait(regist_wait)  # the original relay forks the group's process meanwhile
-    answer = _request(
-        sock, protocol.regist(key, uuid), data_addr, Command.REGIST, key, reply_timeout, cancel
-    )
+    regist = signed(lambda: protocol.regist(key, uuid))
+    answer = _request(sock, regist, data_addr, Command.REGIST, key, reply_timeout, cancel)
     if answer is None:
         raise RelayUnreachable(
             f"relay {where} gave data port {header.port} but did not answer REGIST "
@@ -125,11 +134,9 @@ def join(
         if resumed and previous is not None:
             stale_ports.add(previous.nat_port)
         for stale in sorted(p for p in stale_ports if p):
-            _send(sock, protocol.logout(key, uuid, stale), data_addr)
+            _send(sock, signed(lambda p=stale: protocol.logout(key, uuid, p))(), data_addr)
         log.info("relay %s answered REGIST_DUPLI for %s; logged out, asking again", where, uuid)
-        answer = _request(
-            sock, protocol.regist(key, uuid), data_addr, Command.REGIST, key, reply_timeout, cancel
-        )
+        answer = _request(sock, regist, data_addr, Command.REGIST, key, reply_timeout, cancel)
         if answer is None:
             raise RelayUnreachable(
                 f"relay {where} did not answer the second REGIST within {reply_timeout:g} s"
@@ -151,7 +158,7 @@ def _send(sock: socket.socket, datagram: bytes, to: Address) -> None:
 
 def _request(
     sock: socket.socket,
-    datagram: bytes,
+    datagram: bytes | Callable[[], bytes],
     to: Address,
     command: int,
     key: bytes | None,
@@ -174,7 +181,7 @@ def _request(
             return None
         if now >= next_send:
             try:
-                sock.sendto(datagram, to)
+                sock.sendto(datagram() if callable(datagram) else datagram, to)
             except OSError as exc:  # e.g. no route; keep trying until the deadline
                 log.debug("sending to %s failed: %s", to, exc)
             sends += 1
