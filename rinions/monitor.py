@@ -222,7 +222,8 @@ def snapshot_dict(prefix: str | None, views: list[ChannelView]) -> dict:
         "time": time.time(),
         "channels": channels,
         "network": None if network is None else {
-            k: network.get(k) for k in ("uuid", "group", "state", "playout", "rtt_ms", "note")
+            k: network.get(k)
+            for k in ("uuid", "group", "state", "error", "playout", "rtt_ms", "note")
         },
     }  # fmt: skip
 
@@ -237,9 +238,13 @@ AGE_NOTE = (
 
 def format_text(views: list[ChannelView], network: dict | None = None) -> str:
     """Plain-text table of the channels in use (``network``: the client's status file)."""
-    if not views:
-        return "no channel in use (nothing is writing to this shared memory)"
     lines = []
+    state = (network or {}).get("state")
+    if state not in (None, "joined"):  # e.g. "taken": someone else holds our UUID
+        error = (network or {}).get("error")
+        lines.append(f"network: {state}" + (f" ({error})" if error else ""))
+    if not views:
+        return "\n".join([*lines, "no channel in use (nothing is writing to this shared memory)"])
     unchanged = False
     for v in views:
         unchanged = unchanged or v.age_s is None

@@ -322,6 +322,7 @@ class NetworkClient(ReceiveLoop):
         """What the status file holds (docs/guide.md, "Playing across the world")."""
         return {
             "uuid": self.config.uuid, "group": self.config.group, "state": self._state,
+            "error": self._last_error,
             "playout": self.config.playout, "rtt_ms": self._rtt_ms,
             "channels": list(self.remote_figures()),
         }  # fmt: skip

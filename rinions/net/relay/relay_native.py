@@ -327,7 +327,7 @@ class NativeDataPort:
             if g.send_failed:
                 stats.drops["send_failed"] += g.send_failed
             g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
-        if tables is not None and tables.count and tables.version == group.dests.version:
+        if g.members and tables is not None and tables.version == group.dests.version:
             np.copyto(group.last_seen, tables.last_seen)
             np.copyto(group.due, tables.due)
         group.last_activity = max(group.last_activity, g.last_activity)
