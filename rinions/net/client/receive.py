@@ -288,6 +288,10 @@ class ReceiveLoop:
             self._alive_requested = False
             self._send_alive(session, now)
         quiet = now - max(self._last_rx, session.joined_at)
+        if quiet > self._silence or self._probe_unanswered(session, now):
+            log.warning("relay %s silent for %.1f s; joining again", session.data_addr, quiet)
+            self._lose_session(f"relay silent for {quiet:.1f} s", now)
+            return
         probe_after = min(self._silence / 3, PROBE_AFTER)
         if quiet > probe_after and now - self._last_probe > probe_after:
             # nothing heard (a watcher has no echo of its own): REGIST again, which a live
@@ -297,9 +301,6 @@ class ReceiveLoop:
             if self._sock is not None:
                 probe = self._control(self._codec.regist(session.key, self._uuid_b))
                 self._send_quietly(self._sock, probe, session.data_addr)
-        if quiet > self._silence or self._probe_unanswered(session, now):
-            log.warning("relay %s silent for %.1f s; joining again", session.data_addr, quiet)
-            self._lose_session(f"relay silent for {quiet:.1f} s", now)
 
     def _probe_unanswered(self, session: Session, now: float) -> bool:
         """A REGIST probe went out and nothing at all came back within ``PROBE_TIMEOUT``: a
