@@ -225,3 +225,30 @@ def test_a_taken_uuid_shows_as_taken_and_ends_the_run(shm_prefix, monkeypatch):
 def test_a_short_secret_is_a_one_line_error():
     with pytest.raises(ConfigError, match="group_secret must be at least 8"):
         quick_config(1, group_secret="short")
+
+
+def test_a_uuid_taken_while_running_ends_rinions_run_with_exit_1(shm_prefix, monkeypatch, capsys):
+    """The run itself: joined, then the UUID is taken (a squatter after the relay forgot us):
+    the status says so, and once it persists ``rinions run`` exits 1 with the reason."""
+    from rinions import cli
+
+    monkeypatch.setattr(receive, "TAKEN_FATAL_AFTER", 0.5)
+    monkeypatch.setenv("RINIONS_SHM_PREFIX", shm_prefix)
+    fake = FakeRelay()
+
+    def squat() -> None:
+        if wait_for(lambda: fake.client_addr is not None and fake.of(Command.ALIVE)):
+            fake.regist_reply = Reply.REGIST_DUPLI
+            fake.inject(protocol.server_delete(fake.of(Command.ALIVE)[0][1].key,
+                                               fake.of(Command.ALIVE)[0][1].uuid))  # fmt: skip
+
+    squatter = threading.Thread(target=squat, daemon=True)
+    squatter.start()
+    try:
+        code = cli.main(["run", "--driver", "synthetic", "--relay", f"127.0.0.1:{fake.port}",
+                         "--client-port", "0", "--seconds", "20", "-q"])  # fmt: skip
+    finally:
+        squatter.join()
+        fake.close()
+    assert code == 1
+    assert "is taken" in capsys.readouterr().err
