@@ -116,10 +116,7 @@ class Group:
         packets, addr, i = self.packets, self.addr, 0
         while time.perf_counter() < end:
             for _ in range(64):
-                try:
-                    feeder.sendto(packets[i & 4095], addr)
-                except BlockingIOError:
-                    pass
+                feeder.sendto(packets[i & 4095], addr)  # blocking: waits for buffer room
                 i += 1
         elapsed = time.perf_counter() - start
         time.sleep(0.3)
