@@ -246,20 +246,24 @@ def test_silent_relay_and_own_delete_lead_to_a_new_login(relay, shm_prefix):
         assert wait_for(lambda: len(relay.of(Command.LOGIN)) >= 2, timeout=10)
         relay.regist_reply = Reply.OK
         assert wait_for(lambda: client.stats().joins >= 2 and client.joined)
-        joins = client.stats().joins
+        regists, alives = len(relay.of(Command.REGIST)), len(relay.of(Command.ALIVE))
         relay.inject(protocol.server_delete(KEY, config.uuid))  # the relay forgot us
-        assert wait_for(lambda: client.stats().joins > joins, timeout=10)
+        assert wait_for(lambda: len(relay.of(Command.REGIST)) > regists, timeout=10)
+        assert wait_for(lambda: len(relay.of(Command.ALIVE)) > alives)  # after the OK
+        assert client.joined
 
 
 def test_an_unproven_own_delete_means_join_again_even_when_asked_to_leave(relay, shm_prefix):
     """The relay's expiry DELETE carries no proof, and neither does a forged one: with
-    rejoin_on_delete=False the client still joins again instead of leaving (issue 13). Only a
-    DELETE signed by our authenticated group makes it leave (test_group_auth_client)."""
+    rejoin_on_delete=False the client still REGISTers again instead of leaving (issue 13).
+    Only a DELETE signed by our authenticated group makes it leave (test_group_auth_client)."""
     config = quick_config(relay.port, silence_timeout=30.0, rejoin_on_delete=False)
     with running_client(config, shm_prefix) as (client, _):
         wait_for(lambda: relay.client_addr is not None)
+        regists = len(relay.of(Command.REGIST))
         relay.inject(protocol.server_delete(KEY, config.uuid))
-        assert wait_for(lambda: len(relay.of(Command.LOGIN)) == 2 and client.joined)
+        assert wait_for(lambda: len(relay.of(Command.REGIST)) > regists)
+        time.sleep(0.2)
         assert client.stats().state == "joined" and client.send_frame(pose(0.1))
 
 

@@ -195,8 +195,10 @@ def test_a_signed_delete_of_our_uuid_makes_us_leave_an_unsigned_one_rejoin(shm_p
     try:
         with running_client(config, shm_prefix) as (client, _):
             assert wait_for(lambda: fake.client_addr is not None)
+            regists = len(fake.of(Command.REGIST))
             fake.inject(protocol.server_delete(client.session.key, config.uuid))  # the relay's
-            assert wait_for(lambda: len(fake.of(Command.LOGIN)) == 2 and client.joined)
+            assert wait_for(lambda: len(fake.of(Command.REGIST)) > regists)  # registers again
+            assert client.joined and len(fake.of(Command.LOGIN)) == 1
             key = client.session.key
             fake.inject(member.control(protocol.delete(key, config.uuid, 5555)))
             assert wait_for(lambda: client.stats().state == "left")

@@ -126,16 +126,17 @@ class GroupKeys:
     def login_trailer(self) -> bytes:
         return AUTH_MAGIC + bytes((AUTH_KIND_LOGIN,)) + self.verify_key
 
-    def sign(self, message: bytes | bytearray | memoryview) -> bytes:
-        """``message`` (a 64-byte REGIST / ALIVE / DELETE / LOGOUT) with its control trailer."""
+    def sign(self, message: bytes | bytearray | memoryview, *, counter: int | None = None) -> bytes:
+        """``message`` (a 64-byte REGIST / ALIVE / DELETE / LOGOUT) with its control trailer;
+        ``counter`` None takes the next one (a given one makes an old, replayed proof)."""
         head = bytes(message) + AUTH_MAGIC + bytes((AUTH_KIND_CONTROL,))
-        head += _COUNTER.pack(self._counter.next())
+        head += _COUNTER.pack(self._counter.next() if counter is None else counter)
         return head + self._signer.sign(_CTL_DOMAIN + head).signature
 
-    def seal(self, frame: bytes | bytearray | memoryview) -> bytes:
+    def seal(self, frame: bytes | bytearray | memoryview, *, counter: int | None = None) -> bytes:
         """A TRANSFER with its frame trailer (counter + MAC over everything before it)."""
         head = bytes(frame) + AUTH_MAGIC + bytes((AUTH_KIND_FRAME,))
-        head += _COUNTER.pack(self._counter.next())
+        head += _COUNTER.pack(self._counter.next() if counter is None else counter)
         if len(head) + AUTH_MAC_SIZE > RELAY_DATAGRAM_MAX:
             raise ValueError("a sealed frame must fit the relay's 2048 bytes")
         return head + self._mac(head)

@@ -151,6 +151,7 @@ class NetworkClient(ReceiveLoop):
         self._malformed = 0
         self._last_error: str | None = None
         self._taken_since = 0.0
+        self._deleted_at = float("-inf")
         self.failure: RelayError | None = None
         self._silence = config.effective_silence_timeout
         self._tick = min(0.1, config.keepalive / 4, self._silence / 4)

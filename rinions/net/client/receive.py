@@ -113,6 +113,7 @@ class ReceiveLoop:
     _key_field_lower: bytes
     _auth: ClientAuth | None
     _taken_since: float
+    _deleted_at: float  #: when an unproven DELETE for our UUID came (monotonic)
     failure: RelayError | None  #: set when an error persists: the run ends with it
 
     def _control(self, message: bytes) -> bytes:
@@ -237,8 +238,13 @@ class ReceiveLoop:
                 elif command == _DELETE:
                     self._on_delete(uuid, now, proven=auth is not None and auth.proves(data))
                     return
-                elif command == _REGIST:
-                    return  # late answer to a retransmitted REGIST
+                elif command == _REGIST:  # a probe's answer, or a retransmitted REGIST's
+                    if header.reply == Reply.OK:  # the relay had forgotten us: data reach
+                        self._alive_requested = True  # us after an ALIVE from here
+                    elif header.reply == Reply.REGIST_DUPLI and now - self._deleted_at < 2.0:
+                        # after a DELETE: our old entry or a squatter; join() tells which
+                        self._lose_session("REGIST_DUPLI after a DELETE for our UUID", now)
+                    return
                 else:
                     self._drops["unexpected_command"] += 1
                     return
@@ -258,16 +264,23 @@ class ReceiveLoop:
 
     def _on_delete(self, uuid: bytes, now: float, *, proven: bool = False) -> None:
         """A DELETE clears that UUID's channel. For our own UUID only a proven one (signed
-        by a member of our authenticated group) may make us leave; an unproven one (the
-        relay's expiry DELETE, or anyone's forgery) means join again, whatever
-        ``rejoin_on_delete`` says."""
+        by a member of our authenticated group) leaves the group (and joins again, with
+        ``rejoin_on_delete``); an unproven one (the relay's expiry DELETE, or anyone's
+        forgery) means REGIST again at once, keeping the session: a relay that still has us
+        answers REGIST_ALRDY, one that forgot us OK (and an ALIVE follows), a dead one
+        nothing, which the probe rule turns into joining again."""
         if self.playout is not None:  # first: the playout thread must not refill it
             self.playout.forget(self._channels.channel_of(uuid))
         channel = self._channels.delete(uuid)
         if uuid.lower() != self._own_key:
             log.debug("DELETE for %r cleared channel %s", uuid, channel)
             return
-        if self.config.rejoin_on_delete or not proven:
+        session = self._session
+        if not proven and session is not None:
+            log.info("DELETE for our UUID without proof; registering again")
+            self._deleted_at = now
+            self._probe(session, now)
+        elif self.config.rejoin_on_delete:
             log.warning(
                 "relay removed us (%s) from group %r; leaving it and joining again",
                 self.config.uuid,
@@ -297,10 +310,14 @@ class ReceiveLoop:
             # nothing heard (a watcher has no echo of its own): REGIST again, which a live
             # relay answers (REGIST_ALRDY, or the original's REGIST_DUPLI), so only a dead
             # relay stays silent
-            self._last_probe = now
-            if self._sock is not None:
-                probe = self._control(self._codec.regist(session.key, self._uuid_b))
-                self._send_quietly(self._sock, probe, session.data_addr)
+            self._probe(session, now)
+
+    def _probe(self, session: Session, now: float) -> None:
+        """A REGIST from our socket, which a live relay always answers."""
+        self._last_probe = now
+        if self._sock is not None:
+            probe = self._control(self._codec.regist(session.key, self._uuid_b))
+            self._send_quietly(self._sock, probe, session.data_addr)
 
     def _probe_unanswered(self, session: Session, now: float) -> bool:
         """A REGIST probe went out and nothing at all came back within ``PROBE_TIMEOUT``: a

@@ -29,6 +29,10 @@ log = logging.getLogger(__name__)
 #: Sends of each request within one reply timeout (the first plus retransmissions).
 SENDS_PER_REQUEST = 3
 _RECV_BYTES = 2048
+_REGIST_ANSWERS = frozenset({Reply.OK, Reply.NG, Reply.FORBIDDEN, Reply.REGIST_ALRDY,
+                             Reply.REGIST_DUPLI})  # fmt: skip
+#: reply codes each request can get from a relay (anything else is not its answer)
+_ANSWERS = {Command.LOGIN: frozenset(Reply) - {Reply.TIMEOUT}, Command.REGIST: _REGIST_ANSWERS}
 _CANCEL_CHECK = 0.1  #: s between looks at the cancel event while waiting for a reply
 
 Address = tuple[str, int]
@@ -199,8 +203,8 @@ def _request(
             header = protocol.decode_header(memoryview(buf)[:n])
         except ProtocolError:
             continue
-        if header.command != command:
-            continue
+        if header.command != command or header.reply not in _ANSWERS[command]:
+            continue  # e.g. a REGIST "answered" ERROR: the data port never says that
         if key is not None and header.key[:KEY_LENGTH].lower() != key.lower():
             continue
         return header, sends > 1
