@@ -58,7 +58,10 @@ def test_rejoin_after_spoofed_logout_and_squatter_is_an_error_not_joined(relay):
         spoofer.sendto(protocol.logout(session.key, UUID, session.nat_port), session.data_addr)
         squatter.sendto(protocol.regist(session.key, UUID), session.data_addr)
         squatter.settimeout(2)
-        assert protocol.decode_header(squatter.recv(2048)).reply == Reply.OK
+        reply = protocol.decode_header(squatter.recv(2048))
+        assert reply.reply == Reply.OK
+        # it proves it receives (a squatter that does not is replaced by the next REGIST)
+        squatter.sendto(protocol.alive(session.key, UUID, reply.port, 0), session.data_addr)
         with pytest.raises(RelayRefused) as info:
             _join(ours, relay, previous=session)
         assert info.value.reply == Reply.REGIST_DUPLI

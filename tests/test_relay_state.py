@@ -140,11 +140,28 @@ def test_regist_ok_dupli_alrdy():
     (reply, addr), = g.transport.take()  # fmt: skip
     assert addr == ("10.0.0.1", 5001)
     assert reply == p.patch_reply(raw, Reply.OK, port=5001)
+    g.handle(p.alive(h.key, UA, 5001, 0), A, 5001, w.now)  # it receives there
     g.handle(p.regist(h.key, UA.upper()), B, 6000, w.now)  # same UUID elsewhere
     assert p.decode_header(g.transport.take()[0][0]).reply == Reply.REGIST_DUPLI
     g.handle(raw, A, 5001, w.now)  # a repeated REGIST from the same socket
     assert p.decode_header(g.transport.take()[0][0]).reply == Reply.REGIST_ALRDY
     assert len(g.members) == 1
+
+
+def test_a_member_that_never_proved_it_receives_loses_its_uuid_and_socket():
+    """A REGIST nobody followed with an ALIVE from there (a blind squatter, a forged source)
+    gives way to a REGIST of the UUID from elsewhere, and a socket registering another UUID
+    replaces its old entry (a fuzzed REGIST from a member's socket cannot lock it out)."""
+    w = World()
+    h = w.login()
+    g = w.group()
+    g.handle(p.regist(h.key, UA), B, 6000, w.now)  # a squatter on A's UUID, never proven
+    g.handle(p.regist(h.key, UA), A, 5001, w.now)
+    assert [m.ip for m in g.members] == [A]
+    g.handle(p.regist(h.key, UB), A, 5001, w.now)  # the same socket, another UUID
+    assert [m.uuid_field for m in g.members] == [UB]
+    replies = [p.decode_header(d).reply for d, _ in g.transport.take()]
+    assert replies == [Reply.OK, Reply.OK, Reply.OK]
 
 
 def test_transfer_forwarded_unchanged_to_all_including_sender():

@@ -86,6 +86,7 @@ class ReceiveLoop:
     _native_seen: tuple[int, int]
     _drops: Counter
     _in: RateMeter
+    _out: RateMeter
     _backoff: Backoff
     _session: Session | None
     _previous: Session | None
@@ -239,11 +240,13 @@ class ReceiveLoop:
                     self._on_delete(uuid, now, proven=auth is not None and auth.proves(data))
                     return
                 elif command == _REGIST:  # a probe's answer, or a retransmitted REGIST's
-                    if header.reply == Reply.OK:  # the relay had forgotten us: data reach
-                        self._alive_requested = True  # us after an ALIVE from here
-                    elif header.reply == Reply.REGIST_DUPLI and now - self._deleted_at < 2.0:
-                        # after a DELETE: our old entry or a squatter; join() tells which
-                        self._lose_session("REGIST_DUPLI after a DELETE for our UUID", now)
+                    if header.reply in (Reply.OK, Reply.REGIST_ALRDY):  # data reach us after
+                        self._alive_requested = True  # an ALIVE from here (or again)
+                    elif header.reply == Reply.REGIST_DUPLI and (
+                        now - self._deleted_at < 2.0 or self._out.rates(now)[0] > 0
+                    ):  # after a DELETE, or no echo of what we send: our old entry or a
+                        # squatter holds our UUID; join() tells which
+                        self._lose_session("REGIST_DUPLI while not receiving", now)
                     return
                 else:
                     self._drops["unexpected_command"] += 1

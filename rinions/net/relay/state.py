@@ -271,6 +271,13 @@ class Group:
         uuid_field = bytes(data[HDR_OFF_UUID:_UUID_END])
         existing = self.by_uuid.get(uuid_key(uuid_field))
         same_sender = self.by_ident.get((ip, sport))
+        if same_sender is not None and same_sender is not existing:
+            self._remove(same_sender, "replaced")  # this socket now registers another UUID
+            same_sender = None
+        blind = existing is not None and self.due[existing.index] == _UNPROVEN
+        if blind and existing is not same_sender:  # never proved it receives: a squatter
+            self._remove(existing, "replaced")  # that is blind, or its first ALIVE was lost
+            existing = None
         if same_sender is not None:
             code = Reply.REGIST_ALRDY  # a repeated REGIST from the same socket
         elif existing is not None:
