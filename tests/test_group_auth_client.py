@@ -254,3 +254,12 @@ def test_a_uuid_taken_while_running_ends_rinions_run_with_exit_1(shm_prefix, mon
         fake.close()
     assert code == 1
     assert "is taken" in capsys.readouterr().err
+
+
+def test_a_missing_pynacl_is_one_line_naming_what_to_install(monkeypatch, shm_prefix):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "nacl.signing", None)  # as if PyNaCl were not installed
+    config = quick_config(1, group_secret=SECRET)
+    with pytest.raises(ConfigError, match=r"pip install 'pynacl>=1\.5'"):
+        ClientAuth(config.group_secret, config.group)
