@@ -55,7 +55,7 @@ def test_flood_keeps_group_relaying_and_counts_garbage(engine):
         a, b = Client(relay, b"a" * 36), Client(relay, b"b" * 36)
         for c in (a, b):
             assert c.login().reply == Reply.OK and c.regist().reply == Reply.OK
-        base = relay.stats()["datagrams_in"]
+        base = wait_for(relay, 6)["datagrams_in"]  # 2 LOGINs, 2 REGISTs, 2 ALIVEs
         rng = np.random.default_rng(7)
         junk = garbage(rng, a.key, FLOOD)
         flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

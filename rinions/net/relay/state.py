@@ -15,14 +15,10 @@ throttle only when some receiver asked for a lower rate).
 
 from __future__ import annotations
 
-import base64
 import logging
 import random
-import secrets
 from collections.abc import Callable
-from contextlib import AbstractContextManager
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -41,6 +37,15 @@ from rinions.formats import (
 from rinions.net import codec as protocol
 from rinions.net.group_auth import login_verify_key
 from rinions.net.relay.config import RelayConfig
+from rinions.net.relay.members import (
+    DataLogSink,
+    Destinations,
+    Registrant,
+    Transport,
+    new_relay_key,
+    printable,
+    uuid_key,
+)
 from rinions.net.relay.stats import DROP_REASONS, DropLog, Stats, TokenBucket, int_to_ip
 
 log = logging.getLogger("rinions.relay")
@@ -53,58 +58,6 @@ _TRANSFER = int(Command.TRANSFER)
 _TRANSFER_LOG = int(Command.TRANSFER_LOG)
 _UNPROVEN = np.inf  #: ``due`` of a member that has not proven it receives
 _LOG_FAMILY = frozenset({int(Command.LOG), int(Command.LOG_START), int(Command.LOG_STOP)})
-
-
-class Transport(Protocol):
-    """What the I/O layer provides for one data port."""
-
-    def fanout(self, data: bytes | memoryview, dests: Destinations, idx: np.ndarray | None) -> int:
-        """Send ``data`` to every destination (``idx`` None) or to ``dests[idx]``;
-        returns the number of datagrams sent."""
-
-    def sendto(self, data: bytes, ip: int, port: int) -> None:
-        """Send one datagram (replies, server DELETE)."""
-
-    def hold(self) -> AbstractContextManager[object]:
-        """A context in which nothing else touches the group: the I/O layer may run its
-        datagrams on another thread (entered for housekeeping, snapshots and close)."""
-
-    def close(self) -> None: ...
-
-
-class DataLogSink(Protocol):
-    def handle(self, group: bytes, data: bytes, ip: str) -> None: ...
-
-
-class Destinations:
-    """The fan-out table of a group, rebuilt on every membership change: ``version`` tells a
-    cache (the C engine's tables) that it is stale."""
-
-    def __init__(self) -> None:
-        self.members: tuple[Registrant, ...] = ()
-        self.addresses: list[tuple[str, int]] = []  #: (dotted quad, NAT port) per member
-        self.count = 0
-        self.version = 0
-
-    def rebuild(self, members: list[Registrant]) -> None:
-        self.members = tuple(members)
-        self.addresses = [(m.ip_text, m.nat_port) for m in members]
-        self.count = len(members)
-        self.version += 1
-
-
-@dataclass(eq=False)
-class Registrant:
-    ip: int  #: host-order IPv4 of the REGIST source
-    nat_port: int  #: source port of the REGIST: where data go, and the header port later
-    uuid_field: bytes  #: the 36 uuid bytes as registered
-    ip_text: str
-    index: int = 0
-
-    @property
-    def uuid(self) -> bytes:
-        nul = self.uuid_field.find(b"\0")
-        return self.uuid_field if nul < 0 else self.uuid_field[:nul]
 
 
 class Group:
@@ -296,7 +249,8 @@ class Group:
             self.stats.registrations += 1
             log.info(
                 "regist group=%s uuid=%s from=%s:%d members=%d",
-                _text(self.name), _text(member.uuid), member.ip_text, sport, len(self.members),
+                printable(self.name), printable(member.uuid), member.ip_text, sport,
+                len(self.members),
             )  # fmt: skip
         out = protocol.patch_reply(data, code, port=sport)
         self.transport.sendto(out, ip, sport)
@@ -339,7 +293,7 @@ class Group:
         self.dests.rebuild(self.members)
         log.info(
             "%s group=%s uuid=%s from=%s:%d members=%d",
-            why, _text(self.name), _text(member.uuid), member.ip_text, member.nat_port,
+            why, printable(self.name), printable(member.uuid), member.ip_text, member.nat_port,
             len(self.members),
         )  # fmt: skip
 
@@ -362,26 +316,6 @@ def _auth() -> Any:
     from rinions.net.relay import auth_group  # it builds on this module
 
     return auth_group
-
-
-def uuid_key(field: bytes | memoryview) -> bytes:
-    """A UUID field compared as the original does: up to the NUL, case-insensitive
-    (ASCII letters only, as the C engine folds them)."""
-    raw = bytes(field)
-    nul = raw.find(b"\0")
-    return (raw if nul < 0 else raw[:nul]).lower()
-
-
-def _text(raw: bytes) -> str:
-    """Network bytes for a log line: printable ASCII only (no control characters)."""
-    return "".join(chr(b) if 32 <= b < 127 else "?" for b in raw)
-
-
-def new_relay_key() -> str:
-    """16 random characters from ``secrets``, in the original's alphabet (base64 with
-    ``/`` -> ``x`` and ``+`` -> ``X``)."""
-    raw = base64.b64encode(secrets.token_bytes(KEY_LENGTH * 3 // 4)).decode("ascii")
-    return raw.replace("/", "x").replace("+", "X")
 
 
 #: Opens a data port for a new group: the I/O layer binds it and returns its Transport,
@@ -444,7 +378,7 @@ class RelayCore:
             self.drop("no_free_port", ip, now)
             return self._refuse(data, Reply.NG, now)
         stats.logins += 1
-        log.info("login group=%s from=%s port=%d", _text(name), int_to_ip(ip), group.port)
+        log.info("login group=%s from=%s port=%d", printable(name), int_to_ip(ip), group.port)
         return self._count(protocol.patch_reply(data, Reply.OK, key=group.key, port=group.port))
 
     def _count(self, out: bytes) -> bytes:
@@ -507,7 +441,7 @@ class RelayCore:
             self.groups[group.ident] = group
             self.by_port[port] = group
             self.stats.groups_opened += 1
-            log.info("group open name=%s port=%d", _text(name), port)
+            log.info("group open name=%s port=%d", printable(name), port)
             return group
         return None
 
@@ -531,7 +465,7 @@ class RelayCore:
         with group.transport.hold():  # the I/O layer's last counts are in
             self.stats.add(group.stats)
         self.stats.groups_closed += 1
-        log.info("group %s name=%s port=%d", why, _text(group.name), group.port)
+        log.info("group %s name=%s port=%d", why, printable(group.name), group.port)
 
     def close(self) -> None:
         for group in list(self.groups.values()):
