@@ -111,7 +111,8 @@ class Members:
 
     def _observer(self, i: int):
         def observe(uuid: str, channel: int, msec: int, frame: PoseFrame) -> None:
-            self.seen[i][uuid] += 1
+            if uuid in self.uuids:  # fuzzed UUIDs are not counted (this dict stays small)
+                self.seen[i][uuid] += 1
 
         return observe
 

@@ -259,7 +259,8 @@ def _parse(key: str, value: Any, source: str) -> Any:
     try:
         return parse(value)
     except ValueError as exc:
-        raise ConfigError(f"bad value for {key!r} from {source}: {value!r}: {exc}") from None
+        shown = "(not shown)" if key in SECRET_KEYS else repr(value)
+        raise ConfigError(f"bad value for {key!r} from {source}: {shown}: {exc}") from None
 
 
 def load(
