@@ -35,6 +35,7 @@ FEATURES: dict[str, str] = {
     "codec": "rn_wire_decode_joints",
     "solver": "rn_solve_poses",
     "client": "rn_rx_poll",
+    "playout": "rn_playout_push",
     "relay": "rn_relay_serve",
     "fanout": "rn_fanout_send",
 }

@@ -14,8 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rinions.errors import ProtocolError
-from rinions.formats import Command
+from rinions.formats import Command, Flag
 from rinions.net import codec as protocol
+from rinions.net.client.channels import POSITION_LIMIT, ROTATION_LENGTH
 from rinions.net.minute_clock import minute_clock
 from rinions.shm.segments import SegmentSet
 
@@ -193,20 +194,37 @@ def test_a_closed_segment_set_is_an_error_not_a_crash(shm_prefix):
             call()
 
 
-def _expected(datagram: bytes) -> str:
-    """What the Python reference path makes of one datagram from the relay's address."""
+RECORD_DROPS = ("absurd_rotation", "absurd_position")  #: counted per record, not datagram
+
+
+def _record_drops(joints) -> Counter:
+    """The records the channel rules drop (channels.ROTATION_LENGTH, POSITION_LIMIT)."""
+    low, high = ROTATION_LENGTH
+    drops: Counter = Counter()
+    for mode, position, rotation in zip(joints.modes, joints.positions, joints.rotations):
+        if mode & Flag.ROTATION and not low <= np.linalg.norm(rotation) <= high:
+            drops["absurd_rotation"] += 1
+        elif mode & Flag.POSITION and not np.all(np.abs(position) <= POSITION_LIMIT):
+            drops["absurd_position"] += 1
+    return drops
+
+
+def _expected(datagram: bytes) -> tuple[str, Counter]:
+    """What the Python reference path makes of one datagram from the relay's address, and
+    which of its records it drops."""
     if len(datagram) < 64:
-        return "malformed:runt"
+        return "malformed:runt", Counter()
     if datagram[4:20].lower() != KEY.lower():
-        return "wrong_key"
+        return "wrong_key", Counter()
     if datagram[0] != Command.TRANSFER:
-        return "handed"
+        return "handed", Counter()
     reference = protocol.for_engine("python")
     try:
         joints = reference.decode_joints(datagram, int.from_bytes(datagram[60:62], "big"))
     except ProtocolError as exc:
-        return f"malformed:{exc.reason}"
-    return "empty" if len(joints) == 0 else "written"
+        return f"malformed:{exc.reason}", Counter()
+    records = _record_drops(joints)
+    return ("empty" if len(joints) == sum(records.values()) else "written"), records
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the fallback, on NaN
@@ -225,9 +243,11 @@ def test_mutated_datagrams_get_the_python_verdict_and_are_counted_once(rig, muta
     send(datagram)
     handed = poll_all()
     drops = rx.drop_counts() - before_drops
+    records = Counter({k: drops.pop(k) for k in RECORD_DROPS if k in drops})
     published = rx.counters().published - before_published
     assert len(handed) + sum(drops.values()) + published == 1
-    want = _expected(datagram)
+    want, want_records = _expected(datagram)
+    assert records == want_records
     if want == "handed":
         assert handed == [datagram]
     elif want == "written":  # published, or refused by the channel rules

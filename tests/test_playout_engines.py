@@ -1,9 +1,9 @@
 """The playout buffer over both receive engines: same rule, same shared memory.
 
-The engines differ only in who orders, decodes and (for channels that need no buffer)
-publishes; the PlayoutPublisher is fed by either. Driven here with a fake clock, the two
-must leave the same values in shared memory at every tick, and ``off`` (no publisher)
-must be today's write-on-arrival.
+Each engine keeps one playout buffer per remote channel (Python: ChannelPlayout; C: net_rx.c
+with playout.c) and publishes on arrival or on the playout clock (``tick``). Driven here with
+explicit times, the two must leave the same values in shared memory at every tick, and
+``off`` must be today's write-on-arrival.
 """
 
 from __future__ import annotations
@@ -19,34 +19,25 @@ from rinions.formats import JOINT_COUNT
 from rinions.frame import PoseFrame
 from rinions.net import codec as protocol
 from rinions.net.client.channels import RemoteChannels
-from rinions.net.client.playout_publisher import PlayoutPublisher
 from rinions.shm.segments import SegmentSet
 
 FPS = 30.0
 
 
-def _engine(name: str, shm: SegmentSet, observer):
+def _engine(name: str, shm: SegmentSet, mode):
     if name == "python":
-        return RemoteChannels(shm, Counter(), on_frame=observer)
+        return RemoteChannels(shm, Counter(), playout=mode)
     require_c("client")
     from rinions.net.client.channels_native import NativeRemoteChannels
 
-    return NativeRemoteChannels(shm, Counter(), on_frame=observer)
+    return NativeRemoteChannels(shm, Counter(), playout=mode)
 
 
 def _run(name: str, prefix: str, mode, arrivals: np.ndarray) -> list[np.ndarray]:
     """Frames n through engine ``name`` at arrivals[n]; shm read of channel at each tick."""
-    clock = [0.0]
     shm = SegmentSet(prefix)
     try:
-        publisher = None
-        observer = None
-        if mode != "off":
-            publisher = PlayoutPublisher(mode, shm, clock=lambda: clock[0], minute_now=lambda: 0)
-            observer = publisher.observe
-        engine = _engine(name, shm, observer)
-        if publisher is not None:
-            publisher.attach(engine)
+        engine = _engine(name, shm, mode)
         uuid = make_uuid(7).encode()
         order = list(np.argsort(arrivals, kind="stable"))
         reads = []
@@ -55,13 +46,10 @@ def _run(name: str, prefix: str, mode, arrivals: np.ndarray) -> list[np.ndarray]
         while t < end:
             while order and arrivals[order[0]] <= t:
                 n = int(order.pop(0))
-                clock[0] = float(arrivals[n])
                 datagram = transfer(uuid.decode(), int(n * 33), n * 0.01)
                 _, joints, _ = protocol.decode_packet(datagram)
-                engine.write(uuid, int(n * 33), joints, clock[0])
-            clock[0] = t
-            if publisher is not None:
-                publisher.tick(t)
+                engine.write(uuid, int(n * 33), joints, float(arrivals[n]), minute_now=0)
+            engine.tick(t)
             channel = engine.channel_of(uuid)
             if channel is not None:
                 shm.read_channel(channel, out)

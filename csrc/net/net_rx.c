@@ -9,6 +9,7 @@
 #include "net_rx.h"
 
 #include <errno.h>
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -24,6 +25,10 @@
 #endif
 
 #define RX_BATCH 32
+#define RX_ROT_MIN 0.5     /* a rotation record's quaternion length, at least ... */
+#define RX_ROT_MAX 2.0     /* ... and at most (then normalised); else the record is dropped */
+#define RX_POS_LIMIT 1000.0 /* m: a position coordinate beyond this drops the record */
+#define RX_TICK_NS 8000000 /* the playout clock's period (playout.h PO_TICK_S) */
 #define RX_MAX_RECORDS ((RN_RX_SLOT - RN_WIRE_HEADER_SIZE) / (RN_WIRE_RECORD_HEAD + RN_WIRE_POS_BYTES))
 
 typedef struct rx_remote {
@@ -33,6 +38,7 @@ typedef struct rx_remote {
     int channel; /* 0: slot unused */
     int last_msec;
     int64_t last_accepted_ns;
+    rn_playout *playout;
 } rx_remote;
 
 typedef struct rx_refused {
@@ -51,7 +57,12 @@ struct rn_rx {
     char own[RN_WIRE_UUID_LENGTH];
     int own_len;
     int observe;
-    unsigned char defer[RN_RX_CHANNELS]; /* 1: the playout buffer publishes this channel */
+    int64_t release_after_ns;  /* 0: channels are never freed for silence */
+    int any_buffering;         /* a channel is shown from its buffer: the clock ticks */
+    int64_t next_tick_ns;      /* 0: not scheduled */
+    uint16_t tick_flags[RN_WIRE_JOINT_COUNT];
+    double tick_positions[RN_WIRE_JOINT_COUNT * 3];
+    double tick_rotations[RN_WIRE_JOINT_COUNT * 4];
     rx_remote remotes[RN_RX_REMOTES];
     rx_refused refused[RN_RX_REFUSED];
     /* the last frame published */
@@ -194,16 +205,61 @@ static rx_remote *rx_allocate(rn_rx *rx, const char *key, int len, const char *u
     return slot;
 }
 
+/* A record may reach shared memory: a rotation of sane length, positions within the limit.
+ * Only the slots its mode writes are looked at; a drop is counted. */
+static int rx_record_sane(rn_rx *rx, uint16_t mode, const double *pos, const double *rot)
+{
+    if (mode & RN_WIRE_ROTATION) {
+        double n = sqrt(rot[0] * rot[0] + rot[1] * rot[1] + rot[2] * rot[2] + rot[3] * rot[3]);
+        if (!(n >= RX_ROT_MIN && n <= RX_ROT_MAX)) {
+            rx->c.absurd_rotation++;
+            return 0;
+        }
+    }
+    if (mode & RN_WIRE_POSITION) {
+        int k;
+        for (k = 0; k < 3; k++)
+            if (!(fabs(pos[k]) <= RX_POS_LIMIT)) {
+                rx->c.absurd_position++;
+                return 0;
+            }
+    }
+    return 1;
+}
+
+/* The record's quaternion as a unit one when its mode writes the rotation. */
+static void rx_normalised(const double *rot, uint16_t mode, double *out)
+{
+    int k;
+    double n;
+    if (!(mode & RN_WIRE_ROTATION)) {
+        memcpy(out, rot, 4 * sizeof(double));
+        return;
+    }
+    n = sqrt(rot[0] * rot[0] + rot[1] * rot[1] + rot[2] * rot[2] + rot[3] * rot[3]);
+    for (k = 0; k < 4; k++)
+        out[k] = rot[k] / n;
+}
+
+void rn_rx_get_limits(rn_rx_limits *out)
+{
+    if (out == NULL)
+        return;
+    out->rot_min = RX_ROT_MIN;
+    out->rot_max = RX_ROT_MAX;
+    out->pos_limit = RX_POS_LIMIT;
+}
+
 /* The shared rule of rn_rx_write and TRANSFER: records k < count are in rx's arrays. */
 static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int msec,
                             const uint16_t *numbers, const uint16_t *modes,
                             const double *positions, const double *rotations, int count,
-                            int64_t now)
+                            int64_t now, int minute_now)
 {
     char key[RN_WIRE_UUID_LENGTH];
     int len = rx_key(uuid, uuid_len, key);
     rx_remote *remote = rx_find(rx, key, len);
-    int k, code = 0;
+    int k, code = 0, kept = 0, fresh = 0, delay;
 
     if (count <= 0)
         return RN_RX_EMPTY;
@@ -214,19 +270,32 @@ static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int ms
         int j = numbers[k];
         if (j >= RN_WIRE_JOINT_COUNT) /* rn_wire_decode_joints never yields one */
             continue;
+        if (!rx_record_sane(rx, modes[k], &positions[3 * k], &rotations[4 * k]))
+            continue;
+        kept++;
         rx->flags[j] = modes[k];
         memcpy(&rx->positions[3 * j], &positions[3 * k], 3 * sizeof(double));
-        memcpy(&rx->rotations[4 * j], &rotations[4 * k], 4 * sizeof(double));
+        rx_normalised(&rotations[4 * k], modes[k], &rx->rotations[4 * j]);
     }
+    if (kept == 0)
+        return RN_RX_EMPTY;
     if (remote == NULL) {
         remote = rx_allocate(rx, key, len, uuid, msec, now, &code);
         if (remote == NULL)
             return code;
+        fresh = 1;
     }
     remote->last_msec = msec;
     remote->last_accepted_ns = now;
-    if (remote->channel >= 0 && remote->channel < RN_RX_CHANNELS && rx->defer[remote->channel])
-        ; /* ordered and decoded here; the playout buffer publishes it later */
+    if (fresh)
+        rn_playout_reset(remote->playout);
+    if (minute_now < 0)
+        minute_now = rn_wire_minute_clock();
+    delay = ((minute_now - msec) % RN_WIRE_MINUTE + RN_WIRE_MINUTE) % RN_WIRE_MINUTE;
+    rn_playout_push(remote->playout, (double)now / 1e9, msec, rx->flags, rx->positions,
+                    rx->rotations, 1, (double)delay);
+    if (rn_playout_update(remote->playout, (double)now / 1e9))
+        rx->any_buffering = 1; /* the playout clock writes it (rn_rx_tick) */
     else if (rj_publish(rx->shm, remote->channel, rx->flags, rx->positions, rx->rotations) < 0)
         return RN_RX_SHM_ERROR;
     rx->last_channel = remote->channel;
@@ -239,6 +308,7 @@ int rn_rx_create(rn_rx **out, rj_set *shm, int resync_ms, int64_t resync_after_n
                  int64_t retry_full_after_ns)
 {
     rn_rx *rx;
+    int i;
     if (out == NULL || shm == NULL)
         return RJ_EINVAL;
     *out = NULL;
@@ -249,6 +319,13 @@ int rn_rx_create(rn_rx **out, rj_set *shm, int resync_ms, int64_t resync_after_n
     if (rx->buf == NULL) {
         free(rx);
         return RJ_ESYS;
+    }
+    for (i = 0; i < RN_RX_REMOTES; i++) {
+        rx->remotes[i].playout = rn_playout_new(RN_PO_AUTO, 0.0);
+        if (rx->remotes[i].playout == NULL) {
+            rn_rx_destroy(rx);
+            return RJ_ESYS;
+        }
     }
     rx->shm = shm;
     rx->resync_ms = resync_ms;
@@ -261,8 +338,11 @@ int rn_rx_create(rn_rx **out, rj_set *shm, int resync_ms, int64_t resync_after_n
 
 void rn_rx_destroy(rn_rx *rx)
 {
+    int i;
     if (rx == NULL)
         return;
+    for (i = 0; i < RN_RX_REMOTES; i++)
+        rn_playout_free(rx->remotes[i].playout);
     free(rx->buf);
     free(rx);
 }
@@ -289,12 +369,80 @@ void rn_rx_observe(rn_rx *rx, int on)
         rx->observe = on != 0;
 }
 
-int rn_rx_defer(rn_rx *rx, int channel, int on)
+void rn_rx_configure(rn_rx *rx, int playout_kind, double fixed_ms, int64_t release_after_ns)
 {
-    if (rx == NULL || channel < 0 || channel >= RN_RX_CHANNELS)
-        return -1;
-    rx->defer[channel] = on != 0;
-    return 0;
+    int i;
+    if (rx == NULL)
+        return;
+    for (i = 0; i < RN_RX_REMOTES; i++)
+        rn_playout_set_mode(rx->remotes[i].playout, playout_kind, fixed_ms);
+    rx->release_after_ns = release_after_ns > 0 ? release_after_ns : 0;
+}
+
+int rn_rx_tick(rn_rx *rx, int64_t now_ns)
+{
+    double t = (double)now_ns / 1e9;
+    int i, written = 0, any = 0;
+    if (rx == NULL)
+        return RN_RX_SHM_ERROR;
+    for (i = 0; i < RN_RX_REMOTES; i++) {
+        rx_remote *r = &rx->remotes[i];
+        if (r->channel == 0 || !rn_playout_update(r->playout, t))
+            continue;
+        any = 1;
+        if (!rn_playout_frame_at(r->playout, t, rx->tick_flags, rx->tick_positions,
+                                 rx->tick_rotations))
+            continue;
+        if (rj_publish(rx->shm, r->channel, rx->tick_flags, rx->tick_positions,
+                       rx->tick_rotations) < 0)
+            return RN_RX_SHM_ERROR;
+        written++;
+    }
+    rx->any_buffering = any;
+    rx->c.played += written;
+    return written;
+}
+
+/* Forget remote r and clear its index slot and channel; the channel, or RJ_*. */
+static int rx_release(rn_rx *rx, rx_remote *r)
+{
+    char text[RN_WIRE_UUID_LENGTH + 1];
+    int ch;
+    memcpy(text, r->text, sizeof text);
+    r->channel = 0;
+    rn_playout_reset(r->playout);
+    ch = rj_release_uuid(rx->shm, text);
+    return ch == RJ_ENOTFOUND ? 0 : ch;
+}
+
+int rn_rx_expire(rn_rx *rx, int64_t now_ns)
+{
+    int i, n = 0;
+    if (rx == NULL || rx->release_after_ns <= 0)
+        return 0;
+    for (i = 0; i < RN_RX_REMOTES; i++) {
+        rx_remote *r = &rx->remotes[i];
+        if (r->channel != 0 && now_ns - r->last_accepted_ns > rx->release_after_ns) {
+            rx_release(rx, r);
+            rx->c.idle_released++;
+            n++;
+        }
+    }
+    return n;
+}
+
+int rn_rx_remote_figures(const rn_rx *rx, int i, char *uuid_out, rn_playout_figures *out)
+{
+    const rx_remote *r;
+    if (rx == NULL || i < 0 || i >= RN_RX_REMOTES)
+        return 0;
+    r = &rx->remotes[i];
+    if (r->channel == 0 || !rn_playout_has_frames(r->playout))
+        return 0;
+    if (uuid_out != NULL)
+        memcpy(uuid_out, r->text, sizeof r->text);
+    rn_playout_get_figures(r->playout, out);
+    return r->channel;
 }
 
 static int rx_key_matches(const rn_rx *rx, const unsigned char *field)
@@ -373,8 +521,9 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
     if (own == rx->own_len && memcmp(key, rx->own, (size_t)own) == 0)
         c->rtt_ms = ((rn_wire_minute_clock() - msec) % RN_WIRE_MINUTE + RN_WIRE_MINUTE) % RN_WIRE_MINUTE;
     r = rx_write_records(rx, uuid, RN_WIRE_UUID_LENGTH, msec, rx->numbers, rx->modes,
-                         rx->rec_pos, rx->rec_rot, count, now);
+                         rx->rec_pos, rx->rec_rot, count, now, -1);
     switch (r) {
+    case RN_RX_EMPTY: c->empty++; return RN_RX_IDLE;
     case RN_RX_STALE: c->stale++; return RN_RX_IDLE;
     case RN_RX_CHANNELS_FULL: c->channels_full++; return RN_RX_IDLE;
     case RN_RX_BAD_UUID: c->bad_uuid++; return RN_RX_IDLE;
@@ -393,7 +542,7 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
         return -EINVAL;
     deadline = rn_wire_now_ns() + (int64_t)(timeout_ms > 0 ? timeout_ms : 0) * 1000000;
     for (;;) {
-        int64_t left;
+        int64_t left, wait, now;
         int r;
         while (rx->next < rx->count) {
             r = rx_handle(rx, rx->next++, out, cap, out_len);
@@ -401,11 +550,27 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
                 return r;
         }
         rx->count = rx->next = 0;
-        left = deadline - rn_wire_now_ns();
+        now = rn_wire_now_ns();
+        wait = left = deadline - now;
+        if (rx->any_buffering) { /* the playout clock: buffered channels every tick */
+            if (rx->next_tick_ns == 0)
+                rx->next_tick_ns = now;
+            if (now >= rx->next_tick_ns) {
+                if (rn_rx_tick(rx, now) == RN_RX_SHM_ERROR)
+                    rx->c.shm_error++;
+                rx->next_tick_ns += RX_TICK_NS;
+                if (rx->next_tick_ns < now) /* fell behind (a loaded machine): no burst */
+                    rx->next_tick_ns = now + RX_TICK_NS;
+            }
+            if (rx->next_tick_ns - now < wait)
+                wait = rx->next_tick_ns - now;
+        } else {
+            rx->next_tick_ns = 0;
+        }
         if (left <= 0)
             return RN_RX_IDLE;
         r = rn_recv_wait(fd, rx->buf, RN_RX_SLOT, RX_BATCH, rx->lens, rx->ips, rx->ports, 0,
-                         (int)((left + 999999) / 1000000));
+                         (int)((wait + 999999) / 1000000));
         if (r == -ECONNREFUSED || r == -EINTR || r == -RX_ECONNRESET)
             continue; /* ICMP after an ALIVE to a closed port: nothing lost */
         if (r < 0)
@@ -416,19 +581,19 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
 
 int rn_rx_write(rn_rx *rx, const char *uuid, size_t uuid_len, int msec,
                 const uint16_t *numbers, const uint16_t *modes, const double *positions,
-                const double *rotations, int count, int64_t now_ns)
+                const double *rotations, int count, int64_t now_ns, int minute_now)
 {
     if (rx == NULL || uuid == NULL || (count > 0 && (numbers == NULL || modes == NULL ||
                                                      positions == NULL || rotations == NULL)))
         return RN_RX_SHM_ERROR;
     return rx_write_records(rx, uuid, uuid_len, msec, numbers, modes, positions, rotations,
-                            count, now_ns);
+                            count, now_ns, minute_now);
 }
 
 int rn_rx_delete(rn_rx *rx, const char *uuid, size_t uuid_len)
 {
     char key[RN_WIRE_UUID_LENGTH], text[RN_WIRE_UUID_LENGTH + 1];
-    int len, ch;
+    int len, ch, n;
     rx_remote *remote;
     rx_refused *refused;
 
@@ -439,25 +604,30 @@ int rn_rx_delete(rn_rx *rx, const char *uuid, size_t uuid_len)
     if (refused != NULL)
         refused->key_len = 0;
     remote = rx_find(rx, key, len);
-    if (remote != NULL) {
-        memcpy(text, remote->text, sizeof text);
-        remote->channel = 0;
-    } else {
-        int n = rx_key(uuid, uuid_len, text); /* lower case: the index compares without case */
-        if (!rx_valid_text(uuid, n))
-            return 0;
-        memcpy(text, uuid, (size_t)n);
-        text[n] = '\0';
-    }
+    if (remote != NULL)
+        return rx_release(rx, remote);
+    n = rx_key(uuid, uuid_len, text); /* lower case: the index compares without case */
+    if (!rx_valid_text(uuid, n))
+        return 0;
+    memcpy(text, uuid, (size_t)n);
+    text[n] = '\0';
     ch = rj_release_uuid(rx->shm, text);
     return ch == RJ_ENOTFOUND ? 0 : ch;
 }
 
 int rn_rx_clear(rn_rx *rx)
 {
+    int i;
     if (rx == NULL)
         return RJ_EINVAL;
-    memset(rx->remotes, 0, sizeof rx->remotes);
+    for (i = 0; i < RN_RX_REMOTES; i++) {
+        rx_remote *r = &rx->remotes[i];
+        rn_playout *p = r->playout;
+        memset(r, 0, sizeof *r);
+        r->playout = p;
+        rn_playout_reset(p);
+    }
+    rx->any_buffering = 0;
     memset(rx->refused, 0, sizeof rx->refused);
     rx->last_channel = 0;
     return rj_clear_network(rx->shm);

@@ -19,11 +19,11 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "playout.h"
 #include "shm_joint.h"
 
 #define RN_RX_REMOTES 21     /* network channels 1..21 */
 #define RN_RX_REFUSED 64     /* UUIDs refused by a full table, remembered for the retry */
-#define RN_RX_CHANNELS 32    /* channel numbers rn_rx_defer accepts (0..21 in use) */
 #define RN_RX_SLOT 2048      /* receive slot: larger datagrams are counted as too_long */
 
 /* rn_rx_poll results (negative: -errno of the socket) */
@@ -62,7 +62,18 @@ typedef struct rn_rx_counters {
     int64_t channels_full;
     int64_t bad_uuid;
     int64_t shm_error;
+    int64_t absurd_rotation; /* records dropped: quaternion length outside the limits */
+    int64_t absurd_position; /* records dropped: a position coordinate beyond the limit */
+    int64_t idle_released;   /* channels freed after their sender was silent */
+    int64_t played;          /* frames the playout buffer wrote on its clock */
 } rn_rx_counters;
+
+/* What a record must be to reach shared memory (rinions.net.client.channels): a rotation's
+ * length within [rot_min, rot_max] (then normalised), positions within +-pos_limit m. */
+typedef struct rn_rx_limits {
+    double rot_min, rot_max, pos_limit;
+} rn_rx_limits;
+void rn_rx_get_limits(rn_rx_limits *out);
 
 /* A receive path writing into shm (opened for writing; not owned). A backward minute-clock
  * step larger than resync_ms, or a pause longer than resync_after_ns since a UUID's last
@@ -77,15 +88,15 @@ void rn_rx_destroy(rn_rx *rx);
 int rn_rx_set_session(rn_rx *rx, uint32_t relay_ip_be, uint16_t relay_port_be,
                       const char *key, size_t key_len, const char *own_uuid, size_t uuid_len);
 
-/* Observe mode on (1) or off (0): rn_rx_poll returns RN_RX_PUBLISHED after each frame. */
+/* Observe mode on (1) or off (0): rn_rx_poll returns RN_RX_PUBLISHED after each frame
+ * accepted (published on arrival, or taken into the playout buffer). */
 void rn_rx_observe(rn_rx *rx, int on);
-/* Deferred channel (on != 0): TRANSFERs are still checked, ordered and decoded, and the
- * observer sees them, but nothing is published; the playout buffer publishes that channel
- * on its own clock. A channel's first frame (its allocation) is always published. 0, or -1
- * for a channel outside 0..RN_RX_CHANNELS-1. */
-int rn_rx_defer(rn_rx *rx, int channel, int on);
+/* Every channel's playout buffer (playout.h: kind, fixed_ms), and how long a sender may be
+ * silent before its channel is freed by rn_rx_expire (0: never). */
+void rn_rx_configure(rn_rx *rx, int playout_kind, double fixed_ms, int64_t release_after_ns);
 
-/* Receive from fd (non-blocking or not) for up to timeout_ms, handling TRANSFERs; returns
+/* Receive from fd (non-blocking or not) for up to timeout_ms, handling TRANSFERs, and write
+ * buffered channels on the playout clock (rn_rx_tick every RN_PO tick) meanwhile; returns
  * RN_RX_IDLE when the time is up, RN_RX_OTHER with a datagram for the caller (out must have
  * RN_RX_SLOT bytes), RN_RX_PUBLISHED (observe mode), or -errno. Datagrams received but not
  * yet handled are kept for the next call. */
@@ -93,11 +104,21 @@ int rn_rx_poll(rn_rx *rx, intptr_t fd, int timeout_ms, unsigned char *out, size_
                int32_t *out_len);
 
 /* Write decoded joint records for uuid (uuid_len bytes, as in the header) at minute-clock
- * msec, seen at now_ns: the same rules as a TRANSFER in rn_rx_poll. Returns the channel or
- * an RN_RX_* drop code (not counted). */
+ * msec, seen at now_ns when the minute clock read minute_now (-1: read it): the same rules
+ * as a TRANSFER in rn_rx_poll. Returns the channel or an RN_RX_* drop code (not counted;
+ * records dropped by the limits are). */
 int rn_rx_write(rn_rx *rx, const char *uuid, size_t uuid_len, int msec,
                 const uint16_t *numbers, const uint16_t *modes, const double *positions,
-                const double *rotations, int count, int64_t now_ns);
+                const double *rotations, int count, int64_t now_ns, int minute_now);
+
+/* The playout clock at now_ns: every buffered channel written as shown then. Returns how many
+ * were written, or RN_RX_SHM_ERROR. */
+int rn_rx_tick(rn_rx *rx, int64_t now_ns);
+/* Free the channels whose sender was silent longer than release_after_ns; how many. */
+int rn_rx_expire(rn_rx *rx, int64_t now_ns);
+/* Remote slot i (0..RN_RX_REMOTES-1): its channel (0: unused), UUID into uuid_out[37] and
+ * playout figures (a snapshot; the receive thread may be writing them). */
+int rn_rx_remote_figures(const rn_rx *rx, int i, char *uuid_out, rn_playout_figures *out);
 
 /* A DELETE: forget uuid and clear its index slot and channel. Returns the channel, 0 when
  * it had none, or a negative RJ_* code. */

@@ -3,10 +3,12 @@
 Why: on a machine where 20 clients share two cores, every microsecond of Python per
 received datagram is paid 20 times over in wake-up order, and it was most of the
 end-to-end delay. Here the receive thread waits in ``rn_rx_poll`` without the GIL; a
-TRANSFER (nearly all traffic) is checked (relay address, key), decoded, ordered by the
-minute clock and published into shared memory in C. Other commands come back to the
-client as bytes. The rules are those of :mod:`rinions.net.client.channels`, which stays the
-reference and the fallback; tests check that both leave the same shared memory.
+TRANSFER (nearly all traffic) is checked (relay address, key), decoded, sanitised, ordered
+by the minute clock, taken into its channel's playout buffer (``csrc/net/playout.c``) and
+published into shared memory in C, on arrival or on the playout clock, which also runs in
+``rn_rx_poll``. Other commands come back to the client as bytes. The rules are those of
+:mod:`rinions.net.client.channels`, which stays the reference and the fallback; tests check
+that both leave the same shared memory.
 """
 
 from __future__ import annotations
@@ -24,11 +26,14 @@ from rinions.formats import JOINT_COUNT, UUID_LENGTH
 from rinions.frame import PoseFrame
 from rinions.net import codec_native
 from rinions.net.client.channels import (
+    DEFAULT_RELEASE_AFTER,
     DEFAULT_RESYNC_AFTER,
     DEFAULT_RESYNC_MS,
     DEFAULT_RETRY_FULL_AFTER,
     FrameObserver,
 )
+from rinions.net.client.playout import ChannelFigures
+from rinions.net.client.playout_native import figures_of, kind_code
 from rinions.net.codec import DecodedJoints
 from rinions.shm.segments import SegmentSet
 
@@ -48,6 +53,9 @@ DROP_COUNTERS = {
     "channels_full": "channels_full",
     "bad_uuid": "bad_uuid",
     "shm_error": "shm_error",
+    "absurd_rotation": "absurd_rotation",
+    "absurd_position": "absurd_position",
+    "idle_released": "idle_released",
 }
 _NATIVE_U32 = struct.Struct("=I")
 
@@ -69,6 +77,8 @@ class NativeRemoteChannels:
         resync_ms: int = DEFAULT_RESYNC_MS,
         resync_after: float = DEFAULT_RESYNC_AFTER,
         retry_full_after: float = DEFAULT_RETRY_FULL_AFTER,
+        playout: str | float = "off",
+        release_after: float = DEFAULT_RELEASE_AFTER,
     ) -> None:
         ffi, lib = _native.require("client")
         codec_native.require()  # net_rx.c reads datagrams by _wire.h: its numbers checked
@@ -89,6 +99,10 @@ class NativeRemoteChannels:
             raise ShmError(f"cannot create the native receive path ({rc})")
         self._rx = ffi.gc(out[0], lib.rn_rx_destroy)
         lib.rn_rx_observe(self._rx, 1 if on_frame is not None else 0)
+        self.playout_mode = playout
+        lib.rn_rx_configure(self._rx, *kind_code(lib, playout), _ns(release_after))
+        self._figures = ffi.new("rn_playout_figures *")
+        self._figure_uuid = ffi.new("char[]", UUID_LENGTH + 1)
         self._out = ffi.new("unsigned char[]", lib.RN_RX_SLOT)
         self._out_len = ffi.new("int32_t *")
         self._counters = ffi.new("rn_rx_counters *")
@@ -111,8 +125,15 @@ class NativeRemoteChannels:
         channel = self._lib.rn_rx_channel_of(self._rx, raw, len(raw))
         return channel or None
 
-    def write(self, uuid: bytes, msec: int, joints: DecodedJoints, now: float) -> int | None:
-        """Publish one decoded datagram (TRANSFER_LOG, LOG, tests); the channel or None."""
+    def write(
+        self,
+        uuid: bytes,
+        msec: int,
+        joints: DecodedJoints,
+        now: float,
+        minute_now: int | None = None,
+    ) -> int | None:
+        """Take one decoded datagram (TRANSFER_LOG, LOG, tests); the channel or None."""
         ffi = self._ffi
         self._require_open()
         numbers = np.ascontiguousarray(joints.numbers, np.uint16)
@@ -123,7 +144,7 @@ class NativeRemoteChannels:
             self._rx, uuid, len(uuid), int(msec),
             ffi.from_buffer("uint16_t[]", numbers), ffi.from_buffer("uint16_t[]", modes),
             ffi.from_buffer("double[]", positions), ffi.from_buffer("double[]", rotations),
-            len(numbers), _ns(now),
+            len(numbers), _ns(now), -1 if minute_now is None else int(minute_now),
         )  # fmt: skip
         if rc < 0:
             self._drops[self._write_drops.get(rc, "shm_error")] += 1
@@ -131,9 +152,30 @@ class NativeRemoteChannels:
         self._notify()
         return int(rc)
 
-    def set_deferred(self, channel: int, on: bool) -> None:
-        """As :meth:`RemoteChannels.set_deferred` (``rn_rx_defer``)."""
-        self._lib.rn_rx_defer(self._rx, int(channel), 1 if on else 0)
+    def tick(self, now: float) -> int:
+        """As :meth:`RemoteChannels.tick` (``rn_rx_tick``; ``rn_rx_poll`` runs it itself)."""
+        self._require_open()
+        written = int(self._lib.rn_rx_tick(self._rx, _ns(now)))
+        if written < 0:
+            self._drops["shm_error"] += 1
+            return 0
+        return written
+
+    def expire(self, now: float) -> int:
+        """As :meth:`RemoteChannels.expire` (``rn_rx_expire``)."""
+        self._require_open()
+        return int(self._lib.rn_rx_expire(self._rx, _ns(now)))
+
+    def figures(self) -> dict[int, tuple[str, ChannelFigures, bool]]:
+        """As :meth:`RemoteChannels.figures` (a snapshot read while C may be writing)."""
+        lib, out, uuid = self._lib, self._figures, self._figure_uuid
+        result = {}
+        for i in range(lib.RN_RX_REMOTES):
+            channel = lib.rn_rx_remote_figures(self._rx, i, uuid, out)
+            if channel:
+                text = self._ffi.string(uuid).decode("ascii")
+                result[int(channel)] = (text, figures_of(out), bool(out.buffering))
+        return result
 
     def delete(self, uuid: bytes) -> int | None:
         """A DELETE for ``uuid``: clear its slot and channel; returns the channel cleared."""
@@ -193,6 +235,15 @@ class NativeRemoteChannels:
         self._on_frame(uuid, int(channel), int(self._msec_out[0]), self._frame)
 
 
+def limits() -> tuple[float, float, float]:
+    """The C path's (rotation length min, max, position limit): checked against
+    :mod:`rinions.net.client.channels` by the tests."""
+    ffi, lib = _native.require("client")
+    out = ffi.new("rn_rx_limits *")
+    lib.rn_rx_get_limits(out)
+    return float(out.rot_min), float(out.rot_max), float(out.pos_limit)
+
+
 def malformed_count(drops: Counter) -> int:
     """How many of ``drops`` are malformed datagrams."""
     return sum(n for name, n in drops.items() if name.startswith("malformed:"))
@@ -211,4 +262,4 @@ def _array(ffi: Any, pointer: Any, dtype: Any, shape: tuple[int, ...]) -> np.nda
     return np.frombuffer(ffi.buffer(pointer, size), dtype).reshape(shape)
 
 
-__all__ = ["NativeRemoteChannels", "available", "malformed_count"]
+__all__ = ["NativeRemoteChannels", "available", "limits", "malformed_count"]

@@ -76,6 +76,8 @@ class ClientConfig:
     #: remote channels: "auto" (a playout buffer when the jitter needs one), "off" (each
     #: frame written on arrival, as before), or a fixed playout delay in ms
     playout: str | float = "auto"
+    #: s of silence after which a remote sender's channel is freed (0: kept until DELETE)
+    release_after: float = 10.0
 
     def __post_init__(self) -> None:
         _check_text("host", self.host, max_len=253, exact=False)
@@ -93,7 +95,9 @@ class ClientConfig:
             raise ConfigError(f"send_positions must be one of {SEND_POSITIONS}")
         if self.output not in OUTPUT_MODES:
             raise ConfigError(f"output must be one of {OUTPUT_MODES}")
-        for name in ("reply_timeout", "regist_wait", "backoff_initial", "backoff_max"):
+        for name in (
+            "reply_timeout", "regist_wait", "backoff_initial", "backoff_max", "release_after"
+        ):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name} must not be negative")
         from rinions.net.client.playout import parse_playout

@@ -38,7 +38,7 @@ from rinions.net.client import channels_native as client_native
 from rinions.net.client.channels import ChannelStore, FrameObserver, RemoteChannels
 from rinions.net.client.config import ClientConfig
 from rinions.net.client.pacing import Backoff, FrameRateCap
-from rinions.net.client.playout_publisher import PlayoutPublisher
+from rinions.net.client.playout_publisher import PlayoutClock
 from rinions.net.client.receive import ReceiveLoop
 from rinions.net.client.session import Session, join
 from rinions.net.client.stats import ClientStats, RateMeter, rate_request
@@ -102,24 +102,22 @@ class NetworkClient(ReceiveLoop):
         self.engine = engine = client_engine(engine, shm)
         self._codec = wire_codec.for_engine(engine)
         self._native: client_native.NativeRemoteChannels | None = None
-        # also under "off": it never defers a channel then, and only measures (status)
-        self.playout: PlayoutPublisher | None = PlayoutPublisher(
-            config.playout, shm, chain=on_frame
-        )
-        on_frame = self.playout.observe
         prefix = getattr(shm, "prefix", None)
         self._status_file = (
             None
             if not isinstance(prefix, str)
             else StatusWriter(status_path(prefix), self.status_record)
         )
+        # every engine measures (status) also under "off", where it never buffers
+        rules = dict(on_frame=on_frame, playout=config.playout, release_after=config.release_after)
+        self._playout_clock: PlayoutClock | None = None
         if engine == "c":
-            self._native = client_native.NativeRemoteChannels(shm, self._drops, on_frame=on_frame)
+            self._native = client_native.NativeRemoteChannels(shm, self._drops, **rules)
             self._channels: RemoteChannels | client_native.NativeRemoteChannels = self._native
         else:
-            self._channels = RemoteChannels(shm, self._drops, on_frame=on_frame)
-        if self.playout is not None:
-            self.playout.attach(self._channels)
+            self._channels = RemoteChannels(shm, self._drops, **rules)
+            if config.playout != "off":  # the C engine's clock runs in rn_rx_poll
+                self._playout_clock = PlayoutClock(self._channels)
         self._native_seen = (0, 0)  # C counters (datagrams, bytes) already in self._in
         self._cap = FrameRateCap(config.fps)
         self._backoff = Backoff(config.backoff_initial, config.backoff_max)
@@ -177,8 +175,8 @@ class NetworkClient(ReceiveLoop):
             self._state = "stopped"
             raise
         self._on_joined(session)
-        if self.playout is not None and self.config.playout != "off":
-            self.playout.start()
+        if self._playout_clock is not None:
+            self._playout_clock.start()
         if self._status_file is not None:
             self._status_file.start()
         self._thread = threading.Thread(target=self._receive_loop, name="rinions-net", daemon=True)
@@ -192,9 +190,8 @@ class NetworkClient(ReceiveLoop):
             thread.join()
         if self._status_file is not None:
             self._status_file.stop()
-        if self.playout is not None:
-            self.playout.stop()
-            self.playout.forget_all()
+        if self._playout_clock is not None:
+            self._playout_clock.stop()
         session, self._session = self._session, None
         if session is not None and self._send_sock is not None:
             for message in (
@@ -301,9 +298,7 @@ class NetworkClient(ReceiveLoop):
     def remote_figures(self) -> tuple[dict, ...]:
         """Per remote channel (our own echo included): delay, jitter, loss, playout delay,
         latency histogram, as in the status file."""
-        if self.playout is None:
-            return ()
-        figures = self.playout.figures()
+        figures = self._channels.figures()
         return tuple(
             channel_record(ch, uuid, fig, buffering)
             for ch, (uuid, fig, buffering) in sorted(figures.items())

@@ -8,8 +8,10 @@ frames (quaternion slerp, positions lerp), extrapolated for at most ``max_extrap
 frame periods over a lost frame, then held.
 
 Sans-I/O: :class:`ChannelPlayout` is fed ``(arrival, msec, frame)`` and asked "what to show
-at ``t``"; threads, sockets and shared memory are the caller's
-(:mod:`rinions.net.client.playout_publisher`).
+at ``t``"; sockets and shared memory are the receive engine's
+(:mod:`rinions.net.client.channels`, which keeps one per remote channel). This module is the
+reference; ``csrc/net/playout.c`` is the C engine's copy of the rule
+(:mod:`rinions.net.client.playout_native`), checked against it value by value.
 
 The delay rule. ``transit = arrival - msec`` mixes the one-way delay with the offset of the
 two clocks; differences of transits are pure jitter, in which the offset cancels. Over the
@@ -48,6 +50,7 @@ ENTER = 1.0  #: auto buffers once jitter p95 exceeds this many frame periods ...
 LEAVE = 0.6  #: ... and goes straight through again below this many
 RESET_MS = 5000  #: a sender-time step back (or forward) this large restarts the channel
 DEFAULT_PERIOD_MS = 1000.0 / 30
+TICK = 0.008  #: s between writes of a buffered channel (125 Hz, over any sender's rate)
 #: upper edges (ms) of the latency histogram's bins; the last bin is everything above
 HISTOGRAM_EDGES_MS = (1, 2, 5, 10, 20, 50, 100, 150, 200, 300, 500, 1000)
 
@@ -284,4 +287,13 @@ def _blend(a: PoseFrame, b: PoseFrame, u: float, out: PoseFrame) -> None:
         out.rotations[both] = slerp(a.rotations[both], b.rotations[both], u)
 
 
-__all__ = ["HISTOGRAM_EDGES_MS", "ChannelFigures", "ChannelPlayout", "parse_playout"]
+def mode_code(mode: str | float) -> tuple[str, float]:
+    """``(kind, fixed_ms)`` of a parsed mode: kind "off" | "auto" | "fixed"."""
+    if mode in ("off", "auto"):
+        return str(mode), 0.0
+    return "fixed", float(mode)
+
+
+__all__ = [
+    "HISTOGRAM_EDGES_MS", "TICK", "ChannelFigures", "ChannelPlayout", "mode_code", "parse_playout",
+]  # fmt: skip

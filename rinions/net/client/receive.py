@@ -41,7 +41,6 @@ if TYPE_CHECKING:
     from rinions.net.client.channels import RemoteChannels
     from rinions.net.client.channels_native import NativeRemoteChannels
     from rinions.net.client.config import ClientConfig
-    from rinions.net.client.playout_publisher import PlayoutPublisher
     from rinions.net.client.session import Session
     from rinions.net.codec import Codec
 
@@ -75,7 +74,6 @@ class ReceiveLoop:
     config: ClientConfig
     _codec: Codec
     _channels: RemoteChannels | NativeRemoteChannels
-    playout: PlayoutPublisher | None
     _native: NativeRemoteChannels | None
     _native_seen: tuple[int, int]
     _drops: Counter
@@ -131,6 +129,7 @@ class ReceiveLoop:
             self._keep_alive(session, now)
             if self._session is not session:
                 continue
+            self._expire_quietly(now)
             try:
                 receive(session, sock)  # returns after a datagram or after the tick
             except (BlockingIOError, TimeoutError, InterruptedError):
@@ -141,6 +140,13 @@ class ReceiveLoop:
                 if not self._stopping.is_set():
                     log.warning("receive failed: %s", exc)
                     self._stopping.wait(self._tick)
+
+    def _expire_quietly(self, now: float) -> None:
+        """Free the channels of senders gone silent (a closed SHM set must not end us)."""
+        try:
+            self._channels.expire(now)
+        except Exception:
+            self._count_internal_error()
 
     def _prepare_socket(self, sock: socket.socket) -> None:
         if self._native is not None:
@@ -242,8 +248,6 @@ class ReceiveLoop:
         self._drops[f"malformed:{reason}"] += 1
 
     def _on_delete(self, uuid: bytes, now: float) -> None:
-        if self.playout is not None:  # first: the playout thread must not refill it
-            self.playout.forget(self._channels.channel_of(uuid))
         channel = self._channels.delete(uuid)
         if uuid.lower() != self._own_key:
             log.debug("DELETE for %r cleared channel %s", uuid, channel)
@@ -258,8 +262,6 @@ class ReceiveLoop:
         else:
             log.warning("relay removed us from group %r; leaving the network", self.config.group)
             self._session = None
-            if self.playout is not None:
-                self.playout.forget_all()
             self._channels.clear()
             self._state = "left"
             self._stopping.set()
