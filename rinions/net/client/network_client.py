@@ -136,6 +136,7 @@ class NetworkClient(ReceiveLoop):
         self._last_rx = 0.0
         self._last_alive = 0.0
         self._last_probe = 0.0
+        self._last_expire = 0.0
         self._alive_requested = False
         self._next_join_at = 0.0
         self._max_kbps = config.max_kbps

@@ -89,6 +89,7 @@ class ReceiveLoop:
     _last_rx: float
     _last_alive: float
     _last_probe: float
+    _last_expire: float
     _alive_requested: bool
     _next_join_at: float
     _max_kbps: int
@@ -142,7 +143,11 @@ class ReceiveLoop:
                     self._stopping.wait(self._tick)
 
     def _expire_quietly(self, now: float) -> None:
-        """Free the channels of senders gone silent (a closed SHM set must not end us)."""
+        """Free the channels of senders gone silent (a closed SHM set must not end us);
+        looked at once per tick, not per datagram."""
+        if now - self._last_expire < self._tick:
+            return
+        self._last_expire = now
         try:
             self._channels.expire(now)
         except Exception:

@@ -22,7 +22,7 @@ from typing import Any, Callable
 from rinions.net.client.playout import HISTOGRAM_EDGES_MS, ChannelFigures
 
 SCHEMA_VERSION = 1
-INTERVAL = 0.25  #: s between rewrites
+INTERVAL = 1.0  #: s between rewrites (each costs about 0.3 ms: 20 clients on a machine add up)
 DELAY_NOTE = (
     "delay_ms is the minute-clock difference (receiver's clock minus the sender's stamp): "
     "the one-way delay only when both hosts' clocks are synchronised (NTP); rtt_ms is our "
