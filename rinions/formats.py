@@ -105,20 +105,6 @@ HEADER_SIZE = 64
 #: to this size (C: RN_FANOUT_SLOT).
 RELAY_DATAGRAM_MAX = 2048
 KEY_FIELD_SIZE = 17  #: 16 characters + NUL
-
-# Authenticated groups (our extension; docs/compatibility.md, "Authenticated groups"): a
-# trailer at the very end of a datagram, after everything an original peer reads.
-AUTH_MAGIC = b"RnA1"  #: first 4 bytes of every trailer (the 1 is the trailer version)
-AUTH_KIND_LOGIN = 0x01  #: LOGIN: the group's Ed25519 verify key
-AUTH_KIND_CONTROL = 0x02  #: REGIST / ALIVE / DELETE / LOGOUT: counter + Ed25519 signature
-AUTH_KIND_FRAME = 0x03  #: TRANSFER: counter + BLAKE2b MAC
-AUTH_VERIFY_KEY_SIZE = 32
-AUTH_SIGNATURE_SIZE = 64
-AUTH_MAC_SIZE = 16
-AUTH_COUNTER_STRUCT = struct.Struct("!Q")  #: sender's counter: max(last + 1, unix time in us)
-AUTH_LOGIN_TRAILER = len(AUTH_MAGIC) + 1 + AUTH_VERIFY_KEY_SIZE  #: 37 bytes
-AUTH_CONTROL_TRAILER = len(AUTH_MAGIC) + 1 + AUTH_COUNTER_STRUCT.size + AUTH_SIGNATURE_SIZE  #: 77
-AUTH_FRAME_TRAILER = len(AUTH_MAGIC) + 1 + AUTH_COUNTER_STRUCT.size + AUTH_MAC_SIZE  #: 29
 KEY_LENGTH = 16
 UUID_FIELD_SIZE = 37  #: 36 characters + NUL
 
@@ -142,6 +128,20 @@ JOINT_ROTATION_STRUCT = struct.Struct("<4f")
 NAME_RECORD_STRUCT = struct.Struct("<HH16s")
 LAPTIME_RECORD_STRUCT = struct.Struct("<HHI")
 ANGLE_RECORD_STRUCT = struct.Struct("<HHf")
+
+# Authenticated groups (our extension; docs/compatibility.md, "Authenticated groups"): a
+# trailer at the very end of a datagram, after everything an original peer reads.
+AUTH_MAGIC = b"RnA1"  #: first 4 bytes of every trailer (the 1 is the trailer version)
+AUTH_KIND_LOGIN = 0x01  #: LOGIN: the group's Ed25519 verify key
+AUTH_KIND_CONTROL = 0x02  #: REGIST / ALIVE / DELETE / LOGOUT: counter + Ed25519 signature
+AUTH_KIND_FRAME = 0x03  #: TRANSFER: counter + BLAKE2b MAC
+AUTH_VERIFY_KEY_SIZE = 32
+AUTH_SIGNATURE_SIZE = 64
+AUTH_MAC_SIZE = 16
+AUTH_COUNTER_STRUCT = struct.Struct("!Q")  #: sender's counter: max(last + 1, unix time in us)
+AUTH_LOGIN_TRAILER = len(AUTH_MAGIC) + 1 + AUTH_VERIFY_KEY_SIZE  #: 37 bytes
+AUTH_CONTROL_TRAILER = len(AUTH_MAGIC) + 1 + AUTH_COUNTER_STRUCT.size + AUTH_SIGNATURE_SIZE  #: 77
+AUTH_FRAME_TRAILER = len(AUTH_MAGIC) + 1 + AUTH_COUNTER_STRUCT.size + AUTH_MAC_SIZE  #: 29
 
 NAME_RECORD_SIZE = 20
 LAPTIME_RECORD_SIZE = 8
