@@ -287,3 +287,21 @@ def test_forged_regists_from_a_victim_get_it_no_fanout(engine):
         for victim in victims:
             victim.close()
         relay.stop()
+
+
+def test_the_keys_and_trailers_are_pinned(keys):
+    """Known answers: members of one group must derive the same keys on every version and
+    platform (scrypt, BLAKE2b, Ed25519 are deterministic), and the trailer bytes are as
+    docs/compatibility.md lists them."""
+    assert keys.verify_key.hex() == (
+        "ec15d7a5b9af6f78420a01f939758dce139d33f77e4490298b3e17e3824e3385"
+    )
+    assert keys.fingerprint.hex() == "16f3f80c7b3a9f76"
+    frame = keys.seal(b"\x04" + bytes(63), counter=5)
+    mac = "dd698808f47c3a6f650460f38853ec96"
+    assert frame[64:].hex() == "526e413103" + "0000000000000005" + mac
+    control = keys.sign(b"\x06" + bytes(63), counter=7)
+    assert control[64:78].hex() == "526e413102" + "0000000000000007" + "69"
+    assert len(control) == 64 + 77 and len(frame) == 64 + 29
+    login = p.login(b"NSL_TEST") + keys.login_trailer()
+    assert login[64:69] == b"RnA1\x01" and login[69:] == keys.verify_key
