@@ -77,8 +77,9 @@ def joined(**config):
     w = World(**config)
     h = w.login()
     g = w.group()
-    g.handle(p.regist(h.key, UA), A, 5001, w.now)
-    g.handle(p.regist(h.key, UB), B, 5002, w.now)
+    for uuid, ip, port in ((UA, A, 5001), (UB, B, 5002)):
+        g.handle(p.regist(h.key, uuid), ip, port, w.now)
+        g.handle(p.alive(h.key, uuid, port, 0), ip, port, w.now)  # proves it receives
     g.transport.take()
     return w, g
 
@@ -139,11 +140,28 @@ def test_regist_ok_dupli_alrdy():
     (reply, addr), = g.transport.take()  # fmt: skip
     assert addr == ("10.0.0.1", 5001)
     assert reply == p.patch_reply(raw, Reply.OK, port=5001)
+    g.handle(p.alive(h.key, UA, 5001, 0), A, 5001, w.now)  # it receives there
     g.handle(p.regist(h.key, UA.upper()), B, 6000, w.now)  # same UUID elsewhere
     assert p.decode_header(g.transport.take()[0][0]).reply == Reply.REGIST_DUPLI
     g.handle(raw, A, 5001, w.now)  # a repeated REGIST from the same socket
     assert p.decode_header(g.transport.take()[0][0]).reply == Reply.REGIST_ALRDY
     assert len(g.members) == 1
+
+
+def test_a_member_that_never_proved_it_receives_loses_its_uuid_and_socket():
+    """A REGIST nobody followed with an ALIVE from there (a blind squatter, a forged source)
+    gives way to a REGIST of the UUID from elsewhere, and a socket registering another UUID
+    replaces its old entry (a fuzzed REGIST from a member's socket cannot lock it out)."""
+    w = World()
+    h = w.login()
+    g = w.group()
+    g.handle(p.regist(h.key, UA), B, 6000, w.now)  # a squatter on A's UUID, never proven
+    g.handle(p.regist(h.key, UA), A, 5001, w.now)
+    assert [m.ip for m in g.members] == [A]
+    g.handle(p.regist(h.key, UB), A, 5001, w.now)  # the same socket, another UUID
+    assert [m.uuid_field for m in g.members] == [UB]
+    replies = [p.decode_header(d).reply for d, _ in g.transport.take()]
+    assert replies == [Reply.OK, Reply.OK, Reply.OK]
 
 
 def test_transfer_forwarded_unchanged_to_all_including_sender():
@@ -284,7 +302,7 @@ def test_counters_snapshot():
     g.handle(transfer(g), A, 40000, w.now)
     snap = w.core.snapshot()
     assert snap["groups"] == 1 and snap["registrants"] == 2 and snap["logins"] == 1
-    assert snap["datagrams_in"] == 1 + 2 + 1  # login, 2 regists, transfer
+    assert snap["datagrams_in"] == 1 + 2 + 2 + 1  # login, 2 regists, 2 alives, transfer
     assert snap["datagrams_out"] == 1 + 2 + 2
 
 

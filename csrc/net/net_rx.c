@@ -57,6 +57,7 @@ struct rn_rx {
     char own[RN_WIRE_UUID_LENGTH];
     int own_len;
     int observe;
+    int hand_over; /* 1: TRANSFERs go to the caller too (authenticated sessions) */
     int64_t release_after_ns;  /* 0: channels are never freed for silence */
     int any_buffering;         /* a channel is shown from its buffer: the clock ticks */
     int64_t next_tick_ns;      /* 0: not scheduled */
@@ -369,6 +370,12 @@ void rn_rx_observe(rn_rx *rx, int on)
         rx->observe = on != 0;
 }
 
+void rn_rx_hand_over(rn_rx *rx, int on)
+{
+    if (rx != NULL)
+        rx->hand_over = on != 0;
+}
+
 void rn_rx_configure(rn_rx *rx, int playout_kind, double fixed_ms, int64_t release_after_ns)
 {
     int i;
@@ -497,7 +504,7 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
     c->datagrams++;
     c->bytes += len;
     c->last_rx_ns = now;
-    if (d[RN_WIRE_OFF_COM] != RN_WIRE_CMD_TRANSFER) {
+    if (d[RN_WIRE_OFF_COM] != RN_WIRE_CMD_TRANSFER || rx->hand_over) {
         if (out == NULL || cap < (size_t)len)
             return RN_RX_IDLE;
         memcpy(out, d, (size_t)len);

@@ -95,6 +95,11 @@ void rn_rx_observe(rn_rx *rx, int on);
  * silent before its channel is freed by rn_rx_expire (0: never). */
 void rn_rx_configure(rn_rx *rx, int playout_kind, double fixed_ms, int64_t release_after_ns);
 
+/* Hand-over (on != 0): every datagram that passes the address and key checks, TRANSFERs too,
+ * comes back as RN_RX_OTHER; the caller checks and writes them (authenticated groups verify
+ * frames in Python, so this library links no crypto). */
+void rn_rx_hand_over(rn_rx *rx, int on);
+
 /* Receive from fd (non-blocking or not) for up to timeout_ms, handling TRANSFERs, and write
  * buffered channels on the playout clock (rn_rx_tick every RN_PO tick) meanwhile; returns
  * RN_RX_IDLE when the time is up, RN_RX_OTHER with a datagram for the caller (out must have

@@ -20,7 +20,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING
 
-from rinions.errors import ProtocolError, RelayError
+from rinions.errors import ProtocolError, RelayError, RelayRefused
 from rinions.formats import (
     HDR_OFF_COM,
     HDR_OFF_KEY,
@@ -32,6 +32,7 @@ from rinions.formats import (
     KEY_LENGTH,
     UUID_LENGTH,
     Command,
+    Reply,
 )
 from rinions.net.client.pacing import Backoff
 from rinions.net.client.stats import RateMeter, rate_request
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
     from rinions.net.client.channels import RemoteChannels
     from rinions.net.client.channels_native import NativeRemoteChannels
     from rinions.net.client.config import ClientConfig
+    from rinions.net.client.group_auth import ClientAuth
     from rinions.net.client.session import Session
     from rinions.net.codec import Codec
 
@@ -50,6 +52,10 @@ _TRANSFER = int(Command.TRANSFER)
 _DELETE = int(Command.DELETE)
 _REGIST = int(Command.REGIST)
 _JOINT_DATA = (int(Command.TRANSFER_LOG), int(Command.LOG))
+_FRAMES = (_TRANSFER, *_JOINT_DATA)
+PROBE_AFTER = 2.0  #: s of silence before a REGIST probe (a live relay answers it at once)
+PROBE_TIMEOUT = 2.0  #: s without any answer after a probe: the relay is gone, join again
+TAKEN_FATAL_AFTER = 30.0  #: s our UUID stays taken before the run ends with that error
 _KEY_END = HDR_OFF_KEY + KEY_LENGTH
 _UUID_END = HDR_OFF_UUID + UUID_LENGTH
 
@@ -78,6 +84,7 @@ class ReceiveLoop:
     _native_seen: tuple[int, int]
     _drops: Counter
     _in: RateMeter
+    _out: RateMeter
     _backoff: Backoff
     _session: Session | None
     _previous: Session | None
@@ -104,6 +111,13 @@ class ReceiveLoop:
     _own_key: bytes
     _key_field: bytes
     _key_field_lower: bytes
+    _auth: ClientAuth | None
+    _taken_since: float
+    _deleted_at: float  #: when an unproven DELETE for our UUID came (monotonic)
+    failure: RelayError | None  #: set when an error persists: the run ends with it
+
+    def _control(self, message: bytes) -> bytes:
+        raise NotImplementedError
 
     def _join(self, previous: Session | None) -> Session:
         raise NotImplementedError
@@ -219,6 +233,9 @@ class ReceiveLoop:
         fields in place, with the formats' offsets, as the relay does; everything else goes
         through the codec."""
         command = data[HDR_OFF_COM]
+        auth = self._auth
+        if auth is not None and command in _FRAMES and not auth.admit(data, self._drops):
+            return  # an authenticated group: no proof of the secret, or a replay
         try:
             if command == _TRANSFER:
                 uuid = bytes(data[HDR_OFF_UUID:_UUID_END]).split(b"\0", 1)[0]
@@ -231,10 +248,17 @@ class ReceiveLoop:
                 if command in _JOINT_DATA:
                     _, joints, _ = self._codec.decode_packet(data)
                 elif command == _DELETE:
-                    self._on_delete(uuid, now)
+                    self._on_delete(uuid, now, proven=auth is not None and auth.proves(data))
                     return
-                elif command == _REGIST:
-                    return  # late answer to a retransmitted REGIST
+                elif command == _REGIST:  # a probe's answer, or a retransmitted REGIST's
+                    if header.reply in (Reply.OK, Reply.REGIST_ALRDY):  # data reach us after
+                        self._alive_requested = True  # an ALIVE from here (or again)
+                    elif header.reply == Reply.REGIST_DUPLI and (
+                        now - self._deleted_at < 2.0 or self._out.rates(now)[0] > 0
+                    ):  # after a DELETE, or no echo of what we send: our old entry or a
+                        # squatter holds our UUID; join() tells which
+                        self._lose_session("REGIST_DUPLI while not receiving", now)
+                    return
                 else:
                     self._drops["unexpected_command"] += 1
                     return
@@ -252,12 +276,23 @@ class ReceiveLoop:
         self._malformed += 1
         self._drops[f"malformed:{reason}"] += 1
 
-    def _on_delete(self, uuid: bytes, now: float) -> None:
+    def _on_delete(self, uuid: bytes, now: float, *, proven: bool = False) -> None:
+        """A DELETE clears that UUID's channel. For our own UUID only a proven one (signed
+        by a member of our authenticated group) leaves the group (and joins again, with
+        ``rejoin_on_delete``); an unproven one (the relay's expiry DELETE, or anyone's
+        forgery) means REGIST again at once, keeping the session: a relay that still has us
+        answers REGIST_ALRDY, one that forgot us OK (and an ALIVE follows), a dead one
+        nothing, which the probe rule turns into joining again."""
         channel = self._channels.delete(uuid)
         if uuid.lower() != self._own_key:
             log.debug("DELETE for %r cleared channel %s", uuid, channel)
             return
-        if self.config.rejoin_on_delete:
+        session = self._session
+        if not proven and session is not None:
+            log.info("DELETE for our UUID without proof; registering again")
+            self._deleted_at = now
+            self._probe(session, now)
+        elif self.config.rejoin_on_delete:
             log.warning(
                 "relay removed us (%s) from group %r; leaving it and joining again",
                 self.config.uuid,
@@ -276,26 +311,51 @@ class ReceiveLoop:
             self._alive_requested = False
             self._send_alive(session, now)
         quiet = now - max(self._last_rx, session.joined_at)
-        if quiet > self._silence / 3 and now - self._last_probe > self._silence / 3:
+        if quiet > self._silence or self._probe_unanswered(session, now):
+            log.warning("relay %s silent for %.1f s; joining again", session.data_addr, quiet)
+            self._lose_session(f"relay silent for {quiet:.1f} s", now)
+            return
+        probe_after = min(self._silence / 3, PROBE_AFTER)
+        if quiet > probe_after and now - self._last_probe > probe_after:
             # nothing heard (a watcher has no echo of its own): REGIST again, which a live
             # relay answers (REGIST_ALRDY, or the original's REGIST_DUPLI), so only a dead
             # relay stays silent
-            self._last_probe = now
-            if self._sock is not None:
-                probe = self._codec.regist(session.key, self._uuid_b)
-                self._send_quietly(self._sock, probe, session.data_addr)
-        if quiet > self._silence:
-            log.warning(
-                "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
-            )
-            self._lose_session(f"relay silent for {self._silence:g} s", now)
+            self._probe(session, now)
+
+    def _probe(self, session: Session, now: float) -> None:
+        """A REGIST from our socket, which a live relay always answers."""
+        self._last_probe = now
+        if self._sock is not None:
+            probe = self._control(self._codec.regist(session.key, self._uuid_b))
+            self._send_quietly(self._sock, probe, session.data_addr)
+
+    def _probe_unanswered(self, session: Session, now: float) -> bool:
+        """A REGIST probe went out and nothing at all came back within ``PROBE_TIMEOUT``: a
+        live relay answers every REGIST, so it died or forgot its groups (restart)."""
+        probe = self._last_probe
+        return (
+            probe > max(self._last_rx, session.joined_at)
+            and now - probe > min(self._silence / 3, PROBE_TIMEOUT)
+        )
 
     def _send_alive(self, session: Session, now: float) -> None:
         fps = rate_request(self._max_kbps, self._in.kbpf)
-        message = self._codec.alive(session.key, self._uuid_b, session.nat_port, fps)
+        message = self._control(self._codec.alive(session.key, self._uuid_b, session.nat_port, fps))
         if self._sock is not None and self._send_quietly(self._sock, message, session.data_addr):
             self._alives_sent += 1
         self._last_alive = now
+
+    def _note_refusal(self, exc: RelayError, now: float) -> None:
+        """Our UUID taken (REGIST_DUPLI after logging our old entry out): the state says so,
+        and after ``TAKEN_FATAL_AFTER`` s of it :attr:`failure` holds the error to exit with."""
+        if isinstance(exc, RelayRefused) and exc.reply == Reply.REGIST_DUPLI:
+            if self._state != "taken":
+                self._taken_since = now
+            self._state = "taken"
+            if now - self._taken_since >= TAKEN_FATAL_AFTER:
+                self.failure = exc
+        else:
+            self._state = "rejoining"
 
     def _lose_session(self, reason: str, now: float) -> None:
         self._session = None
@@ -314,6 +374,7 @@ class ReceiveLoop:
             if self._stopping.is_set():
                 return
             delay = self._backoff.next_delay()
+            self._note_refusal(exc, now)
             self._last_error = str(exc)
             self._next_join_at = time.monotonic() + delay
             log.warning("%s; next attempt in %.1f s", exc, delay)
