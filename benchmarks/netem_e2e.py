@@ -14,7 +14,9 @@ one-way figures. Figures per condition:
   own motion time (today's client shows received frames as they are: 0 by construction;
   a playout buffer interpolates and this becomes its error);
 * largest jump: the largest rotation between two successive shown poses, against the
-  sender's own per-frame change.
+  sender's own per-frame change, after the first ``WARM_UP`` s (before the receiver has
+  any frames to measure the jitter from, ``auto`` goes straight through, and a frame lost
+  then shows as a jump as with ``off``).
 
 ``playout`` is the receiver's ``--playout`` (off | auto | MS). With a playout buffer the
 shown root position is an interpolated frame number (motion time), so the delay of a
@@ -179,6 +181,9 @@ def _watch(prefix: str, end: float) -> tuple[list, list[dict]]:
     return reads, net
 
 
+WARM_UP = 1.0  #: s after the sender's first frame that the jump figure leaves out
+
+
 def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> dict:
     if not reads:
         return {"p50": np.nan, "p99": np.nan, "stalls_min": np.nan, "error": np.nan,
@@ -199,6 +204,7 @@ def figures(sent: np.ndarray, reads: list[tuple[float, float, np.ndarray]]) -> d
     expected = np.array([_pose_at(k) for k in shown_n[valid]])
     error = _angle_deg(rot[first][valid], expected)
     jumps = _angle_deg(rot[first][1:], rot[first][:-1])
+    jumps[shown_t[1:] < sent[0] + WARM_UP] = 0.0
     at = int(np.argmax(jumps)) if len(jumps) else 0
     where = (float(shown_n[at]), float(shown_n[at + 1]) if len(jumps) else 0.0,
              float(shown_t[at] - sent[0]))  # fmt: skip
