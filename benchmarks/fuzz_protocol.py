@@ -22,7 +22,6 @@ import argparse
 import os
 import random
 import socket
-import struct
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from rinions.frame import PoseFrame  # noqa: E402
 from rinions.net import codec as protocol  # noqa: E402
 from rinions.net.client.network_client import ClientConfig, NetworkClient  # noqa: E402
 from rinions.net.group_auth import GroupKeys  # noqa: E402
+from rinions.net.netem.forge import ForgedSource  # noqa: E402
 from rinions.net.relay.config import RelayConfig  # noqa: E402
 from rinions.relay import RelayThread  # noqa: E402
 from rinions.shm.segments import SegmentSet  # noqa: E402
@@ -63,26 +63,6 @@ def pose(seed: float) -> PoseFrame:
     f.flags[idx] = Flag.ROTATION | Flag.TRACKING | Flag.AVATAR_TRAILER
     f.flags[0] |= Flag.POSITION
     return f
-
-
-class Raw:
-    """Forged-source UDP on loopback (IP_HDRINCL); None where raw sockets are not allowed."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_RAW)
-
-    def send(self, payload: bytes, src: tuple[str, int], dst: tuple[str, int]) -> None:
-        udp = struct.pack("!HHHH", src[1], dst[1], 8 + len(payload), 0)  # checksum 0: none
-        ip = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 28 + len(payload), 0, 0, 64, 17, 0,
-                         socket.inet_aton(src[0]), socket.inet_aton(dst[0]))  # fmt: skip
-        self.sock.sendto(ip + udp + payload, (dst[0], 0))
-
-    @staticmethod
-    def make() -> Raw | None:
-        try:
-            return Raw()
-        except PermissionError:
-            return None
 
 
 class Members:
@@ -204,7 +184,7 @@ def mutate(rng: random.Random, seed: bytes) -> bytes:
     return bytes(data)
 
 
-def fuzz(members: Members, count: int, rng: random.Random, raw: Raw | None) -> Counter:
+def fuzz(members: Members, count: int, rng: random.Random, raw: ForgedSource | None) -> Counter:
     relay_ports, client_ports = members.targets()
     seeds = members.seeds()
     relay_addr = relay_ports[0]
@@ -255,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(argv)
     rng = random.Random(args.seed)
-    raw = Raw.make()
+    raw = ForgedSource.make()
     if raw is None:
         print("raw sockets not allowed: no forged member/relay sources (run as root for them)")
     failed = False

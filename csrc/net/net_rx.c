@@ -525,8 +525,10 @@ static int rx_handle(rn_rx *rx, int i, unsigned char *out, size_t cap, int32_t *
     }
     uuid = (const char *)d + RN_WIRE_OFF_UUID;
     own = rx_key(uuid, RN_WIRE_UUID_LENGTH, key);
-    if (own == rx->own_len && memcmp(key, rx->own, (size_t)own) == 0)
+    if (own == rx->own_len && memcmp(key, rx->own, (size_t)own) == 0) {
         c->rtt_ms = ((rn_wire_minute_clock() - msec) % RN_WIRE_MINUTE + RN_WIRE_MINUTE) % RN_WIRE_MINUTE;
+        c->own_echoes++;
+    }
     r = rx_write_records(rx, uuid, RN_WIRE_UUID_LENGTH, msec, rx->numbers, rx->modes,
                          rx->rec_pos, rx->rec_rot, count, now, -1);
     switch (r) {

@@ -66,6 +66,7 @@ typedef struct rn_rx_counters {
     int64_t absurd_position; /* records dropped: a position coordinate beyond the limit */
     int64_t idle_released;   /* channels freed after their sender was silent */
     int64_t played;          /* frames the playout buffer wrote on its clock */
+    int64_t own_echoes;      /* TRANSFERs carrying our own UUID (the relay's echo) */
 } rn_rx_counters;
 
 /* What a record must be to reach shared memory (rinions.net.client.channels): a rotation's

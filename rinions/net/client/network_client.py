@@ -140,6 +140,9 @@ class NetworkClient(ReceiveLoop):
         self._last_rx = 0.0
         self._last_alive = 0.0
         self._last_probe = 0.0
+        self._last_echo = 0.0
+        self._sent_at_echo = 0
+        self._echoes_seen = 0
         self._last_expire = 0.0
         self._alive_requested = False
         self._next_join_at = 0.0

@@ -55,6 +55,11 @@ _JOINT_DATA = (int(Command.TRANSFER_LOG), int(Command.LOG))
 _FRAMES = (_TRANSFER, *_JOINT_DATA)
 PROBE_AFTER = 2.0  #: s of silence before a REGIST probe (a live relay answers it at once)
 PROBE_TIMEOUT = 2.0  #: s without any answer after a probe: the relay is gone, join again
+#: s of sending without our own echo coming back before a REGIST probe: in a plain group
+#: anyone on our address can REGIST another UUID over our entry (the original's rule);
+#: our REGIST from our socket takes it back
+ECHO_AFTER = 2.0
+ECHO_MIN_FRAMES = 10  #: ... and at least this many frames sent meanwhile
 TAKEN_FATAL_AFTER = 30.0  #: s our UUID stays taken before the run ends with that error
 _KEY_END = HDR_OFF_KEY + KEY_LENGTH
 _UUID_END = HDR_OFF_UUID + UUID_LENGTH
@@ -96,6 +101,9 @@ class ReceiveLoop:
     _last_rx: float
     _last_alive: float
     _last_probe: float
+    _last_echo: float
+    _sent_at_echo: int
+    _echoes_seen: int
     _last_expire: float
     _alive_requested: bool
     _next_join_at: float
@@ -209,6 +217,9 @@ class ReceiveLoop:
             self._last_rx = now
         if counters.rtt_ms >= 0:
             self._rtt_ms = int(counters.rtt_ms)
+        if counters.own_echoes != self._echoes_seen:
+            self._echoes_seen = int(counters.own_echoes)
+            self._note_echo(now)
 
     def _count_internal_error(self) -> None:
         self._drops["internal_error"] += 1
@@ -270,7 +281,21 @@ class ReceiveLoop:
             return
         if uuid.lower() == self._own_key:
             self._rtt_ms = minute_elapsed(msec)
+            self._note_echo(now)
         self._channels.write(uuid, msec, joints, now)
+
+    def _note_echo(self, now: float) -> None:
+        self._last_echo = now
+        self._sent_at_echo = self._out.total_packets
+
+    def _echo_missing(self, session: Session, now: float) -> bool:
+        """We keep sending, and our own frames stopped coming back: our registration is
+        gone or was replaced (a REGIST from our address in a plain group)."""
+        return (
+            now - max(self._last_echo, session.joined_at) > ECHO_AFTER
+            and self._out.total_packets - self._sent_at_echo >= ECHO_MIN_FRAMES
+            and now - self._last_probe > ECHO_AFTER
+        )
 
     def _count_malformed(self, reason: str) -> None:
         self._malformed += 1
@@ -316,7 +341,9 @@ class ReceiveLoop:
             self._lose_session(f"relay silent for {quiet:.1f} s", now)
             return
         probe_after = min(self._silence / 3, PROBE_AFTER)
-        if quiet > probe_after and now - self._last_probe > probe_after:
+        if self._echo_missing(session, now):
+            self._probe(session, now)
+        elif quiet > probe_after and now - self._last_probe > probe_after:
             # nothing heard (a watcher has no echo of its own): REGIST again, which a live
             # relay answers (REGIST_ALRDY, or the original's REGIST_DUPLI), so only a dead
             # relay stays silent
