@@ -130,6 +130,19 @@ def make_solver(cfg: RunConfig, joint_set: str) -> Any:
     )
 
 
+def solver_config(cfg: RunConfig, joint_set: str, *, mirror_given: bool) -> RunConfig:
+    """``cfg`` with the mirror setting for this input: the user's ``--mirror``/``--no-mirror``
+    if given, else the joint set's default (on for depth sensors, off for SL-frame positions)."""
+    from dataclasses import replace
+
+    from rinions.motion.jointsets import JOINT_SETS
+
+    known = JOINT_SETS.get(str(joint_set).lower())
+    if mirror_given or known is None:  # a plugin's own joint set: the setting as it is
+        return cfg
+    return replace(cfg, mirror=known.mirror_default)
+
+
 def joint_limits(setting: str) -> Any:
     """``default`` -> the built-in table (None), ``off`` -> False, else the file's limits."""
     if setting == "default":
@@ -435,7 +448,7 @@ def run(effective: Effective) -> int:
             outputs = Outputs(shm, client, recorder, local=cfg.writes_shm, vmc=vmc)
             pipeline = Pipeline(
                 driver,
-                lambda joint_set: make_solver(cfg, joint_set),
+                lambda js: make_solver(solver_config(cfg, js, mirror_given=mirror_given), js),
                 outputs,
                 fps=cfg.fps,
                 seconds=cfg.seconds,

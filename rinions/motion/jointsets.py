@@ -3,7 +3,9 @@
 A joint set lists the SDK's joints in the SDK's own order (a driver fills positions by
 index), the linear map from SDK coordinates to the SL frame, the unit, and for each joint
 the SL joint it measures *anatomically* (the user's left hand -> ``mWristLeft``). Mirror
-mode (spec 3.2, default on) makes the avatar the user's reflection: the SL targets swap
+mode (spec 3.2) makes the avatar the user's reflection; without a ``--mirror``/``--no-mirror``
+each set's ``mirror_default`` holds (on for the depth sensors, off for ``generic``, which is
+already in the avatar's frame and plays as written). In mirror mode the SL targets swap
 Left/Right, and unless the SDK already reflects its output (OpenNI/NiTE's global mirror
 switch) the SL y axis is negated too. With mirror on this reproduces the original's tables
 (spec 4.2: NiTE ``LEFT_HAND`` feeds ``mWristRight``; Kinect swaps slots, keeps x); with it off
@@ -57,6 +59,9 @@ class JointSet:
     sdk_mirrors: bool  #: the SDK reflects its own output in mirror mode (OpenNI/NiTE)
     orientations: bool = False  #: the SDK delivers joint orientations with a confidence
     orientation_axis: str = "identity"  #: rest convention: "identity" (T-pose) or "bone_y"
+    #: mirror setting when the user gives none: on for sensors facing the user (spec 3.2),
+    #: off for positions already in the avatar's frame (``generic``), which play as written
+    mirror_default: bool = True
     description: str = ""
     _index: dict[str, int] = field(init=False, repr=False)
 
@@ -359,6 +364,7 @@ _TABLES: dict[str, JointSet] = {
         to_sl_axes=np.eye(3),
         scale=1.0,
         sdk_mirrors=False,
+        mirror_default=False,
         description="SL joint names, SL frame (+x forward, +y left, +z up), metres",
     ),
 }

@@ -157,9 +157,11 @@ class UserTracker:
         skeleton_state = self._skeleton_state[uid]
         data.skeleton.state = skeleton_state
         positions = np.asarray(pose.positions, dtype=float)
+        orient = pose.orientations
+        if self.device is not None and not getattr(self.device, "mirroring", True):
+            positions, orient = _unmirrored(positions, orient)
         tracked = skeleton_state == SkeletonState.NITE_SKELETON_TRACKED
         conf = np.ones(15) if pose.confidence is None else np.asarray(pose.confidence, float)
-        orient = pose.orientations
         for k in range(c_api.NITE_JOINT_COUNT):
             joint = data.skeleton.joints[k]
             joint.jointType = k
@@ -173,3 +175,16 @@ class UserTracker:
         com = positions.mean(axis=0)
         data.centerOfMass.x, data.centerOfMass.y, data.centerOfMass.z = com
         return UserData(data)
+
+
+def _unmirrored(positions, orientations):
+    """What the fake reports with the depth mirroring off (spec 10.3 leaves NiTE open).
+
+    The model: the scene is NiTE's default mirrored output; with mirroring off x is negated
+    (a reflection in the sensor's y-z plane) and the joints keep their anatomical labels
+    (NiTE's LEFT_HAND stays the user's left hand), as the rinions nite2 tables assume.
+    """
+    positions = positions * np.array([-1.0, 1.0, 1.0])
+    if orientations is not None:  # the same reflection of a rotation: (x, -y, -z, w)
+        orientations = np.asarray(orientations, dtype=float) * np.array([1.0, -1.0, -1.0, 1.0])
+    return positions, orientations

@@ -43,6 +43,7 @@ class Device:
     def __init__(self, uri, mode=None):
         self.uri = uri
         self._handle = object()
+        self.mirroring = True  #: the depth mirroring NiTE reports skeletons in
         _fake.record("Device.open", uri)
 
     @classmethod
@@ -74,6 +75,8 @@ class VideoStream:
     def set_mirroring_enabled(self, enabled):
         _fake.record("set_mirroring_enabled", bool(enabled))
         self._mirroring = bool(enabled)
+        if self.sensor_type == SENSOR_DEPTH:
+            self.device.mirroring = self._mirroring
 
     mirroring_enabled = property(get_mirroring_enabled, set_mirroring_enabled)
 
