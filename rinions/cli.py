@@ -23,6 +23,7 @@ from rinions.errors import ConfigError, RinionsError
 PROG = "rinions"
 SUBCOMMANDS = (
     "run", "relay", "monitor", "view", "drivers", "devices", "target-bvh", "config", "netem",
+    "convert",
 )
 OWN_LOGGING = ("relay",)  #: commands that set up logging themselves (log files, -d)
 
@@ -66,8 +67,9 @@ def _flag(name: str) -> str:
     return meta["flag"] or "--" + name.replace("_", "-")
 
 
-def _add_run_options(parser: argparse.ArgumentParser) -> None:
-    """One flag per RunConfig key; absent flags stay absent so lower layers show through."""
+def add_run_options(parser: argparse.ArgumentParser, keys: Sequence[str] | None = None) -> None:
+    """One flag per RunConfig key (or per one of ``keys``); absent flags stay absent so lower
+    layers show through."""
     defaults = config.RunConfig()
     parser.add_argument(
         "--config",
@@ -76,9 +78,10 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
         help=f"TOML settings file (default: {config.default_config_path()} if it exists)",
     )
     by_name = {f.name: f for f in fields(config.RunConfig)}
-    for title, keys in RUN_SECTIONS.items():
-        group = parser.add_argument_group(title)
-        for key in keys:
+    for title, section in RUN_SECTIONS.items():
+        chosen = [k for k in section if keys is None or k in keys]
+        group = parser.add_argument_group(title) if chosen else None
+        for key in chosen:
             meta = by_name[key].metadata
             default = getattr(defaults, key)
             shown = "" if default in (None, {}, "", ()) else f" (default: {default})"
@@ -93,7 +96,7 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
             flags = [_flag(key)]
             if key == "quiet":
                 flags.insert(0, "-q")
-            group.add_argument(*flags, **kwargs)
+            group.add_argument(*flags, **kwargs)  # type: ignore[union-attr]
 
 
 def _cli_values(args: argparse.Namespace) -> dict:
@@ -204,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
         "to the viewer's shared memory and/or stream them to a relay. Every option can also "
         "be set in the config file (key = option name with '_') or as RINIONS_<KEY>.",
     )
-    _add_run_options(run)
+    add_run_options(run)
     run.set_defaults(handler=_cmd_run)
 
     relay = sub.add_parser(
@@ -272,6 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _attach_delegate(netem, "rinions.net.netem.command")
 
+    convert = sub.add_parser(
+        "convert", help="turn a motion file into an SL animation (.bvh) or numbers (.jsonl)",
+        description="Apply the motion chain of 'rinions run' (the same motion options) to a "
+        "motion file offline and write an uploadable BVH or JSON Lines of the viewer joints.",
+    )
+    _attach_delegate(convert, "rinions.convert")
+
     cfg = sub.add_parser("config", help="show the effective configuration",
                          description="Configuration commands.")
     cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION", required=True)
@@ -283,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the options of 'rinions run' to show their effect.",
     )
     show.add_argument("--json", action="store_true", help="JSON output")
-    _add_run_options(show)
+    add_run_options(show)
     show.set_defaults(handler=_cmd_config)
     return parser
 
