@@ -197,15 +197,20 @@ def test_bone_length_batch_matches_frame_by_frame() -> None:
     frames[:, JOINT["mHipLeft"]] = [0, 0.1, 1.0]
     frames[:, JOINT["mKneeLeft"]] = [0, 0.1, 0.55]
     frames[:, JOINT["mKneeLeft"], 2] += rng.normal(0, 0.02, 120)
-    frames[90:100, JOINT["mKneeLeft"], 2] = 0.2  # 0.8 m thigh: off for this user
+    frames[90:110, JOINT["mKneeLeft"], 2] = 0.2  # 0.8 m thigh: off for this user
     times = np.arange(120) / 30
     one, many = np.ones((120, 34), bool), np.ones((120, 34), bool)
     a, b = BoneLengthCheck(), BoneLengthCheck()
+    by_frame, batch = frames.copy(), frames.copy()
     for i in range(120):
-        a.apply(frames[i], one[i], times[i])
-    b.apply_batch(frames, many, times)
+        a.apply(by_frame[i], one[i], times[i])
+    b.apply_batch(batch, many, times)
     np.testing.assert_array_equal(one, many)
-    assert not one[95, JOINT["mKneeLeft"]] and one[80, JOINT["mKneeLeft"]]
+    np.testing.assert_array_equal(by_frame, batch)
+    knee = JOINT["mKneeLeft"]
+    # held at its last plausible position for 0.5 s, then dropped
+    assert one[95, knee] and by_frame[95, knee, 2] == frames[89, knee, 2]
+    assert not one[108, knee] and one[80, knee] and one[115, knee]
 
 
 needs_c = pytest.mark.skipif(
@@ -276,10 +281,12 @@ def test_bone_length_c_twin_matches_python(seed, frames, learn_time, tolerance, 
     python = BoneLengthCheck(learn_time, tolerance)
     twin = NativeBoneLengthCheck.like(python)
     ok_p, ok_c = valid.copy(), valid.copy()
+    pos_p, pos_c = pos.copy(), pos.copy()  # dropped joints are held: positions change too
     for i in range(frames):
-        python.apply(pos[i], ok_p[i], times[i])
-        twin.apply(pos[i], ok_c[i], times[i])
+        python.apply(pos_p[i], ok_p[i], times[i])
+        twin.apply(pos_c[i], ok_c[i], times[i])
     np.testing.assert_array_equal(ok_c, ok_p)
+    np.testing.assert_array_equal(pos_c, pos_p)
     assert (twin.learned is None) == (python.learned is None)
     if python.learned is not None:
         np.testing.assert_allclose(twin.learned, python.learned, atol=1e-12, equal_nan=True)

@@ -224,17 +224,21 @@ _BELOW = {
 
 
 class BoneLengthCheck:
-    """Invalidates limbs whose bone length is impossible, or far from the user's own.
+    """Holds limbs whose bone length is impossible, or far from the user's own.
 
     Absolute ranges (thigh and shin 0.20-1.20 m, spec 3.6) apply at once; the user's lengths
     are learned as the median over the first ``learn_time`` seconds of valid frames, after
-    which a bone more than ``tolerance`` (fraction) off invalidates the joints below it.
+    which a bone more than ``tolerance`` (fraction) off drops the joints below it. A dropped
+    joint takes its last plausible position for ``hold`` seconds (then it is invalid): the
+    whole chain is solved from one consistent set of points, so a glitch of one frame moves
+    nothing, where a joint left out would have had its rotation held while its parent's
+    twist was recomputed without it.
     """
 
     kind = "position"
 
-    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3) -> None:
-        self.learn_time, self.tolerance = learn_time, tolerance
+    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3, hold: float = 0.5) -> None:
+        self.learn_time, self.tolerance, self.hold = learn_time, tolerance, hold
         self._a = np.array([JOINT[a] for a, _, _ in CHECKED_BONES])
         self._b = np.array([JOINT[b] for _, b, _ in CHECKED_BONES])
         ranges = [r if r else (0.0, np.inf) for _, _, r in CHECKED_BONES]
@@ -249,6 +253,21 @@ class BoneLengthCheck:
         self._samples: list[np.ndarray] = []
         self.learned: np.ndarray | None = None
         self._set_bounds(self._lo, self._hi)
+        self._good = np.zeros((JOINT_COUNT, 3))  #: last plausible position of each joint
+        self._good_t = np.full(JOINT_COUNT, -np.inf)
+
+    def _hold_dropped(
+        self, positions: np.ndarray, before: np.ndarray, valid: np.ndarray, t: float
+    ) -> None:
+        """Joints this check dropped take their last plausible position while it is fresh."""
+        keep = before & ~valid
+        if keep.any():
+            keep &= t - self._good_t <= self.hold
+            positions[keep] = self._good[keep]
+            valid |= keep
+        fresh = valid & ~keep
+        np.copyto(self._good, positions, where=fresh[:, None])
+        np.copyto(self._good_t, t, where=fresh)
 
     def _set_bounds(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Current plausible range per bone (one buffer, updated in place: the C twin reads it)."""
@@ -259,7 +278,7 @@ class BoneLengthCheck:
 
     def apply_batch(self, positions: np.ndarray, valid: np.ndarray, times: np.ndarray) -> None:
         """All frames at once: learn from the first ``learn_time`` s, then check (vectorised)."""
-        if self.learned is not None or len(times) == 0:
+        if self.learned is not None or len(times) == 0 or np.isfinite(self._good_t).any():
             for i in range(len(times)):
                 self.apply(positions[i], valid[i], float(times[i]))
             return
@@ -280,9 +299,28 @@ class BoneLengthCheck:
                 self._start = start
                 self._samples = list(np.where(both & ~bad, length, np.nan)[seen[0] :])
         rows = np.flatnonzero(bad.any(axis=1))
+        before = valid.copy()
         if rows.size:
             hit = (bad[rows][:, :, None] & self._below[None]).any(axis=1)
             valid[rows] &= ~hit
+        self._hold_batch(positions, before, valid, times)
+
+    def _hold_batch(
+        self, positions: np.ndarray, before: np.ndarray, valid: np.ndarray, times: np.ndarray
+    ) -> None:
+        """``_hold_dropped`` over all frames (from a fresh hold state)."""
+        keep = before & ~valid
+        last = np.maximum.accumulate(np.where(valid, np.arange(len(times))[:, None], -1), axis=0)
+        if keep.any():
+            prev = np.concatenate((np.full((1, JOINT_COUNT), -1), last[:-1]))
+            keep &= prev >= 0
+            keep &= times[:, None] - times[np.maximum(prev, 0)] <= self.hold
+            frames, joints = np.nonzero(keep)
+            positions[frames, joints] = positions[prev[frames, joints], joints]
+            valid |= keep
+        seen = last[-1] >= 0
+        self._good[seen] = positions[last[-1, seen], np.flatnonzero(seen)]
+        self._good_t[seen] = times[last[-1, seen]]
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
         d = positions[self._b] - positions[self._a]
@@ -294,8 +332,10 @@ class BoneLengthCheck:
             self._samples.append(np.where(both & ~bad, length, np.nan))
             if t - self._start >= self.learn_time:
                 self._learn(np.array(self._samples))
+        before = valid.copy()
         if bad.any():
             valid &= ~np.any(self._below[bad], axis=0)
+        self._hold_dropped(positions, before, valid, t)
 
     def _learn(self, samples: np.ndarray) -> None:
         """Median per bone of the samples; the user's bounds follow from it."""

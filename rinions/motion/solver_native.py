@@ -334,8 +334,8 @@ class NativeOneEuro(OneEuro):
 class NativeBoneLengthCheck(BoneLengthCheck):
     """``BoneLengthCheck`` whose per-frame check runs in ``rn_bone_check``."""
 
-    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3) -> None:
-        super().__init__(learn_time, tolerance)
+    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3, hold: float = 0.5) -> None:
+        super().__init__(learn_time, tolerance, hold)
         ffi, self._lib = _kernel()
         self._lengths = np.empty(len(self._lo))
         self._tables = (np.ascontiguousarray(self._a, np.int32),
@@ -354,7 +354,7 @@ class NativeBoneLengthCheck(BoneLengthCheck):
     @classmethod
     def like(cls, other: BoneLengthCheck) -> NativeBoneLengthCheck:
         """The C twin of a Python ``BoneLengthCheck`` (its settings, a fresh state)."""
-        return cls(other.learn_time, other.tolerance)
+        return cls(other.learn_time, other.tolerance, other.hold)
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
         if not (positions.flags.c_contiguous and _contiguous(valid)):
@@ -362,9 +362,11 @@ class NativeBoneLengthCheck(BoneLengthCheck):
             self.apply(np.ascontiguousarray(positions), ok, t)
             valid[...] = ok
             return
+        before = valid.copy()
         self._lib.rn_bone_check(self._pos_ptr(positions), self._valid_ptr(valid), *self._args)
         if self.learned is None:
             self._learn_step(self._lengths, t)
+        self._hold_dropped(positions, before, valid, t)
 
     def _learn_step(self, lengths: np.ndarray, t: float) -> None:
         """One learning sample from the kernel's lengths (-1: an end not valid)."""
