@@ -63,7 +63,7 @@ def test_c_twist_first_matches_python_on_any_rotations(seed: int) -> None:
     from rinions.motion.solver_native import NativeLimits
 
     rng = np.random.default_rng(seed)
-    q = rng.normal(size=(400, 34, 4))
+    q = rng.normal(size=(100, 34, 4))  # frames in a row: each turn follows the one before
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     a = DEFAULT_LIMITS.apply(q)
     b = NativeLimits.like(DEFAULT_LIMITS).apply(q)

@@ -177,7 +177,12 @@ def test_the_nearer_of_the_two_clamped_solutions_is_chosen() -> None:
     out = CLAMP_ONLY.apply(q)[:, elbow]
     cols = ["xyz".index(c) for c in order]
     lo, hi = DEFAULT_LIMITS.low[elbow][cols], DEFAULT_LIMITS.high[elbow][cols]
-    first, second = quat.to_euler_pair(q[:, elbow], order)
+    # each angle at its turn nearest the box's middle (-180 and 180 degrees are one angle)
+    middle = 0.5 * (lo + hi)
+    first, second = (
+        e - 2 * np.pi * np.round((e - middle) / (2 * np.pi))
+        for e in quat.to_euler_pair(q[:, elbow], order)
+    )
     c1 = quat.from_euler(np.clip(first, lo, hi), order)
     c2 = quat.from_euler(np.clip(second, lo, hi), order)
     d1 = quat.angle_between(c1, q[:, elbow])

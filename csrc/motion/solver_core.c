@@ -371,6 +371,8 @@ static double angle_between(const double *a, const double *b) {
     return 2.0 * atan2(sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), fabs(d[3]));
 }
 
+static double turned_angle(double e, double middle);
+
 void rn_limit_rotations(int frames, double *rotations,
                         const uint8_t *enabled, const int32_t *orders,
                         const double *low, const double *high, double keep_tol) {
@@ -384,6 +386,9 @@ void rn_limit_rotations(int frames, double *rotations,
             int keep1 = 1, keep2 = 1;
             for (int n = 0; n < 3; n++) {
                 double lo = low[3 * j + order[n]], hi = high[3 * j + order[n]];
+                /* at the turn nearest the box's middle (limits._near_middle) */
+                e1[n] = turned_angle(e1[n], 0.5 * (lo + hi));
+                e2[n] = turned_angle(e2[n], 0.5 * (lo + hi));
                 c1[n] = clampd(e1[n], lo, hi);
                 c2[n] = clampd(e2[n], lo, hi);
                 if (fabs(c1[n] - e1[n]) > keep_tol) keep1 = 0;
@@ -453,11 +458,12 @@ static void turned(const double *q, const double *axis, double phi, double *out)
 }
 
 static double child_violation(const double *qc, const int32_t *order, const double *lo,
-                              const double *hi, const double *axis) {
+                              const double *hi, const double *axis, int free) {
     double turns[3], cand[4];
+    double best = box_violation(qc, order, lo, hi);
+    if (!free) return best; /* a locked child counts as given */
     turns[0] = -twist_angle(qc, axis);
     euler_turns(qc, order, lo, hi, axis, turns + 1);
-    double best = box_violation(qc, order, lo, hi);
     for (int n = 0; n < 3; n++) {
         turned(qc, axis, turns[n], cand);
         best = fmin(best, box_violation(cand, order, lo, hi));
@@ -486,27 +492,35 @@ static void hinge_turns(const double *qc, const double *a, const double *ac, con
 static double twist_score(const double *rot, int j, int c, const double *phi_q,
                           const double *cand, const int32_t *orders, const double *lo_j,
                           const double *hi_j, const double *lo_c, const double *hi_c,
-                          const double *axis_c) {
+                          const double *axis_c, int free) {
     double score = box_violation(cand, orders + 3 * j, lo_j, hi_j);
     if (c >= 0) {
         double inv[4], qc[4];
         qconj(phi_q, inv);
         qmul(inv, rot + c * 4, qc);
-        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c);
+        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c, free);
     }
     return score;
+}
+
+static int finite4(const double *q) {
+    return isfinite(q[0]) && isfinite(q[1]) && isfinite(q[2]) && isfinite(q[3]);
 }
 
 void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                      const int32_t *orders, const double *low, const double *high,
                      int n_joints, const int32_t *joints, const double *axes,
                      const int32_t *primary, const double *hinge, const int32_t *parents,
-                     int n_grid, const double *grid, double tol, double inside_tol) {
+                     int n_grid, const double *grid, double tol, double inside_tol,
+                     double *memory, const uint8_t *locked) {
     for (int f = 0; f < frames; f++) {
         double *rot = rotations + (size_t)f * NJ * 4;
+        const double *before = f > 0 ? rot - NJ * 4 : memory; /* the frame before, or NULL */
         for (int n = 0; n < n_joints; n++) {
             int j = joints[n], c = primary[j];
+            if (locked && locked[j]) continue;
             if (c >= 0 && !enabled[c]) c = -1;
+            int free = !(c >= 0 && locked && locked[c]);
             const double *a = axes + 3 * j;
             double lo_j[3], hi_j[3], lo_c[3] = {0}, hi_c[3] = {0};
             for (int k = 0; k < 3; k++) {
@@ -524,11 +538,21 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             if (score0 <= inside_tol && c >= 0) {
                 double given = box_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c);
                 if (score0 + given > inside_tol)
-                    score0 += child_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c, axes + 3 * c);
+                    score0 += child_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c,
+                                              axes + 3 * c, free);
             }
             if (!(score0 > inside_tol)) continue;
             double phi[TWIST_MAX_CANDIDATES], score[TWIST_MAX_CANDIDATES];
+            int rank[TWIST_MAX_CANDIDATES];
             int m = 0;
+            const double *prev = before && finite4(before + j * 4) ? before + j * 4 : NULL;
+            double keep = 0.0; /* the turn that would keep the previous twist: the centre */
+            if (prev) {
+                double cq[4], d[4];
+                qconj(q, cq);
+                qmul(cq, prev, d);
+                keep = twist_angle(d, a);
+            }
             phi[m++] = 0.0;
             const double *h = c >= 0 ? hinge + 3 * c : NULL;
             if (h && (h[0] != 0.0 || h[1] != 0.0 || h[2] != 0.0)) {
@@ -539,21 +563,34 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             m += 2;
             phi[m++] = -twist_angle(q, a);
             for (int g = 0; g < n_grid && m < TWIST_MAX_CANDIDATES; g++) phi[m++] = grid[g];
+            for (int k = 0; k < m; k++) rank[k] = k;
+            if (prev) { /* stable insertion sort by distance from the kept twist */
+                double dist[TWIST_MAX_CANDIDATES];
+                for (int k = 0; k < m; k++) /* nanoradians: equal ones keep the order */
+                    dist[k] = nearbyint(fabs(wrap(phi[k] - keep)) * 1e9);
+                for (int k = 1; k < m; k++) {
+                    int r = rank[k], i = k - 1;
+                    while (i >= 0 && dist[rank[i]] > dist[r]) { rank[i + 1] = rank[i]; i--; }
+                    rank[i + 1] = r;
+                }
+            }
             double least = INFINITY;
             int inside = -1;
             for (int k = 0; k < m; k++) {
                 double t[4], cand[4];
-                tf_axis_angle(a, phi[k], t);
+                int r = rank[k];
+                tf_axis_angle(a, phi[r], t);
                 qmul(q, t, cand);
-                score[k] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
-                                       c >= 0 ? axes + 3 * c : a);
-                if (score[k] < least) least = score[k];
-                if (score[k] <= inside_tol) { inside = k; break; } /* the first inside wins */
+                score[r] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
+                                       c >= 0 ? axes + 3 * c : a, free);
+                if (score[r] < least) least = score[r];
+                if (score[r] <= inside_tol) { inside = r; break; } /* the first inside wins */
             }
             int pick = inside;
             if (pick < 0) {
-                pick = 0;
-                while (pick < m - 1 && !(score[pick] <= least + tol)) pick++;
+                int k = 0;
+                while (k < m - 1 && !(score[rank[k]] <= least + tol)) k++;
+                pick = rank[k];
             }
             double t[4], cand[4], back[4];
             tf_axis_angle(a, phi[pick], t);
@@ -567,6 +604,10 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                 qset(rot + k * 4, moved);
             }
         }
+    }
+    if (memory && frames > 0) {
+        const double *last = rotations + (size_t)(frames - 1) * NJ * 4;
+        for (int n = 0; n < n_joints; n++) qset(memory + joints[n] * 4, last + joints[n] * 4);
     }
 }
 

@@ -135,8 +135,21 @@ class JointLimits:
             inside[..., joints] = ok1 | ok2
         return inside
 
-    def apply(self, rotations: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Clamp (..., 34, 4) local rotations into their boxes (spec 3.12 steps 1-5)."""
+    def apply(
+        self,
+        rotations: np.ndarray,
+        out: np.ndarray | None = None,
+        *,
+        memory: np.ndarray | None = None,
+        locked: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Clamp (..., 34, 4) local rotations (frames in time order) into their boxes (spec
+        3.12 steps 1-5), turning them about their bones first (``twist_limits``).
+
+        memory (34, 4), in and out: the turned rotations of the frame before the first (NaN:
+        none), replaced by those of the last, so a live caller keeps the choice of one
+        frame to the next. locked (34,) bool: joints whose twist is measured.
+        """
         rotations = np.asarray(rotations, dtype=float)
         if out is None:
             out = rotations.copy()
@@ -146,7 +159,8 @@ class JointLimits:
             from rinions.motion.twist_limits import TwistFirst
 
             flat = out.reshape(-1, JOINT_COUNT, 4)
-            TwistFirst(self.low, self.high, self.enabled, JOINT_EULER_ORDERS).apply(flat)
+            rules = TwistFirst(self.low, self.high, self.enabled, JOINT_EULER_ORDERS)
+            rules.apply(flat, memory, locked)
             out[...] = flat.reshape(out.shape)
         rotations = out.copy()
         for order, joints in ORDER_GROUPS:
@@ -154,9 +168,11 @@ class JointLimits:
             if joints.size == 0:
                 continue
             q = rotations[..., joints, :]
-            e1, e2 = quat.to_euler_pair(q, order)
             lo = _in_order(self.low[joints], order)
             hi = _in_order(self.high[joints], order)
+            # each angle at its turn nearest the box's middle, as ``_within`` measures it: a
+            # bound at 180 degrees is not clamped from -179 to the far end
+            e1, e2 = (_near_middle(e, lo, hi) for e in quat.to_euler_pair(q, order))
             c1 = np.clip(e1, lo, hi)
             c2 = np.clip(e2, lo, hi)
             keep = np.all(np.abs(c1 - e1) <= KEEP_TOL, axis=-1)
@@ -172,14 +188,19 @@ class JointLimits:
         return out
 
 
+def _near_middle(angles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Each angle at its turn (2 pi multiple) nearest the middle of [lo, hi]."""
+    middle = 0.5 * (lo + hi)
+    return angles - 2.0 * np.pi * np.round((angles - middle) / (2.0 * np.pi))
+
+
 def _within(angles: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float) -> np.ndarray:
     """Angles inside [lo, hi] up to tol, as angles: -180 and +180 degrees are one angle.
 
     Each angle is taken at its turn nearest the box's middle, so a rotation clamped onto a
     bound at 180 degrees is inside even when its decomposition comes back as -180.
     """
-    middle = 0.5 * (lo + hi)
-    turned = angles - 2.0 * np.pi * np.round((angles - middle) / (2.0 * np.pi))
+    turned = _near_middle(angles, lo, hi)
     return (turned >= lo - tol) & (turned <= hi + tol)
 
 

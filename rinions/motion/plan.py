@@ -229,3 +229,14 @@ def _make_level(rows: list[tuple], rest: np.ndarray) -> Level:
     return Level(
         joints, anc, origin, aim, rest_aim, kind, share, sa, sb, rest_frame, hinge_v, hinge_h
     )
+
+
+def twist_locked(plan: Plan) -> np.ndarray:
+    """(34,) bool: joints whose twist the positions measure (a left/right pair of their own,
+    the full share), which the limits must not turn about their bones: turning them would
+    move the pair's bones (a chest with measured collars, a torso with the shoulders)."""
+    locked = np.zeros(JOINT_COUNT, dtype=bool)
+    for lv in plan.levels:
+        full = (lv.kind == _LATERAL) & (lv.share >= 1.0) & (lv.joints != _L["mPelvis"])
+        locked[lv.joints[full]] = True
+    return locked

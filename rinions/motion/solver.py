@@ -59,6 +59,7 @@ from rinions.motion.plan import (
     Level,
     Plan,
     build_plan,
+    twist_locked,
 )
 from rinions.motion.root_form import original_pelvis, root_relative_rotations
 
@@ -150,6 +151,8 @@ class Solver:
         self._plans = {False: build_plan(self.joint_set, False)}
         with contextlib.suppress(ConfigError):  # sets without shoulders/neck: no upper body
             self._plans[True] = build_plan(self.joint_set, True)
+        self._locked = {k: twist_locked(p) for k, p in self._plans.items()}
+        self._limit_memory = np.full((JOINT_COUNT, 4), np.nan)  # the limits' last turns
         self.reset()
 
     @property
@@ -163,6 +166,7 @@ class Solver:
         self.origin: np.ndarray | None = None
         self._last_pelvis: np.ndarray | None = None
         self._steps.reset()
+        self._limit_memory.fill(np.nan)
         self.fresh = np.zeros(JOINT_COUNT, dtype=bool)
         for f in self.position_filters + self.rotation_filters:
             f.reset()
@@ -201,7 +205,7 @@ class Solver:
         for f in self.rotation_filters:
             f.apply(rot, ok, t)
         if self.limits is not None:
-            self.limits.apply(rot, out=rot)
+            self._limit(rot, upper, self._limit_memory)
         out.rotations[...] = rot
         self._write_positions(out, pos, pelvis, valid, upper, ok[_L["mPelvis"]])
         out.flags[...] = self._flag_template(plan, state)
@@ -264,7 +268,7 @@ class Solver:
                 for flt in self.rotation_filters:
                     flt.apply(rot[i], ok[i], t[i])
         if self.limits is not None:
-            self.limits.apply(rot, out=rot)
+            self._limit(rot, plan.upper, None)  # frame after frame, from a fresh start
         root = np.zeros((f, 3)) if plan.upper else self._batch_root(pelvis, ok[:, _L["mPelvis"]])
         state = int(Flag.TRACKING) | (int(Flag.PROFILE_UPPER) if plan.upper else 0)
         flags = np.tile(self._flag_template(plan, state), (f, 1))
@@ -272,6 +276,13 @@ class Solver:
         return rot, root, flags
 
     # ---------------------------------------------------------------- helpers
+    def _limit(self, rot: np.ndarray, upper: bool, memory: np.ndarray | None) -> None:
+        """The joint limits in place, with the previous turns and the measured twists."""
+        if isinstance(self.limits, JointLimits):
+            self.limits.apply(rot, out=rot, memory=memory, locked=self._locked[upper])
+        else:  # a caller's own limits object
+            self.limits.apply(rot, out=rot)  # type: ignore[union-attr]
+
     def _root_rotations(self, plan: Plan, pos, valid, orient=None, orient_ok=None):
         """The original's root-relative form (numpy in both engines: it has no C kernel)."""
         world, _ = solve_world(plan, pos, valid, orient, orient_ok)

@@ -409,6 +409,8 @@ class NativeLimits(JointLimits):
         tables = tables + twist_tables
         for name, value in (("_ffi", ffi), ("_lib", lib), ("_tables", tables), ("_args", args),
                             ("_out_ptr", _Pointer(ffi, "double[]")),
+                            ("_memory_ptr", _Pointer(ffi, "double[]")),
+                            ("_locked_ptr", _Pointer(ffi, "uint8_t[]")),
                             ("_twist_args", twist_args)):  # fmt: skip
             object.__setattr__(self, name, value)
 
@@ -417,7 +419,14 @@ class NativeLimits(JointLimits):
         """The C twin of a Python ``JointLimits`` (the same boxes)."""
         return cls(other.low, other.high, other.enabled, other.twist_first)
 
-    def apply(self, rotations: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def apply(
+        self,
+        rotations: np.ndarray,
+        out: np.ndarray | None = None,
+        *,
+        memory: np.ndarray | None = None,
+        locked: np.ndarray | None = None,
+    ) -> np.ndarray:
         rotations = np.asarray(rotations, dtype=float)
         if out is None:
             out = rotations.copy()
@@ -428,8 +437,13 @@ class NativeLimits(JointLimits):
         # One frame (the live path) reuses its pointer; a recording is not kept alive.
         ptr = self._out_ptr(data) if frames == 1 else self._ffi.from_buffer("double[]", data)
         if self.twist_first:
-            tols = (twist.TOL, twist.INSIDE)
-            self._lib.rn_twist_limits(frames, ptr, *self._args, *self._twist_args, *tols)
+            ffi = self._ffi
+            extra = (
+                twist.TOL, twist.INSIDE,
+                ffi.NULL if memory is None else self._memory_ptr(memory),
+                ffi.NULL if locked is None else self._locked_ptr(locked),
+            )  # fmt: skip
+            self._lib.rn_twist_limits(frames, ptr, *self._args, *self._twist_args, *extra)
         self._lib.rn_limit_rotations(frames, ptr, *self._args, KEEP_TOL)
         if data is not out:
             out[...] = data

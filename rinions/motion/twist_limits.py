@@ -4,12 +4,18 @@ A rotation splits into swing (where the bone points) and twist (about the bone).
 only measure the swing, so a rotation outside its limit box is first turned about its bone
 (the children take the opposite turn, so no bone below moves); the box clamp (``limits``)
 only acts when no turn brings the joint inside, i.e. when the direction itself is out of
-reach. Candidate turns, first inside wins: none; the two turns that put a hinge child's bone
-into its hinge plane (knees, elbows: the hinge a pure flexion needs); the two that
-bring the first Euler angle (the one about the bone) into range; the pure swing; then
-5-degree steps by size. A candidate is inside when the joint is in its box and its primary
-child is in its box as given, as a pure swing or with its first angle in range; with
-none inside, the first within rounding of the least violation.
+reach. Candidate turns, in order: none; the two turns that put a hinge child's bone into
+its hinge plane (knees, elbows: the hinge a pure flexion needs); the two that bring the first
+Euler angle (the one about the bone) into range; the pure swing; then 5-degree steps by size.
+A candidate is inside when the joint is in its box and its primary child is in its box as
+given, as a pure swing or with its first angle in range.
+
+Temporal coherence: when the joint's previous frame is known (the frame before in a batch,
+``memory`` for the first), the candidates are taken in order of their distance from the turn
+that would keep the previous twist, so of several answers the one closest to the previous
+frame wins. The first inside is taken; with none inside, the first within rounding of the
+least violation. ``locked`` joints measure their twist (a chest whose collars are measured):
+they are not turned, and as a child they count only as given.
 
 Pure-Python reference; ``rn_twist_limits`` in csrc/motion/solver_core.c runs the same rules.
 """
@@ -28,6 +34,7 @@ TOL = 1e-9  #: radians of violation within which two candidates are equally good
 #: Radians of violation that still count as inside: the search stops there and the box
 #: clamp after it removes the rest (a hinge axis is not quite square to its rest bone).
 INSIDE = 1e-2
+DIST_SCALE = 1e9  #: candidates are ordered by distance in units of 1 / DIST_SCALE radians
 
 
 def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -94,6 +101,19 @@ def _euler_turns(q: np.ndarray, order: str, lo, hi, axis: np.ndarray) -> np.ndar
     return np.stack(out, axis=-1)
 
 
+def _pick(phi: np.ndarray, score: np.ndarray, keep: float | None) -> int:
+    """Index of the chosen candidate: first inside, else first within TOL of the least; with
+    keep (the turn that keeps the previous twist) the order is by distance from it."""
+    if keep is not None:
+        # distances in nanoradians: equal ones (+-45 degrees from 0) keep the list's order
+        dist = np.rint(np.abs(quat.wrap_angle(phi - keep)) * DIST_SCALE)
+        order = np.argsort(dist, kind="stable")
+        phi, score = phi[order], score[order]
+    inside = np.flatnonzero(score <= INSIDE)
+    k = int(inside[0]) if inside.size else int(np.argmax(score <= score.min() + TOL))
+    return k if keep is None else int(order[k])
+
+
 class TwistFirst:
     """Turns rotations (F, 34, 4) about their bones into the boxes of a ``JointLimits``."""
 
@@ -107,49 +127,74 @@ class TwistFirst:
         idx = ["xyz".index(c) for c in order]
         return order, self.low[j, idx], self.high[j, idx]
 
-    def _child_violation(self, qc: np.ndarray, c: int) -> np.ndarray:
-        """Child c in its box as given, as its pure swing or with its first angle clamped."""
+    def _child_violation(self, qc: np.ndarray, c: int, free: bool = True) -> np.ndarray:
+        """Child c in its box as given, or (free) as its pure swing or first angle clamped."""
         order, lo, hi = self._box(c)
+        given = violation(qc, order, lo, hi)
+        if not free:
+            return given
         turns = np.concatenate(
             (-_twist_angle(qc, AXES[c])[..., None], _euler_turns(qc, order, lo, hi, AXES[c])),
             axis=-1,
         )
         cand = quat.multiply(qc[..., None, :], quat.from_axis_angle(AXES[c], turns))
-        return np.minimum(violation(qc, order, lo, hi), violation(cand, order, lo, hi).min(-1))
+        return np.minimum(given, violation(cand, order, lo, hi).min(-1))
 
-    def apply(self, rot: np.ndarray) -> None:
-        """In place on (F, 34, 4)."""
+    def _score(self, q, qc, j, c, child, free, turn):
+        """Violation of j turned by ``turn`` (quaternions) plus its child's, counter-turned."""
+        order, lo, hi = self._box(j)
+        cand = quat.multiply(q, turn)
+        score = violation(cand, order, lo, hi)
+        if child:
+            score = score + self._child_violation(quat.multiply(quat.conjugate(turn), qc), c, free)
+        return cand, score
+
+    def apply(
+        self,
+        rot: np.ndarray,
+        memory: np.ndarray | None = None,
+        locked: np.ndarray | None = None,
+    ) -> None:
+        """In place on (F, 34, 4). memory (34, 4): in, the turned rotations of the frame
+        before (NaN: none); out, those of the last frame. locked (34,) bool."""
         for j in self.joints:
-            a, c = AXES[j], int(PRIMARY[j])
-            has_child = c >= 0 and bool(self.enabled[c])
+            if locked is not None and locked[j]:
+                continue
+            c = int(PRIMARY[j])
+            child = c >= 0 and bool(self.enabled[c])
+            free = not (locked is not None and locked[c])
             order, lo, hi = self._box(j)
             score0 = violation(rot[:, j], order, lo, hi)
-            if has_child:
-                score0 = score0 + self._child_violation(rot[:, c], c)
+            if child:
+                score0 = score0 + self._child_violation(rot[:, c], c, free)
             todo = np.flatnonzero(score0 > INSIDE)
-            if todo.size == 0:
-                continue
-            q = rot[todo, j]
-            cols = [np.zeros((todo.size, 1))]
-            if has_child and np.any(HINGE_AXES[c]):
-                cols.append(_hinge_turns(rot[todo, c], a, AXES[c], HINGE_AXES[c]))
-            cols.append(_euler_turns(q, order, lo, hi, a))
-            cols.append(-_twist_angle(q, a)[:, None])
-            cols.append(np.broadcast_to(self.grid, (todo.size, self.grid.size)))
-            phi = np.concatenate(cols, axis=1)  # (T, C)
-            turn = quat.from_axis_angle(a, phi)
-            cand = quat.multiply(q[:, None], turn)
-            score = violation(cand, order, lo, hi)
-            if has_child:
-                qc = quat.multiply(quat.conjugate(turn), rot[todo, c][:, None])
-                score = score + self._child_violation(qc, c)
-            # The first inside; with none, the first within TOL of the least violation: a turn
-            # that gains nothing leaves the rotation alone, and rounding never picks.
-            inside = score <= INSIDE
-            near = np.argmax(score <= score.min(axis=1, keepdims=True) + TOL, axis=1)
-            pick = np.where(inside.any(axis=1), np.argmax(inside, axis=1), near)
-            chosen = phi[np.arange(todo.size), pick]
-            rot[todo, j] = cand[np.arange(todo.size), pick]
-            back = quat.from_axis_angle(a, -chosen)
-            for k in np.flatnonzero((j == PARENTS) & self.enabled):
-                rot[todo, k] = quat.multiply(back, rot[todo, k])
+            if todo.size:
+                self._turn(rot, j, c, child, free, todo, memory)
+        if memory is not None and len(rot):
+            memory[self.joints] = rot[-1, self.joints]
+
+    def _turn(self, rot, j, c, child, free, todo, memory) -> None:
+        """Turn joint j of the frames ``todo`` (increasing), each after the frame before."""
+        a = AXES[j]
+        order, lo, hi = self._box(j)
+        q = rot[todo, j]
+        cols = [np.zeros((todo.size, 1))]
+        if child and np.any(HINGE_AXES[c]):
+            cols.append(_hinge_turns(rot[todo, c], a, AXES[c], HINGE_AXES[c]))
+        cols.append(_euler_turns(q, order, lo, hi, a))
+        cols.append(-_twist_angle(q, a)[:, None])
+        cols.append(np.broadcast_to(self.grid, (todo.size, self.grid.size)))
+        phi = np.concatenate(cols, axis=1)  # (T, C)
+        turn = quat.from_axis_angle(a, phi)
+        cand, score = self._score(q[:, None], rot[todo, c][:, None], j, c, child, free, turn)
+        chosen = np.zeros(todo.size)
+        for i, f in enumerate(todo.tolist()):
+            prev = rot[f - 1, j] if f > 0 else (None if memory is None else memory[j])
+            keep = None  # the turn that would keep the previous twist: the centre of the order
+            if prev is not None and np.all(np.isfinite(prev)):
+                keep = float(_twist_angle(quat.multiply(quat.conjugate(rot[f, j]), prev), a))
+            k = _pick(phi[i], score[i], keep)
+            chosen[i], rot[f, j] = phi[i, k], cand[i, k]
+        back = quat.from_axis_angle(a, -chosen)
+        for k in np.flatnonzero((j == PARENTS) & self.enabled):
+            rot[todo, k] = quat.multiply(back, rot[todo, k])
