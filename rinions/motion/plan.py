@@ -232,11 +232,19 @@ def _make_level(rows: list[tuple], rest: np.ndarray) -> Level:
 
 
 def twist_locked(plan: Plan) -> np.ndarray:
-    """(34,) bool: joints whose twist the positions measure (a left/right pair of their own,
-    the full share), which the limits must not turn about their bones: turning them would
-    move the pair's bones (a chest with measured collars, a torso with the shoulders)."""
+    """(34,) bool: joints the limits must not turn about their bones, because the turn would
+    move a measured bone. A turn counter-turns the children, which keeps every bone below
+    that starts on the turned bone's axis, but a child off the axis (the collars beside the
+    chest, the hips beside the pelvis) is carried round it, and with it the measured joints
+    of its branch (the collars, or the shoulders below them)."""
+    rotated = set(np.concatenate((plan.solved, plan.ends)).tolist())
     locked = np.zeros(JOINT_COUNT, dtype=bool)
-    for lv in plan.levels:
-        full = (lv.kind == _LATERAL) & (lv.share >= 1.0) & (lv.joints != _L["mPelvis"])
-        locked[lv.joints[full]] = True
+    parents = SL_SKELETON.parents
+    for j in range(JOINT_COUNT):
+        primary = PRIMARY_CHILD.get(SL_SKELETON.names[j])
+        for k in np.flatnonzero(parents == j):
+            if SL_SKELETON.names[k] == primary:
+                continue
+            if any(SL_SKELETON.is_ancestor(int(k), r) for r in rotated):
+                locked[j] = True
     return locked
