@@ -373,37 +373,40 @@ static double angle_between(const double *a, const double *b) {
 
 static double turned_angle(double e, double middle);
 
+/* The box clamp of one joint (spec 3.12 steps 1-5, angles at the turn nearest the middle). */
+static void clamp_joint(double *q, const int32_t *order, const double *low, const double *high,
+                        double keep_tol) {
+    double e1[3], e2[3], c1[3], c2[3];
+    euler_pair(q, order, e1, e2);
+    int keep1 = 1, keep2 = 1;
+    for (int n = 0; n < 3; n++) {
+        double lo = low[order[n]], hi = high[order[n]];
+        /* at the turn nearest the box's middle (limits._near_middle) */
+        e1[n] = turned_angle(e1[n], 0.5 * (lo + hi));
+        e2[n] = turned_angle(e2[n], 0.5 * (lo + hi));
+        c1[n] = clampd(e1[n], lo, hi);
+        c2[n] = clampd(e2[n], lo, hi);
+        if (fabs(c1[n] - e1[n]) > keep_tol) keep1 = 0;
+        if (fabs(c2[n] - e2[n]) > keep_tol) keep2 = 0;
+    }
+    if (keep1 || keep2) return;
+    double q1[4], q2[4];
+    from_euler(c1, order, q1);
+    from_euler(c2, order, q2);
+    double *best = angle_between(q2, q) < angle_between(q1, q) ? q2 : q1;
+    double s = best[0] * q[0] + best[1] * q[1] + best[2] * q[2] + best[3] * q[3];
+    double sign = s < 0 ? -1.0 : 1.0;
+    for (int n = 0; n < 4; n++) q[n] = sign * best[n];
+}
+
 void rn_limit_rotations(int frames, double *rotations,
                         const uint8_t *enabled, const int32_t *orders,
                         const double *low, const double *high, double keep_tol) {
-    for (int f = 0; f < frames; f++) {
-        for (int j = 0; j < NJ; j++) {
-            if (!enabled[j]) continue;
-            const int32_t *order = orders + 3 * j;
-            double *q = rotations + ((size_t)f * NJ + j) * 4;
-            double e1[3], e2[3], c1[3], c2[3];
-            euler_pair(q, order, e1, e2);
-            int keep1 = 1, keep2 = 1;
-            for (int n = 0; n < 3; n++) {
-                double lo = low[3 * j + order[n]], hi = high[3 * j + order[n]];
-                /* at the turn nearest the box's middle (limits._near_middle) */
-                e1[n] = turned_angle(e1[n], 0.5 * (lo + hi));
-                e2[n] = turned_angle(e2[n], 0.5 * (lo + hi));
-                c1[n] = clampd(e1[n], lo, hi);
-                c2[n] = clampd(e2[n], lo, hi);
-                if (fabs(c1[n] - e1[n]) > keep_tol) keep1 = 0;
-                if (fabs(c2[n] - e2[n]) > keep_tol) keep2 = 0;
-            }
-            if (keep1 || keep2) continue;
-            double q1[4], q2[4];
-            from_euler(c1, order, q1);
-            from_euler(c2, order, q2);
-            double *best = angle_between(q2, q) < angle_between(q1, q) ? q2 : q1;
-            double s = best[0] * q[0] + best[1] * q[1] + best[2] * q[2] + best[3] * q[3];
-            double sign = s < 0 ? -1.0 : 1.0;
-            for (int n = 0; n < 4; n++) q[n] = sign * best[n];
-        }
-    }
+    for (int f = 0; f < frames; f++)
+        for (int j = 0; j < NJ; j++)
+            if (enabled[j])
+                clamp_joint(rotations + ((size_t)f * NJ + j) * 4, orders + 3 * j, low + 3 * j,
+                            high + 3 * j, keep_tol);
 }
 
 /* ------------------------------------------------------------------ twist first */
@@ -458,9 +461,9 @@ static void turned(const double *q, const double *axis, double phi, double *out)
 }
 
 static double child_violation(const double *qc, const int32_t *order, const double *lo,
-                              const double *hi, const double *axis, int free) {
+                              const double *hi, const double *axis, int free, double given) {
     double turns[3], cand[4];
-    double best = box_violation(qc, order, lo, hi);
+    double best = isnan(given) ? box_violation(qc, order, lo, hi) : given;
     if (!free) return best; /* a locked child counts as given */
     turns[0] = -twist_angle(qc, axis);
     euler_turns(qc, order, lo, hi, axis, turns + 1);
@@ -498,7 +501,7 @@ static double twist_score(const double *rot, int j, int c, const double *phi_q,
         double inv[4], qc[4];
         qconj(phi_q, inv);
         qmul(inv, rot + c * 4, qc);
-        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c, free);
+        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c, free, NAN);
     }
     return score;
 }
@@ -512,10 +515,14 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                      int n_joints, const int32_t *joints, const double *axes,
                      const int32_t *primary, const double *hinge, const int32_t *parents,
                      int n_grid, const double *grid, double tol, double inside_tol,
-                     double *memory, const uint8_t *locked) {
+                     double *memory, const uint8_t *locked, double keep_tol) {
+    double turned[NJ * 4]; /* the frame before as turned, before its clamp */
     for (int f = 0; f < frames; f++) {
         double *rot = rotations + (size_t)f * NJ * 4;
-        const double *before = f > 0 ? rot - NJ * 4 : memory; /* the frame before, or NULL */
+        const double *before = f > 0 ? turned : memory; /* the frame before, or NULL */
+        /* each joint's violation as it stands, once (NaN: not known or changed since) */
+        double viol[NJ];
+        for (int k = 0; k < NJ; k++) viol[k] = NAN;
         for (int n = 0; n < n_joints; n++) {
             int j = joints[n], c = primary[j];
             if (locked && locked[j]) continue;
@@ -534,12 +541,13 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             double *q = rot + j * 4;
             /* The skip test of the reference, cheapest terms first: the child's turned
              * candidates are only needed when the child as given is not inside. */
-            double score0 = box_violation(q, orders + 3 * j, lo_j, hi_j);
+            if (isnan(viol[j])) viol[j] = box_violation(q, orders + 3 * j, lo_j, hi_j);
+            double score0 = viol[j];
             if (score0 <= inside_tol && c >= 0) {
-                double given = box_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c);
-                if (score0 + given > inside_tol)
+                if (isnan(viol[c])) viol[c] = box_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c);
+                if (score0 + viol[c] > inside_tol)
                     score0 += child_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c,
-                                              axes + 3 * c, free);
+                                              axes + 3 * c, free, viol[c]);
             }
             if (!(score0 > inside_tol)) continue;
             double phi[TWIST_MAX_CANDIDATES], score[TWIST_MAX_CANDIDATES];
@@ -596,19 +604,24 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             tf_axis_angle(a, phi[pick], t);
             qmul(q, t, cand);
             qset(q, cand);
+            viol[j] = NAN;
             tf_axis_angle(a, -phi[pick], back);
             for (int k = 0; k < NJ; k++) {
                 if (parents[k] != j || !enabled[k]) continue;
                 double moved[4];
                 qmul(back, rot + k * 4, moved);
                 qset(rot + k * 4, moved);
+                viol[k] = NAN;
             }
         }
+        memcpy(turned, rot, sizeof turned);
+        /* then the box clamp (limits.apply); a joint known to be inside is kept as it is */
+        for (int j = 0; j < NJ; j++)
+            if (enabled[j] && !(viol[j] == 0.0))
+                clamp_joint(rot + j * 4, orders + 3 * j, low + 3 * j, high + 3 * j, keep_tol);
     }
-    if (memory && frames > 0) {
-        const double *last = rotations + (size_t)(frames - 1) * NJ * 4;
-        for (int n = 0; n < n_joints; n++) qset(memory + joints[n] * 4, last + joints[n] * 4);
-    }
+    if (memory && frames > 0)
+        for (int n = 0; n < n_joints; n++) qset(memory + joints[n] * 4, turned + joints[n] * 4);
 }
 
 /* ------------------------------------------------------------------------ One Euro */

@@ -42,13 +42,14 @@ void rn_limit_rotations(int frames, double *rotations,
  * hinge (34, 3) hinge axes (0: none), parents (34), grid (n_grid) turns in radians;
  * tol: equally good candidates, inside_tol: violation that counts as inside; memory (34, 4)
  * or NULL: in, the turned rotations of the frame before the first (NaN: none), out, the
- * last frame's; locked (34) or NULL: joints whose twist is measured (not turned). */
+ * last frame's; locked (34) or NULL: joints whose twist is measured (not turned). Each
+ * frame then gets the box clamp of rn_limit_rotations (keep_tol), so the pair is one call. */
 void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                      const int32_t *orders, const double *low, const double *high,
                      int n_joints, const int32_t *joints, const double *axes,
                      const int32_t *primary, const double *hinge, const int32_t *parents,
                      int n_grid, const double *grid, double tol, double inside_tol,
-                     double *memory, const uint8_t *locked);
+                     double *memory, const uint8_t *locked, double keep_tol);
 
 /* One Euro filter (rinions.motion.filters.OneEuro, least-squares speed form) over `frames`
  * frames of (34, 3) positions in place. valid (F, 34); times (F). State kept by the caller:

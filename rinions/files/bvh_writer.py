@@ -282,4 +282,3 @@ class BvhRecorder:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-

@@ -53,14 +53,21 @@ def pose_errors(
     noise: float = 0.0,
     rng: np.random.Generator | None = None,
     drop: tuple[int, int] | None = None,
+    glitch: tuple[int, int, int] | None = None,
     fps: float = 30.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each pose held ``hold`` frames through ``solve_batch``: errors (P, hold, K) degrees
     and solved viewer-bone directions (P, hold, K, 3). drop=(frame, sdk index) zeroes the
-    confidence of one SDK joint in that frame of every held pose."""
+    confidence of one SDK joint in that frame of every held pose; glitch=(frame, SL joint a,
+    SL joint b) doubles the bone a -> b there instead (what the bone-length check drops)."""
     js = solver.joint_set  # type: ignore[attr-defined]
     truth, _ = SL_SKELETON.forward_kinematics(local, root)
-    sdk = np.repeat(js.from_sl(truth, solver.mirror), hold, axis=0)  # type: ignore[attr-defined]
+    seen = np.repeat(truth, hold, axis=0)
+    if glitch is not None:
+        frame, start, end = glitch
+        at = seen.reshape(len(local), hold, -1, 3)[:, frame]
+        at[:, end] = at[:, start] + 2.0 * (at[:, end] - at[:, start])
+    sdk = js.from_sl(seen, solver.mirror)  # type: ignore[attr-defined]
     if noise:
         rng = rng or np.random.default_rng(0)
         sdk = sdk + rng.normal(0.0, noise / js.scale, sdk.shape)
@@ -80,3 +87,36 @@ def summary(errors: np.ndarray) -> tuple[float, float, float]:
     """(mean, p95, max) in degrees."""
     e = np.asarray(errors).ravel()
     return float(e.mean()), float(np.percentile(e, 95)), float(e.max())
+
+
+def dropout_steps(
+    solver: object,
+    local: np.ndarray,
+    root: np.ndarray,
+    *,
+    hold: int = 6,
+    frame: int = 3,
+    learned: int = 0,
+) -> dict[str, float]:
+    """Largest bone change (degrees) in the frame where one joint drops out, per SDK joint:
+    by its confidence (every joint), or by an implausible bone length (the ends of the
+    checked limbs, their bone doubled). Poses before ``learned`` (while the bone lengths are still
+    learned) are left out."""
+    from rinions.motion.filters import CHECKED_BONES
+
+    js = solver.joint_set  # type: ignore[attr-defined]
+    _, base = pose_errors(solver, local, root, hold=hold)
+    checked = {b: a for a, b, _ in CHECKED_BONES}
+    out: dict[str, float] = {}
+    for k, name in enumerate(js.names):
+        cases: list[dict] = [dict(drop=(frame, k))]
+        target = js.target(k, solver.mirror)  # type: ignore[attr-defined]
+        if target in checked:
+            cases.append(dict(glitch=(frame, JOINT[checked[target]], JOINT[target])))
+        worst = 0.0
+        for case in cases:
+            _, dirs = pose_errors(solver, local, root, hold=hold, **case)
+            cos = np.sum(dirs[learned:, frame] * base[learned:, frame], axis=-1)
+            worst = max(worst, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()))
+        out[name] = worst
+    return out

@@ -443,8 +443,11 @@ class NativeLimits(JointLimits):
                 ffi.NULL if memory is None else self._memory_ptr(memory),
                 ffi.NULL if locked is None else self._locked_ptr(locked),
             )  # fmt: skip
-            self._lib.rn_twist_limits(frames, ptr, *self._args, *self._twist_args, *extra)
-        self._lib.rn_limit_rotations(frames, ptr, *self._args, KEEP_TOL)
+            self._lib.rn_twist_limits(
+                frames, ptr, *self._args, *self._twist_args, *extra, KEEP_TOL
+            )  # the clamp included
+        else:
+            self._lib.rn_limit_rotations(frames, ptr, *self._args, KEEP_TOL)
         if data is not out:
             out[...] = data
         return out
