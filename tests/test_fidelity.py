@@ -1,7 +1,7 @@
 """Issue 12: the default chain (filter none) keeps correct poses drawn across the limit boxes.
 
 Independent ground truth (``rinions.motion.fidelity``): SL default skeleton, forward
-kinematics, poses uniform in the spec 3.12 boxes, NiTE2 / Kinect v1 sensor positions, each
+kinematics, poses uniform in the spec 3.12 boxes, NiTE2 / Kinect v1 / SL-frame positions, each
 bone between the viewer joints scored by direction, both engines, value by value.
 """
 
@@ -24,7 +24,7 @@ def _solver(name: str, engine: str) -> Solver:
 
 
 @pytest.mark.parametrize("engine", ENGINES)
-@pytest.mark.parametrize("name", ["nite2", "kinect_v1"])
+@pytest.mark.parametrize("name", ["nite2", "kinect_v1", "generic"])
 @pytest.mark.parametrize("elbows", ["free", "hinge"])
 def test_default_chain_keeps_poses_uniform_in_the_boxes(
     name: str, elbows: str, engine: str

@@ -120,3 +120,47 @@ def dropout_steps(
             worst = max(worst, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()))
         out[name] = worst
     return out
+
+
+def clip_dropout_steps(
+    solver: object,
+    kind: str = "waving",
+    *,
+    seconds: float = 6.0,
+    every: int = 15,
+    start: int = 75,
+    fps: float = 30.0,
+) -> dict[str, float]:
+    """``dropout_steps`` on a moving clip: each SDK joint drops out (confidence, and for the
+    checked limbs a doubled bone) every ``every`` frames from ``start`` (after the bone
+    lengths are learned); the largest change against the clip without dropouts, degrees."""
+    from rinions.motion.filters import CHECKED_BONES
+
+    js = solver.joint_set  # type: ignore[attr-defined]
+    mirror = solver.mirror  # type: ignore[attr-defined]
+    local, root = gt.procedural_motion(kind, np.arange(0.0, seconds, 1.0 / fps))
+    truth, _ = SL_SKELETON.forward_kinematics(local, root)
+    bones = viewer_bones(js.measured_mask())
+    frames = np.arange(start, len(local), every)
+
+    def directions(seen: np.ndarray, conf: np.ndarray) -> np.ndarray:
+        rot, _, _ = solver.solve_batch(js.from_sl(seen, mirror), conf, fps=fps)  # type: ignore[attr-defined]
+        return gt.bone_directions(SL_SKELETON.forward_kinematics(rot, root)[0], bones)[frames]
+
+    ones = np.ones((len(local), len(js)))
+    base = directions(truth, ones)
+    checked = {b: a for a, b, _ in CHECKED_BONES}
+    out: dict[str, float] = {}
+    for k, name in enumerate(js.names):
+        conf = ones.copy()
+        conf[frames, k] = 0.0
+        runs = [directions(truth, conf)]
+        target = js.target(k, mirror)
+        if target in checked:
+            seen = truth.copy()
+            a, b = JOINT[checked[target]], JOINT[target]
+            seen[frames, b] = seen[frames, a] + 2.0 * (seen[frames, b] - seen[frames, a])
+            runs.append(directions(seen, ones))
+        cos = np.stack([np.sum(r * base, axis=-1) for r in runs])
+        out[name] = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max())
+    return out
