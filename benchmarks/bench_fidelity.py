@@ -6,8 +6,9 @@ Run: ``python benchmarks/bench_fidelity.py [--quick]``. Prints:
   boxes, free and hinge elbows, NiTE2 / Kinect v1 / SL-frame input, twist-first limits
   against the plain box clamp;
 * 1.5 cm noise, each pose held 30 frames, full default chain: the largest frame-to-frame
-  bone step and the error in the settled frames 10-29;
-* single-frame dropouts of each SDK joint: the largest bone change in that frame;
+  bone step, how many poses step over 20 degrees, the error in the settled frames 10-29;
+* single-frame dropouts of each SDK joint (by confidence, or a doubled bone that the bone-length
+  check drops) on held poses and moving clips: the largest bone change in that frame;
 * solve_batch speed with the default chain, twist-first against the plain clamp, one run.
 """
 
@@ -46,30 +47,31 @@ def noise_free(n: int) -> None:
 
 def held_noise(n: int) -> None:
     print(f"\n== 1.5 cm noise, {n} poses held 30 frames, full default chain ==")
-    print(f"{'input':10s} | {'max step 10-29':>14s} {'settled mean':>12s} {'p95':>6s}")
+    print(f"{'input':10s} | {'max step 10-29':>14s} {'poses > 20':>10s} {'settled mean':>12s}"
+          f" {'p95':>6s}")  # fmt: skip
     for name in SETS:
         s = Solver(name)
         local, root = fidelity.uniform_poses(s, n, np.random.default_rng(4), elbows="hinge")
         err, dirs = fidelity.pose_errors(s, local, root, hold=30, noise=0.015,
                                          rng=np.random.default_rng(5))  # fmt: skip
         cos = np.sum(dirs[:, 11:30] * dirs[:, 10:29], axis=-1)
-        step = np.degrees(np.arccos(np.clip(cos, -1, 1))).max()
+        step = np.degrees(np.arccos(np.clip(cos, -1, 1))).max(axis=(1, 2))
         m, p, _ = fidelity.summary(err[:, 10:30])
-        print(f"{name:10s} | {step:14.2f} {m:12.3f} {p:6.3f}")
+        print(f"{name:10s} | {step.max():14.2f} {int(np.sum(step > 20)):10d} {m:12.3f} {p:6.3f}")
 
 
 def dropouts(n: int) -> None:
-    print(f"\n== Single-frame dropout of each SDK joint, {n} poses held 6 frames ==")
+    print("\n== Single-frame dropout of each SDK joint (confidence 0, or for the checked limbs"
+          " a doubled bone): largest bone change in that frame, degrees ==")  # fmt: skip
+    print(f"{'input':10s} | {f'{n} held poses':>14s} {'waving':>8s} {'walking':>8s} | worst joint")
     for name in SETS:
-        s = Solver(name, filters=build_filters("none"))
+        s = Solver(name)
         local, root = fidelity.uniform_poses(s, n, np.random.default_rng(6), elbows="hinge")
-        base, dirs0 = fidelity.pose_errors(s, local, root, hold=6)
-        worst = 0.0
-        for k in range(len(s.joint_set)):
-            _, dirs = fidelity.pose_errors(s, local, root, hold=6, drop=(3, k))
-            cos = np.sum(dirs[:, 3] * dirs0[:, 3], axis=-1)
-            worst = max(worst, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max()))
-        print(f"{name:10s} largest bone change in the dropped frame: {worst:.2f} degrees")
+        held = fidelity.dropout_steps(s, local, root, learned=12)
+        clips = {k: fidelity.clip_dropout_steps(s, k) for k in ("waving", "walking")}
+        worst = max(clips["waving"], key=clips["waving"].get)
+        print(f"{name:10s} | {max(held.values()):14.2f} {max(clips['waving'].values()):8.2f}"
+              f" {max(clips['walking'].values()):8.2f} | {worst}")  # fmt: skip
 
 
 def _fps(solver: Solver, sdk: np.ndarray) -> float:
@@ -106,7 +108,7 @@ def main() -> None:
     n = 100 if args.quick else 300
     noise_free(n)
     held_noise(n)
-    dropouts(30 if args.quick else 100)
+    dropouts(30 if args.quick else 60)
     speed(1000 if args.quick else 3000)
 
 

@@ -464,12 +464,13 @@ static double child_violation(const double *qc, const int32_t *order, const doub
                               const double *hi, const double *axis, int free, double given) {
     double turns[3], cand[4];
     double best = isnan(given) ? box_violation(qc, order, lo, hi) : given;
-    if (!free) return best; /* a locked child counts as given */
+    if (!free || best == 0.0) return best; /* a locked child counts as given */
     turns[0] = -twist_angle(qc, axis);
     euler_turns(qc, order, lo, hi, axis, turns + 1);
     for (int n = 0; n < 3; n++) {
         turned(qc, axis, turns[n], cand);
         best = fmin(best, box_violation(cand, order, lo, hi));
+        if (best == 0.0) break; /* nothing is below 0 */
     }
     return best;
 }
@@ -495,8 +496,11 @@ static void hinge_turns(const double *qc, const double *a, const double *ac, con
 static double twist_score(const double *rot, int j, int c, const double *phi_q,
                           const double *cand, const int32_t *orders, const double *lo_j,
                           const double *hi_j, const double *lo_c, const double *hi_c,
-                          const double *axis_c, int free) {
+                          const double *axis_c, int free, double bound) {
     double score = box_violation(cand, orders + 3 * j, lo_j, hi_j);
+    /* Above the bound (the least so far plus tol) the candidate can be neither inside nor
+     * chosen, whatever its child adds: its own part stands for its score. */
+    if (score > bound) return score;
     if (c >= 0) {
         double inv[4], qc[4];
         qconj(phi_q, inv);
@@ -590,7 +594,8 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                 tf_axis_angle(a, phi[r], t);
                 qmul(q, t, cand);
                 score[r] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
-                                       c >= 0 ? axes + 3 * c : a, free);
+                                       c >= 0 ? axes + 3 * c : a, free,
+                                       fmax(least + tol, inside_tol));
                 if (score[r] < least) least = score[r];
                 if (score[r] <= inside_tol) { inside = r; break; } /* the first inside wins */
             }
