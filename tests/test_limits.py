@@ -170,7 +170,8 @@ def test_knee_box_forces_a_pure_hinge() -> None:
 
 
 def test_the_nearer_of_the_two_clamped_solutions_is_chosen() -> None:
-    """Spec 3.12 step 5, by the true rotation angle (the original used 2acos(w), 9.2.4)."""
+    """Spec 3.12 step 5, by the true rotation angle (the original used 2acos(w), 9.2.4); the
+    clamps that pass an angle's excess on near gimbal lock can only come nearer still."""
     elbow = JOINT["mElbowLeft"]
     order = JOINT_EULER_ORDERS[elbow]
     q = _random_rotations(300, 3)
@@ -188,8 +189,9 @@ def test_the_nearer_of_the_two_clamped_solutions_is_chosen() -> None:
     d1 = quat.angle_between(c1, q[:, elbow])
     d2 = quat.angle_between(c2, q[:, elbow])
     achieved = quat.angle_between(out, q[:, elbow])
-    np.testing.assert_allclose(achieved, np.minimum(d1, d2), atol=1e-9)
+    assert np.all(achieved <= np.minimum(d1, d2) + 1e-9)
     assert np.any(d2 < d1 - 1e-3) and np.any(d1 < d2 - 1e-3)  # both branches exercised
+    assert CLAMP_ONLY.contains(CLAMP_ONLY.apply(q))[:, elbow].all()
 
 
 @settings(max_examples=50, deadline=None)

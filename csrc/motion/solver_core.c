@@ -390,10 +390,30 @@ static void clamp_joint(double *q, const int32_t *order, const double *low, cons
         if (fabs(c2[n] - e2[n]) > keep_tol) keep2 = 0;
     }
     if (keep1 || keep2) return;
-    double q1[4], q2[4];
-    from_euler(c1, order, q1);
-    from_euler(c2, order, q2);
-    double *best = angle_between(q2, q) < angle_between(q1, q) ? q2 : q1;
+    /* limits._clamped: both clamped solutions, then each with the clamp of its first or
+     * third angle passed on to the other as far as they turn about one axis */
+    double cand[6][3], e[2][3], *c[2] = {c1, c2};
+    int i0 = order[0], j0 = order[1];
+    double parity = ((j0 - i0 + 3) % 3 == 1) ? 1.0 : -1.0;
+    for (int n = 0; n < 3; n++) {
+        e[0][n] = e1[n]; e[1][n] = e2[n];
+        cand[0][n] = c1[n]; cand[1][n] = c2[n];
+    }
+    for (int t = 0; t < 2; t++) {
+        double g = -parity * sin(c[t][1]);
+        double third = clampd(e[t][2] + g * (e[t][0] - c[t][0]), low[order[2]], high[order[2]]);
+        double first = clampd(e[t][0] + g * (e[t][2] - c[t][2]), low[order[0]], high[order[0]]);
+        double *a = cand[2 + 2 * t], *b = cand[3 + 2 * t];
+        a[0] = c[t][0]; a[1] = c[t][1]; a[2] = third;
+        b[0] = first; b[1] = c[t][1]; b[2] = c[t][2];
+    }
+    double best[4], least = INFINITY;
+    for (int t = 0; t < 6; t++) {
+        double qc[4];
+        from_euler(cand[t], order, qc);
+        double d = angle_between(qc, q);
+        if (d < least) { least = d; qset(best, qc); } /* the first nearest */
+    }
     double s = best[0] * q[0] + best[1] * q[1] + best[2] * q[2] + best[3] * q[3];
     double sign = s < 0 ? -1.0 : 1.0;
     for (int n = 0; n < 4; n++) q[n] = sign * best[n];

@@ -179,13 +179,30 @@ class JointLimits:
             keep |= np.all(np.abs(c2 - e2) <= KEEP_TOL, axis=-1)
             if np.all(keep):
                 continue
-            q1 = quat.from_euler(c1, order)
-            q2 = quat.from_euler(c2, order)
-            pick2 = quat.angle_between(q2, q) < quat.angle_between(q1, q)
-            best = np.where(pick2[..., None], q2, q1)
+            cands = np.stack([quat.from_euler(c, order) for c in _clamped(e1, e2, lo, hi, order)])
+            pick = np.argmin(quat.angle_between(cands, q), axis=0)  # the first nearest
+            best = np.take_along_axis(cands, pick[None, ..., None], axis=0)[0]
             best = quat.align_signs(best, q)
             out[..., joints, :] = np.where(keep[..., None], q, best)
         return out
+
+
+def _clamped(e1, e2, lo, hi, order: str) -> list[np.ndarray]:
+    """Clamped Euler triples to choose from: each solution clamped (spec 3.12), then each
+    with the clamp of its first or third angle passed on to the other, as much as they turn
+    about one axis (all of it at gimbal lock, where the middle angle is +-90 degrees): near
+    the lock clamping one alone turns the bone far, although a rotation in the box with
+    almost the same direction is there."""
+    i, j, _ = ("xyz".index(c) for c in order)
+    parity = 1.0 if (j - i) % 3 == 1 else -1.0
+    out = [np.clip(e1, lo, hi), np.clip(e2, lo, hi)]
+    for e, c in ((e1, out[0]), (e2, out[1])):
+        g = -parity * np.sin(c[..., 1])  # third + g * first stays put near the lock
+        third = np.clip(e[..., 2] + g * (e[..., 0] - c[..., 0]), lo[..., 2], hi[..., 2])
+        first = np.clip(e[..., 0] + g * (e[..., 2] - c[..., 2]), lo[..., 0], hi[..., 0])
+        out.append(np.stack((c[..., 0], c[..., 1], third), axis=-1))
+        out.append(np.stack((first, c[..., 1], c[..., 2]), axis=-1))
+    return out
 
 
 def _near_middle(angles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
