@@ -768,9 +768,9 @@ void rn_hold_rotations(double *rotations, const uint8_t *ok, double now, double 
     }
 }
 
-int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const int32_t *a,
+int rn_bone_check(double *positions, uint8_t *valid, int n_bones, const int32_t *a,
                   const int32_t *b, const double *lo, const double *hi, const uint8_t *below,
-                  double *lengths) {
+                  double *lengths, double now, double hold, double *good, double *good_t) {
     uint8_t drop[NJ];
     int bad = 0;
     memset(drop, 0, sizeof drop);
@@ -786,8 +786,23 @@ int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const in
             for (int j = 0; j < NJ; j++) drop[j] |= below[k * NJ + j];
         }
     }
-    if (bad)
-        for (int j = 0; j < NJ; j++) if (drop[j]) valid[j] = 0;
+    /* BoneLengthCheck._hold_dropped: a dropped joint takes its last plausible position
+     * while it is fresh; the others are remembered */
+    for (int j = 0; j < NJ; j++) {
+        int keep = 0;
+        if (bad && drop[j] && valid[j]) {
+            valid[j] = 0;
+            if (now - good_t[j] <= hold) {
+                memcpy(positions + 3 * j, good + 3 * j, 3 * sizeof(double));
+                valid[j] = 1;
+                keep = 1;
+            }
+        }
+        if (valid[j] && !keep) {
+            memcpy(good + 3 * j, positions + 3 * j, 3 * sizeof(double));
+            good_t[j] = now;
+        }
+    }
     return bad;
 }
 

@@ -79,10 +79,12 @@ void rn_hold_rotations(double *rotations, const uint8_t *ok, double now, double 
 /* Bone-length plausibility (rinions.motion.filters.BoneLengthCheck) for one frame: bone k runs
  * from joint a[k] to b[k]; when both ends are valid its length (written to lengths, or -1)
  * must lie in [lo[k], hi[k]], otherwise the joints of below[k] (n_bones, 34) are
- * invalidated. Returns the number of implausible bones. */
-int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const int32_t *a,
+ * invalidated, and then take their last plausible position good (34, 3) from good_t (34)
+ * while it is at most hold seconds old (the others update good). Returns the number of
+ * implausible bones. */
+int rn_bone_check(double *positions, uint8_t *valid, int n_bones, const int32_t *a,
                   const int32_t *b, const double *lo, const double *hi, const uint8_t *below,
-                  double *lengths);
+                  double *lengths, double now, double hold, double *good, double *good_t);
 
 /* rn_frame_input and rn_hold_rotations over `frames` frames (strides: n_sdk joints of
  * SDK positions, 34 joints of outputs); confidence (frames, n_sdk) or NULL; times (frames). */

@@ -253,8 +253,11 @@ class BoneLengthCheck:
         self._samples: list[np.ndarray] = []
         self.learned: np.ndarray | None = None
         self._set_bounds(self._lo, self._hi)
-        self._good = np.zeros((JOINT_COUNT, 3))  #: last plausible position of each joint
-        self._good_t = np.full(JOINT_COUNT, -np.inf)
+        if not hasattr(self, "_good"):  # in place after: the C twin keeps pointers to these
+            self._good = np.zeros((JOINT_COUNT, 3))  #: last plausible position of each joint
+            self._good_t = np.empty(JOINT_COUNT)
+        self._good[...] = 0.0
+        self._good_t[...] = -np.inf
 
     def _hold_dropped(
         self, positions: np.ndarray, before: np.ndarray, valid: np.ndarray, t: float

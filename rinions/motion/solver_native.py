@@ -348,6 +348,10 @@ class NativeBoneLengthCheck(BoneLengthCheck):
             ffi.from_buffer("double[]", self._bounds[1]),
             ffi.from_buffer("uint8_t[]", below), ffi.from_buffer("double[]", self._lengths),
         )  # fmt: skip
+        self._hold_args = (
+            self.hold, ffi.from_buffer("double[]", self._good),
+            ffi.from_buffer("double[]", self._good_t),
+        )  # fmt: skip
         self._pos_ptr = _Pointer(ffi, "double[]")
         self._valid_ptr = _Pointer(ffi, "uint8_t[]")
 
@@ -357,16 +361,17 @@ class NativeBoneLengthCheck(BoneLengthCheck):
         return cls(other.learn_time, other.tolerance, other.hold)
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
-        if not (positions.flags.c_contiguous and _contiguous(valid)):
-            ok = np.ascontiguousarray(valid)
-            self.apply(np.ascontiguousarray(positions), ok, t)
-            valid[...] = ok
+        if not (_contiguous(positions) and _contiguous(valid)):
+            data, ok = np.ascontiguousarray(positions), np.ascontiguousarray(valid)
+            self.apply(data, ok, t)
+            positions[...], valid[...] = data, ok  # held joints take their old positions
             return
-        before = valid.copy()
-        self._lib.rn_bone_check(self._pos_ptr(positions), self._valid_ptr(valid), *self._args)
+        hold, good, good_t = self._hold_args
+        self._lib.rn_bone_check(
+            self._pos_ptr(positions), self._valid_ptr(valid), *self._args, t, hold, good, good_t
+        )
         if self.learned is None:
             self._learn_step(self._lengths, t)
-        self._hold_dropped(positions, before, valid, t)
 
     def _learn_step(self, lengths: np.ndarray, t: float) -> None:
         """One learning sample from the kernel's lengths (-1: an end not valid)."""
