@@ -282,3 +282,4 @@ class BvhRecorder:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+

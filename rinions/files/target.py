@@ -96,10 +96,8 @@ def _usage_problem(args: argparse.Namespace) -> str:
         return f"--seconds {args.seconds:g}: the loop needs at least 2 frames at {args.fps:g} fps"
     if not fits_upload(frames + 1, args.fps):
         longest = max_frames(args.fps) * frame_time(args.fps)
-        return (
-            f"--seconds {args.seconds:g}: the loop and its reference frame must fit SL's "
-            f"{MAX_ANIM_DURATION:g} s upload limit: use --seconds {longest:.2f} or less"
-        )
+        return (f"--seconds {args.seconds:g}: the loop and its reference frame must fit SL's "
+                f"{MAX_ANIM_DURATION:g} s upload limit: use --seconds {longest:.2f} or less")
     return ""
 
 
@@ -123,8 +121,6 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, RinionsError) as exc:
         print(f"rinions target-bvh: error: {exc}", file=sys.stderr)
         return 1
-    print(
-        f"wrote {args.output}: upload it as a looping animation, copy its asset UUID and "
-        "give it to rinions: 'rinions --uuid UUID' or uuid = \"UUID\" in the config file"
-    )
+    print(f"wrote {args.output}: upload it as a looping animation, copy its asset UUID and "
+          "give it to rinions: 'rinions --uuid UUID' or uuid = \"UUID\" in the config file")
     return 0
