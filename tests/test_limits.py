@@ -170,21 +170,28 @@ def test_knee_box_forces_a_pure_hinge() -> None:
 
 
 def test_the_nearer_of_the_two_clamped_solutions_is_chosen() -> None:
-    """Spec 3.12 step 5, by the true rotation angle (the original used 2acos(w), 9.2.4)."""
+    """Spec 3.12 step 5, by the true rotation angle (the original used 2acos(w), 9.2.4); the
+    clamps that pass an angle's excess on near gimbal lock can only come nearer still."""
     elbow = JOINT["mElbowLeft"]
     order = JOINT_EULER_ORDERS[elbow]
     q = _random_rotations(300, 3)
     out = CLAMP_ONLY.apply(q)[:, elbow]
     cols = ["xyz".index(c) for c in order]
     lo, hi = DEFAULT_LIMITS.low[elbow][cols], DEFAULT_LIMITS.high[elbow][cols]
-    first, second = quat.to_euler_pair(q[:, elbow], order)
+    # each angle at its turn nearest the box's middle (-180 and 180 degrees are one angle)
+    middle = 0.5 * (lo + hi)
+    first, second = (
+        e - 2 * np.pi * np.round((e - middle) / (2 * np.pi))
+        for e in quat.to_euler_pair(q[:, elbow], order)
+    )
     c1 = quat.from_euler(np.clip(first, lo, hi), order)
     c2 = quat.from_euler(np.clip(second, lo, hi), order)
     d1 = quat.angle_between(c1, q[:, elbow])
     d2 = quat.angle_between(c2, q[:, elbow])
     achieved = quat.angle_between(out, q[:, elbow])
-    np.testing.assert_allclose(achieved, np.minimum(d1, d2), atol=1e-9)
+    assert np.all(achieved <= np.minimum(d1, d2) + 1e-9)
     assert np.any(d2 < d1 - 1e-3) and np.any(d1 < d2 - 1e-3)  # both branches exercised
+    assert CLAMP_ONLY.contains(CLAMP_ONLY.apply(q))[:, elbow].all()
 
 
 @settings(max_examples=50, deadline=None)

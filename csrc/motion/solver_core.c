@@ -371,34 +371,62 @@ static double angle_between(const double *a, const double *b) {
     return 2.0 * atan2(sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), fabs(d[3]));
 }
 
+static double turned_angle(double e, double middle);
+
+/* The box clamp of one joint (spec 3.12 steps 1-5, angles at the turn nearest the middle). */
+static void clamp_joint(double *q, const int32_t *order, const double *low, const double *high,
+                        double keep_tol) {
+    double e1[3], e2[3], c1[3], c2[3];
+    euler_pair(q, order, e1, e2);
+    int keep1 = 1, keep2 = 1;
+    for (int n = 0; n < 3; n++) {
+        double lo = low[order[n]], hi = high[order[n]];
+        /* at the turn nearest the box's middle (limits._near_middle) */
+        e1[n] = turned_angle(e1[n], 0.5 * (lo + hi));
+        e2[n] = turned_angle(e2[n], 0.5 * (lo + hi));
+        c1[n] = clampd(e1[n], lo, hi);
+        c2[n] = clampd(e2[n], lo, hi);
+        if (fabs(c1[n] - e1[n]) > keep_tol) keep1 = 0;
+        if (fabs(c2[n] - e2[n]) > keep_tol) keep2 = 0;
+    }
+    if (keep1 || keep2) return;
+    /* limits._clamped: both clamped solutions, then each with the clamp of its first or
+     * third angle passed on to the other as far as they turn about one axis */
+    double cand[6][3], e[2][3], *c[2] = {c1, c2};
+    int i0 = order[0], j0 = order[1];
+    double parity = ((j0 - i0 + 3) % 3 == 1) ? 1.0 : -1.0;
+    for (int n = 0; n < 3; n++) {
+        e[0][n] = e1[n]; e[1][n] = e2[n];
+        cand[0][n] = c1[n]; cand[1][n] = c2[n];
+    }
+    for (int t = 0; t < 2; t++) {
+        double g = -parity * sin(c[t][1]);
+        double third = clampd(e[t][2] + g * (e[t][0] - c[t][0]), low[order[2]], high[order[2]]);
+        double first = clampd(e[t][0] + g * (e[t][2] - c[t][2]), low[order[0]], high[order[0]]);
+        double *a = cand[2 + 2 * t], *b = cand[3 + 2 * t];
+        a[0] = c[t][0]; a[1] = c[t][1]; a[2] = third;
+        b[0] = first; b[1] = c[t][1]; b[2] = c[t][2];
+    }
+    double best[4], least = INFINITY;
+    for (int t = 0; t < 6; t++) {
+        double qc[4];
+        from_euler(cand[t], order, qc);
+        double d = angle_between(qc, q);
+        if (d < least) { least = d; qset(best, qc); } /* the first nearest */
+    }
+    double s = best[0] * q[0] + best[1] * q[1] + best[2] * q[2] + best[3] * q[3];
+    double sign = s < 0 ? -1.0 : 1.0;
+    for (int n = 0; n < 4; n++) q[n] = sign * best[n];
+}
+
 void rn_limit_rotations(int frames, double *rotations,
                         const uint8_t *enabled, const int32_t *orders,
                         const double *low, const double *high, double keep_tol) {
-    for (int f = 0; f < frames; f++) {
-        for (int j = 0; j < NJ; j++) {
-            if (!enabled[j]) continue;
-            const int32_t *order = orders + 3 * j;
-            double *q = rotations + ((size_t)f * NJ + j) * 4;
-            double e1[3], e2[3], c1[3], c2[3];
-            euler_pair(q, order, e1, e2);
-            int keep1 = 1, keep2 = 1;
-            for (int n = 0; n < 3; n++) {
-                double lo = low[3 * j + order[n]], hi = high[3 * j + order[n]];
-                c1[n] = clampd(e1[n], lo, hi);
-                c2[n] = clampd(e2[n], lo, hi);
-                if (fabs(c1[n] - e1[n]) > keep_tol) keep1 = 0;
-                if (fabs(c2[n] - e2[n]) > keep_tol) keep2 = 0;
-            }
-            if (keep1 || keep2) continue;
-            double q1[4], q2[4];
-            from_euler(c1, order, q1);
-            from_euler(c2, order, q2);
-            double *best = angle_between(q2, q) < angle_between(q1, q) ? q2 : q1;
-            double s = best[0] * q[0] + best[1] * q[1] + best[2] * q[2] + best[3] * q[3];
-            double sign = s < 0 ? -1.0 : 1.0;
-            for (int n = 0; n < 4; n++) q[n] = sign * best[n];
-        }
-    }
+    for (int f = 0; f < frames; f++)
+        for (int j = 0; j < NJ; j++)
+            if (enabled[j])
+                clamp_joint(rotations + ((size_t)f * NJ + j) * 4, orders + 3 * j, low + 3 * j,
+                            high + 3 * j, keep_tol);
 }
 
 /* ------------------------------------------------------------------ twist first */
@@ -453,14 +481,16 @@ static void turned(const double *q, const double *axis, double phi, double *out)
 }
 
 static double child_violation(const double *qc, const int32_t *order, const double *lo,
-                              const double *hi, const double *axis) {
+                              const double *hi, const double *axis, int free, double given) {
     double turns[3], cand[4];
+    double best = isnan(given) ? box_violation(qc, order, lo, hi) : given;
+    if (!free || best == 0.0) return best; /* a locked child counts as given */
     turns[0] = -twist_angle(qc, axis);
     euler_turns(qc, order, lo, hi, axis, turns + 1);
-    double best = box_violation(qc, order, lo, hi);
     for (int n = 0; n < 3; n++) {
         turned(qc, axis, turns[n], cand);
         best = fmin(best, box_violation(cand, order, lo, hi));
+        if (best == 0.0) break; /* nothing is below 0 */
     }
     return best;
 }
@@ -486,27 +516,42 @@ static void hinge_turns(const double *qc, const double *a, const double *ac, con
 static double twist_score(const double *rot, int j, int c, const double *phi_q,
                           const double *cand, const int32_t *orders, const double *lo_j,
                           const double *hi_j, const double *lo_c, const double *hi_c,
-                          const double *axis_c) {
+                          const double *axis_c, int free, double bound) {
     double score = box_violation(cand, orders + 3 * j, lo_j, hi_j);
+    /* Above the bound (the least so far plus tol) the candidate can be neither inside nor
+     * chosen, whatever its child adds: its own part stands for its score. */
+    if (score > bound) return score;
     if (c >= 0) {
         double inv[4], qc[4];
         qconj(phi_q, inv);
         qmul(inv, rot + c * 4, qc);
-        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c);
+        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c, free, NAN);
     }
     return score;
+}
+
+static int finite4(const double *q) {
+    return isfinite(q[0]) && isfinite(q[1]) && isfinite(q[2]) && isfinite(q[3]);
 }
 
 void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                      const int32_t *orders, const double *low, const double *high,
                      int n_joints, const int32_t *joints, const double *axes,
                      const int32_t *primary, const double *hinge, const int32_t *parents,
-                     int n_grid, const double *grid, double tol, double inside_tol) {
+                     int n_grid, const double *grid, double tol, double inside_tol,
+                     double *memory, const uint8_t *locked, double keep_tol) {
+    double turned[NJ * 4]; /* the frame before as turned, before its clamp */
     for (int f = 0; f < frames; f++) {
         double *rot = rotations + (size_t)f * NJ * 4;
+        const double *before = f > 0 ? turned : memory; /* the frame before, or NULL */
+        /* each joint's violation as it stands, once (NaN: not known or changed since) */
+        double viol[NJ];
+        for (int k = 0; k < NJ; k++) viol[k] = NAN;
         for (int n = 0; n < n_joints; n++) {
             int j = joints[n], c = primary[j];
+            if (locked && locked[j]) continue;
             if (c >= 0 && !enabled[c]) c = -1;
+            int free = !(c >= 0 && locked && locked[c]);
             const double *a = axes + 3 * j;
             double lo_j[3], hi_j[3], lo_c[3] = {0}, hi_c[3] = {0};
             for (int k = 0; k < 3; k++) {
@@ -520,15 +565,26 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             double *q = rot + j * 4;
             /* The skip test of the reference, cheapest terms first: the child's turned
              * candidates are only needed when the child as given is not inside. */
-            double score0 = box_violation(q, orders + 3 * j, lo_j, hi_j);
+            if (isnan(viol[j])) viol[j] = box_violation(q, orders + 3 * j, lo_j, hi_j);
+            double score0 = viol[j];
             if (score0 <= inside_tol && c >= 0) {
-                double given = box_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c);
-                if (score0 + given > inside_tol)
-                    score0 += child_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c, axes + 3 * c);
+                if (isnan(viol[c])) viol[c] = box_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c);
+                if (score0 + viol[c] > inside_tol)
+                    score0 += child_violation(rot + c * 4, orders + 3 * c, lo_c, hi_c,
+                                              axes + 3 * c, free, viol[c]);
             }
             if (!(score0 > inside_tol)) continue;
             double phi[TWIST_MAX_CANDIDATES], score[TWIST_MAX_CANDIDATES];
+            int rank[TWIST_MAX_CANDIDATES];
             int m = 0;
+            const double *prev = before && finite4(before + j * 4) ? before + j * 4 : NULL;
+            double keep = 0.0; /* the turn that would keep the previous twist: the centre */
+            if (prev) {
+                double cq[4], d[4];
+                qconj(q, cq);
+                qmul(cq, prev, d);
+                keep = twist_angle(d, a);
+            }
             phi[m++] = 0.0;
             const double *h = c >= 0 ? hinge + 3 * c : NULL;
             if (h && (h[0] != 0.0 || h[1] != 0.0 || h[2] != 0.0)) {
@@ -539,35 +595,58 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             m += 2;
             phi[m++] = -twist_angle(q, a);
             for (int g = 0; g < n_grid && m < TWIST_MAX_CANDIDATES; g++) phi[m++] = grid[g];
+            for (int k = 0; k < m; k++) rank[k] = k;
+            if (prev) { /* stable insertion sort by distance from the kept twist */
+                double dist[TWIST_MAX_CANDIDATES];
+                for (int k = 0; k < m; k++) /* nanoradians: equal ones keep the order */
+                    dist[k] = nearbyint(fabs(wrap(phi[k] - keep)) * 1e9);
+                for (int k = 1; k < m; k++) {
+                    int r = rank[k], i = k - 1;
+                    while (i >= 0 && dist[rank[i]] > dist[r]) { rank[i + 1] = rank[i]; i--; }
+                    rank[i + 1] = r;
+                }
+            }
             double least = INFINITY;
             int inside = -1;
             for (int k = 0; k < m; k++) {
                 double t[4], cand[4];
-                tf_axis_angle(a, phi[k], t);
+                int r = rank[k];
+                tf_axis_angle(a, phi[r], t);
                 qmul(q, t, cand);
-                score[k] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
-                                       c >= 0 ? axes + 3 * c : a);
-                if (score[k] < least) least = score[k];
-                if (score[k] <= inside_tol) { inside = k; break; } /* the first inside wins */
+                score[r] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
+                                       c >= 0 ? axes + 3 * c : a, free,
+                                       fmax(least + tol, inside_tol));
+                if (score[r] < least) least = score[r];
+                if (score[r] <= inside_tol) { inside = r; break; } /* the first inside wins */
             }
             int pick = inside;
             if (pick < 0) {
-                pick = 0;
-                while (pick < m - 1 && !(score[pick] <= least + tol)) pick++;
+                int k = 0;
+                while (k < m - 1 && !(score[rank[k]] <= least + tol)) k++;
+                pick = rank[k];
             }
             double t[4], cand[4], back[4];
             tf_axis_angle(a, phi[pick], t);
             qmul(q, t, cand);
             qset(q, cand);
+            viol[j] = NAN;
             tf_axis_angle(a, -phi[pick], back);
             for (int k = 0; k < NJ; k++) {
                 if (parents[k] != j || !enabled[k]) continue;
                 double moved[4];
                 qmul(back, rot + k * 4, moved);
                 qset(rot + k * 4, moved);
+                viol[k] = NAN;
             }
         }
+        memcpy(turned, rot, sizeof turned);
+        /* then the box clamp (limits.apply); a joint known to be inside is kept as it is */
+        for (int j = 0; j < NJ; j++)
+            if (enabled[j] && !(viol[j] == 0.0))
+                clamp_joint(rot + j * 4, orders + 3 * j, low + 3 * j, high + 3 * j, keep_tol);
     }
+    if (memory && frames > 0)
+        for (int n = 0; n < n_joints; n++) qset(memory + joints[n] * 4, turned + joints[n] * 4);
 }
 
 /* ------------------------------------------------------------------------ One Euro */
@@ -689,9 +768,9 @@ void rn_hold_rotations(double *rotations, const uint8_t *ok, double now, double 
     }
 }
 
-int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const int32_t *a,
+int rn_bone_check(double *positions, uint8_t *valid, int n_bones, const int32_t *a,
                   const int32_t *b, const double *lo, const double *hi, const uint8_t *below,
-                  double *lengths) {
+                  double *lengths, double now, double hold, double *good, double *good_t) {
     uint8_t drop[NJ];
     int bad = 0;
     memset(drop, 0, sizeof drop);
@@ -707,8 +786,23 @@ int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const in
             for (int j = 0; j < NJ; j++) drop[j] |= below[k * NJ + j];
         }
     }
-    if (bad)
-        for (int j = 0; j < NJ; j++) if (drop[j]) valid[j] = 0;
+    /* BoneLengthCheck._hold_dropped: a dropped joint takes its last plausible position
+     * while it is fresh; the others are remembered */
+    for (int j = 0; j < NJ; j++) {
+        int keep = 0;
+        if (bad && drop[j] && valid[j]) {
+            valid[j] = 0;
+            if (now - good_t[j] <= hold) {
+                memcpy(positions + 3 * j, good + 3 * j, 3 * sizeof(double));
+                valid[j] = 1;
+                keep = 1;
+            }
+        }
+        if (valid[j] && !keep) {
+            memcpy(good + 3 * j, positions + 3 * j, 3 * sizeof(double));
+            good_t[j] = now;
+        }
+    }
     return bad;
 }
 

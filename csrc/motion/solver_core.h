@@ -40,12 +40,16 @@ void rn_limit_rotations(int frames, double *rotations,
 /* Twist first (rinions/motion/twist_limits.py) over `frames` frames of (34, 4) rotations in
  * place: joints (n_joints) in skeleton order, axes (34, 3) bone axes, primary (34) child or -1,
  * hinge (34, 3) hinge axes (0: none), parents (34), grid (n_grid) turns in radians;
- * tol: equally good candidates, inside_tol: violation that counts as inside. */
+ * tol: equally good candidates, inside_tol: violation that counts as inside; memory (34, 4)
+ * or NULL: in, the turned rotations of the frame before the first (NaN: none), out, the
+ * last frame's; locked (34) or NULL: joints whose twist is measured (not turned). Each
+ * frame then gets the box clamp of rn_limit_rotations (keep_tol), so the pair is one call. */
 void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                      const int32_t *orders, const double *low, const double *high,
                      int n_joints, const int32_t *joints, const double *axes,
                      const int32_t *primary, const double *hinge, const int32_t *parents,
-                     int n_grid, const double *grid, double tol, double inside_tol);
+                     int n_grid, const double *grid, double tol, double inside_tol,
+                     double *memory, const uint8_t *locked, double keep_tol);
 
 /* One Euro filter (rinions.motion.filters.OneEuro, least-squares speed form) over `frames`
  * frames of (34, 3) positions in place. valid (F, 34); times (F). State kept by the caller:
@@ -75,10 +79,12 @@ void rn_hold_rotations(double *rotations, const uint8_t *ok, double now, double 
 /* Bone-length plausibility (rinions.motion.filters.BoneLengthCheck) for one frame: bone k runs
  * from joint a[k] to b[k]; when both ends are valid its length (written to lengths, or -1)
  * must lie in [lo[k], hi[k]], otherwise the joints of below[k] (n_bones, 34) are
- * invalidated. Returns the number of implausible bones. */
-int rn_bone_check(const double *positions, uint8_t *valid, int n_bones, const int32_t *a,
+ * invalidated, and then take their last plausible position good (34, 3) from good_t (34)
+ * while it is at most hold seconds old (the others update good). Returns the number of
+ * implausible bones. */
+int rn_bone_check(double *positions, uint8_t *valid, int n_bones, const int32_t *a,
                   const int32_t *b, const double *lo, const double *hi, const uint8_t *below,
-                  double *lengths);
+                  double *lengths, double now, double hold, double *good, double *good_t);
 
 /* rn_frame_input and rn_hold_rotations over `frames` frames (strides: n_sdk joints of
  * SDK positions, 34 joints of outputs); confidence (frames, n_sdk) or NULL; times (frames). */

@@ -229,3 +229,22 @@ def _make_level(rows: list[tuple], rest: np.ndarray) -> Level:
     return Level(
         joints, anc, origin, aim, rest_aim, kind, share, sa, sb, rest_frame, hinge_v, hinge_h
     )
+
+
+def twist_locked(plan: Plan) -> np.ndarray:
+    """(34,) bool: joints the limits must not turn about their bones, because the turn would
+    move a measured bone. A turn counter-turns the children, which keeps every bone below
+    that starts on the turned bone's axis, but a child off the axis (the collars beside the
+    chest, the hips beside the pelvis) is carried round it, and with it the measured joints
+    of its branch (the collars, or the shoulders below them)."""
+    rotated = set(np.concatenate((plan.solved, plan.ends)).tolist())
+    locked = np.zeros(JOINT_COUNT, dtype=bool)
+    parents = SL_SKELETON.parents
+    for j in range(JOINT_COUNT):
+        primary = PRIMARY_CHILD.get(SL_SKELETON.names[j])
+        for k in np.flatnonzero(parents == j):
+            if SL_SKELETON.names[k] == primary:
+                continue
+            if any(SL_SKELETON.is_ancestor(int(k), r) for r in rotated):
+                locked[j] = True
+    return locked

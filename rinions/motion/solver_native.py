@@ -334,8 +334,8 @@ class NativeOneEuro(OneEuro):
 class NativeBoneLengthCheck(BoneLengthCheck):
     """``BoneLengthCheck`` whose per-frame check runs in ``rn_bone_check``."""
 
-    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3) -> None:
-        super().__init__(learn_time, tolerance)
+    def __init__(self, learn_time: float = 2.0, tolerance: float = 0.3, hold: float = 0.5) -> None:
+        super().__init__(learn_time, tolerance, hold)
         ffi, self._lib = _kernel()
         self._lengths = np.empty(len(self._lo))
         self._tables = (np.ascontiguousarray(self._a, np.int32),
@@ -348,21 +348,28 @@ class NativeBoneLengthCheck(BoneLengthCheck):
             ffi.from_buffer("double[]", self._bounds[1]),
             ffi.from_buffer("uint8_t[]", below), ffi.from_buffer("double[]", self._lengths),
         )  # fmt: skip
+        self._hold_args = (
+            self.hold, ffi.from_buffer("double[]", self._good),
+            ffi.from_buffer("double[]", self._good_t),
+        )  # fmt: skip
         self._pos_ptr = _Pointer(ffi, "double[]")
         self._valid_ptr = _Pointer(ffi, "uint8_t[]")
 
     @classmethod
     def like(cls, other: BoneLengthCheck) -> NativeBoneLengthCheck:
         """The C twin of a Python ``BoneLengthCheck`` (its settings, a fresh state)."""
-        return cls(other.learn_time, other.tolerance)
+        return cls(other.learn_time, other.tolerance, other.hold)
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
-        if not (positions.flags.c_contiguous and _contiguous(valid)):
-            ok = np.ascontiguousarray(valid)
-            self.apply(np.ascontiguousarray(positions), ok, t)
-            valid[...] = ok
+        if not (_contiguous(positions) and _contiguous(valid)):
+            data, ok = np.ascontiguousarray(positions), np.ascontiguousarray(valid)
+            self.apply(data, ok, t)
+            positions[...], valid[...] = data, ok  # held joints take their old positions
             return
-        self._lib.rn_bone_check(self._pos_ptr(positions), self._valid_ptr(valid), *self._args)
+        hold, good, good_t = self._hold_args
+        self._lib.rn_bone_check(
+            self._pos_ptr(positions), self._valid_ptr(valid), *self._args, t, hold, good, good_t
+        )
         if self.learned is None:
             self._learn_step(self._lengths, t)
 
@@ -407,6 +414,8 @@ class NativeLimits(JointLimits):
         tables = tables + twist_tables
         for name, value in (("_ffi", ffi), ("_lib", lib), ("_tables", tables), ("_args", args),
                             ("_out_ptr", _Pointer(ffi, "double[]")),
+                            ("_memory_ptr", _Pointer(ffi, "double[]")),
+                            ("_locked_ptr", _Pointer(ffi, "uint8_t[]")),
                             ("_twist_args", twist_args)):  # fmt: skip
             object.__setattr__(self, name, value)
 
@@ -415,7 +424,14 @@ class NativeLimits(JointLimits):
         """The C twin of a Python ``JointLimits`` (the same boxes)."""
         return cls(other.low, other.high, other.enabled, other.twist_first)
 
-    def apply(self, rotations: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def apply(
+        self,
+        rotations: np.ndarray,
+        out: np.ndarray | None = None,
+        *,
+        memory: np.ndarray | None = None,
+        locked: np.ndarray | None = None,
+    ) -> np.ndarray:
         rotations = np.asarray(rotations, dtype=float)
         if out is None:
             out = rotations.copy()
@@ -426,9 +442,17 @@ class NativeLimits(JointLimits):
         # One frame (the live path) reuses its pointer; a recording is not kept alive.
         ptr = self._out_ptr(data) if frames == 1 else self._ffi.from_buffer("double[]", data)
         if self.twist_first:
-            tols = (twist.TOL, twist.INSIDE)
-            self._lib.rn_twist_limits(frames, ptr, *self._args, *self._twist_args, *tols)
-        self._lib.rn_limit_rotations(frames, ptr, *self._args, KEEP_TOL)
+            ffi = self._ffi
+            extra = (
+                twist.TOL, twist.INSIDE,
+                ffi.NULL if memory is None else self._memory_ptr(memory),
+                ffi.NULL if locked is None else self._locked_ptr(locked),
+            )  # fmt: skip
+            self._lib.rn_twist_limits(
+                frames, ptr, *self._args, *self._twist_args, *extra, KEEP_TOL
+            )  # the clamp included
+        else:
+            self._lib.rn_limit_rotations(frames, ptr, *self._args, KEEP_TOL)
         if data is not out:
             out[...] = data
         return out
