@@ -26,7 +26,7 @@ import platformdirs
 
 from rinions import config_values as values
 from rinions import formats
-from rinions.config_values import parse_bool, parse_relay, parse_uuid
+from rinions.config_values import parse_bool, parse_relay, parse_relays, parse_uuid  # noqa: F401 (re-exported)
 from rinions.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -76,8 +76,9 @@ class RunConfig:
     uuid: str = _option(formats.DEFAULT_UUID, parse_uuid,
                         "UUID of your uploaded target animation (36 characters)")
     relay: str | None = _option(None, values.optional(values.relay),
-                                "animation relay server to join, HOST[:PORT] (port 8200)",
-                                metavar="HOST[:PORT]")
+                                "animation relay server to join, HOST[:PORT] (port 8200); "
+                                "several, comma-separated, are tried in turn",
+                                metavar="HOST[:PORT],...")
     group: str = _option("NSL_TEST", values.group, "group key shared by everyone who should see "
                          "each other (up to 16 characters)", metavar="KEY")
     user_name: str = _option("Rinions_User", values.user_name, "your name in the group's logs",
@@ -155,7 +156,12 @@ class RunConfig:
 
     @property
     def relay_address(self) -> tuple[str, int] | None:
-        return parse_relay(self.relay) if self.relay else None
+        return self.relay_addresses[0] if self.relay else None
+
+    @property
+    def relay_addresses(self) -> tuple[tuple[str, int], ...]:
+        """Every relay of ``relay``, in order (empty without one)."""
+        return parse_relays(self.relay) if self.relay else ()
 
     @property
     def effective_output(self) -> str:

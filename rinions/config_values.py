@@ -153,9 +153,21 @@ def parse_relay(value: Any) -> tuple[str, int]:
     return host, port
 
 
+def parse_relays(value: Any) -> tuple[tuple[str, int], ...]:
+    """``HOST[:PORT],HOST[:PORT],...`` -> the (host, port) pairs, in order (relay nodes
+    joined through NATS: the client moves to the next when one goes silent)."""
+    parts = [part.strip() for part in _text(value).split(",")]
+    if not all(parts):
+        raise ValueError("expected HOST[:PORT],HOST[:PORT],... without empty entries")
+    relays = tuple(parse_relay(part) for part in parts)
+    if len(set(relays)) != len(relays):
+        raise ValueError("a relay is listed twice")
+    return relays
+
+
 def relay(value: Any) -> str:
-    host, port = parse_relay(value)
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    pairs = parse_relays(value)
+    return ",".join(f"[{host}]:{port}" if ":" in host else f"{host}:{port}" for host, port in pairs)
 
 
 def existing_file(value: Any) -> str:

@@ -157,6 +157,7 @@ def client_config(cfg: RunConfig) -> Any:
         send_positions="all" if cfg.send_positions else "root",
         output="both" if cfg.effective_output == "both" else "net",
         playout=cfg.playout,
+        relays=cfg.relay_addresses,
     )
 
 

@@ -96,6 +96,8 @@ async def serve(
     native: bool | None = None,
     spin_us: int = DEFAULT_SPIN_US,
     split_min: int | None = None,
+    cluster: str | None = None,
+    node_name: str | None = None,
 ) -> RelayServer:
     """Start a relay on the running loop; ``host``/``login_port`` override ``config``.
 
@@ -105,11 +107,22 @@ async def serve(
     ``spin_us`` lets data-port threads busy-poll that long after traffic before sleeping.
     ``split_min``: sends of one receive batch from which they are split between two
     threads (0: never; default ``SPLIT_MIN_SENDS``).
+    ``cluster``: a NATS URL; this relay is then one node of those joined there
+    (:mod:`rinions.net.relay.cluster`), named ``node_name`` (default host name and pid).
     """
     cfg = replace(config or RelayConfig(), bind=host, login_port=login_port)
+    peers = None
+    if cluster:
+        from rinions.net.relay.cluster import Cluster
+
+        peers = await Cluster.connect(cluster, node_name)
     server = RelayServer(cfg, engine=engine, native=native, spin_us=spin_us,
-                         split_min=split_min)  # fmt: skip
-    await server.start()
+                         split_min=split_min, cluster=peers)  # fmt: skip
+    try:
+        await server.start()
+    except BaseException:
+        server.close()
+        raise
     return server
 
 
@@ -131,12 +144,15 @@ class RelayThread:
         native: bool | None = None,
         spin_us: int = DEFAULT_SPIN_US,
         split_min: int | None = None,
+        cluster: str | None = None,
+        node_name: str | None = None,
     ) -> None:
         self.host = host
         self.requested_port = login_port
         self.config = config
         self.engine = legacy_engine(engine, native)
-        self._options = {"spin_us": spin_us, "split_min": split_min}
+        self._options = {"spin_us": spin_us, "split_min": split_min, "cluster": cluster,
+                         "node_name": node_name}  # fmt: skip
         self.server: RelayServer | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -287,6 +303,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="split a receive batch's fan-out between two threads from this many sends "
              f"(0: never; default {SPLIT_MIN_SENDS})",
     )  # fmt: skip
+    parser.add_argument("--cluster", metavar="nats://HOST:4222",
+                        help="be one relay node of those joined through this NATS server")
+    parser.add_argument("--node-name", metavar="NAME",
+                        help="this node's name in the cluster (default host name and pid)")
 
 
 def config_from_args(args: argparse.Namespace) -> RelayConfig:
@@ -347,7 +367,8 @@ def _drop_privileges(user: str) -> None:
 async def _serve_until_signalled(args: argparse.Namespace, config: RelayConfig) -> int:
     server = await serve(config.bind, config.login_port, config=config,
                          engine=engine_from_args(args), spin_us=args.spin_us,
-                         split_min=args.split_min)  # fmt: skip
+                         split_min=args.split_min, cluster=args.cluster,
+                         node_name=args.node_name)  # fmt: skip
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -373,6 +394,7 @@ async def _serve_until_signalled(args: argparse.Namespace, config: RelayConfig) 
         if ticker is not None:
             ticker.cancel()
         server.close()
+        await server.wait_closed()
         _print_stats(server)
         log.info("relay stopped")
     return 0
@@ -401,6 +423,10 @@ def _check_options(args: argparse.Namespace) -> None:
         raise ConfigError(f"--spin-us {args.spin_us}: give 0 (no busy poll) or more")
     if args.split_min < 0:
         raise ConfigError(f"--split-min {args.split_min}: give 0 (never split) or more")
+    if args.cluster is not None:
+        from rinions.net.relay.cluster import check_url
+
+        check_url(args.cluster)
     if args.user:
         try:
             import pwd

@@ -19,6 +19,7 @@ from rinions.formats import (
     KEY_LENGTH,
     UUID_LENGTH,
 )
+from rinions.net.client.relays import FAILOVER_SILENCE
 
 SEND_POSITIONS = ("root", "all")
 OUTPUT_MODES = ("net", "both")
@@ -76,10 +77,16 @@ class ClientConfig:
     #: remote channels: "auto" (a playout buffer when the jitter needs one), "off" (each
     #: frame written on arrival, as before), or a fixed playout delay in ms
     playout: str | float = "auto"
+    #: every relay to try in turn, (host, port) each; empty: (host, port) alone
+    relays: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         _check_text("host", self.host, max_len=253, exact=False)
         _check_port("port", self.port, allow_zero=False)
+        object.__setattr__(self, "relays", tuple(tuple(r) for r in self.relays))
+        for host, port in self.relays:
+            _check_text("relay host", host, max_len=253, exact=False)
+            _check_port("relay port", port, allow_zero=False)
         _check_text("group", self.group, max_len=KEY_LENGTH, exact=False)
         _check_text("uuid", self.uuid, max_len=UUID_LENGTH, exact=True)
         _check_port("client_port", self.client_port, allow_zero=True)
@@ -103,8 +110,16 @@ class ClientConfig:
             raise ConfigError("silence_timeout must be positive")
 
     @property
+    def relay_list(self) -> tuple[tuple[str, int], ...]:
+        """The relays to join, in order of preference."""
+        return self.relays or ((self.host, self.port),)
+
+    @property
     def effective_silence_timeout(self) -> float:
-        """Seconds without any datagram after which the relay counts as lost."""
+        """Seconds without any datagram after which the relay counts as lost (with other
+        relays to move to: at most FAILOVER_SILENCE)."""
         if self.silence_timeout is not None:
             return self.silence_timeout
+        if len(self.relay_list) > 1:
+            return min(3.0 * self.keepalive, FAILOVER_SILENCE)
         return 3.0 * self.keepalive

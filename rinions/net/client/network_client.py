@@ -30,7 +30,7 @@ from collections import Counter
 import numpy as np
 
 from rinions._native import ENGINES, choose_engine
-from rinions.errors import ConfigError, RelayError
+from rinions.errors import ConfigError, RelayError, RelayUnreachable
 from rinions.formats import JOINT_COUNT, KEY_LENGTH, PRESENCE_MASK, Flag
 from rinions.frame import PoseFrame
 from rinions.net import codec as wire_codec
@@ -40,6 +40,7 @@ from rinions.net.client.config import ClientConfig
 from rinions.net.client.pacing import Backoff, FrameRateCap
 from rinions.net.client.playout_publisher import PlayoutPublisher
 from rinions.net.client.receive import ReceiveLoop
+from rinions.net.client.relays import RelayRotation
 from rinions.net.client.session import Session, join
 from rinions.net.client.stats import ClientStats, RateMeter, rate_request
 from rinions.net.client.status_file import StatusWriter, channel_record, status_path
@@ -123,6 +124,7 @@ class NetworkClient(ReceiveLoop):
         self._native_seen = (0, 0)  # C counters (datagrams, bytes) already in self._in
         self._cap = FrameRateCap(config.fps)
         self._backoff = Backoff(config.backoff_initial, config.backoff_max)
+        self._relays = RelayRotation(config.relay_list)
         self._encoder = self._codec.encoder()
         self._out = RateMeter()
         self._in = RateMeter()
@@ -171,7 +173,7 @@ class NetworkClient(ReceiveLoop):
         self._channels.clear()
         self._state = "joining"
         try:
-            session = self._join(None)
+            session = self._join_any()
         except BaseException:
             self._close_sockets()
             self._state = "stopped"
@@ -321,10 +323,11 @@ class NetworkClient(ReceiveLoop):
     def _join(self, previous: Session | None) -> Session:
         cfg = self.config
         assert self._sock is not None
+        host, port = self._relays.current
         return join(
             self._sock,
-            cfg.host,
-            cfg.port,
+            host,
+            port,
             cfg.group,
             cfg.uuid,
             reply_timeout=cfg.reply_timeout,
@@ -333,9 +336,19 @@ class NetworkClient(ReceiveLoop):
             cancel=self._stopping,
         )
 
+    def _join_any(self) -> Session:
+        """Join the first relay that answers, in the order given."""
+        while True:
+            try:
+                return self._join(None)
+            except RelayUnreachable:
+                if self._relays.failed():
+                    raise
+
     def _on_joined(self, session: Session) -> None:
         self._joins += 1
         self._backoff.reset()
+        self._relays.joined()
         self._previous = session
         self._key_field = session.key.ljust(KEY_LENGTH, b"\0")
         self._key_field_lower = self._key_field.lower()

@@ -20,7 +20,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING
 
-from rinions.errors import ProtocolError, RelayError
+from rinions.errors import ProtocolError, RelayError, RelayUnreachable
 from rinions.formats import (
     HDR_OFF_COM,
     HDR_OFF_KEY,
@@ -42,6 +42,7 @@ if TYPE_CHECKING:
     from rinions.net.client.channels_native import NativeRemoteChannels
     from rinions.net.client.config import ClientConfig
     from rinions.net.client.playout_publisher import PlayoutPublisher
+    from rinions.net.client.relays import RelayRotation
     from rinions.net.client.session import Session
     from rinions.net.codec import Codec
 
@@ -81,6 +82,7 @@ class ReceiveLoop:
     _drops: Counter
     _in: RateMeter
     _backoff: Backoff
+    _relays: RelayRotation
     _session: Session | None
     _previous: Session | None
     _state: str
@@ -282,6 +284,7 @@ class ReceiveLoop:
                 "relay %s silent for %.1f s; joining again", session.data_addr, self._silence
             )
             self._lose_session(f"relay silent for {self._silence:g} s", now)
+            self._relays.failed()  # the next join goes to the next relay, at once
 
     def _send_alive(self, session: Session, now: float) -> None:
         fps = rate_request(self._max_kbps, self._in.kbpf)
@@ -306,7 +309,8 @@ class ReceiveLoop:
         except RelayError as exc:
             if self._stopping.is_set():
                 return
-            delay = self._backoff.next_delay()
+            round_failed = not isinstance(exc, RelayUnreachable) or self._relays.failed()
+            delay = self._backoff.next_delay() if round_failed else 0.0
             self._last_error = str(exc)
             self._next_join_at = time.monotonic() + delay
             log.warning("%s; next attempt in %.1f s", exc, delay)

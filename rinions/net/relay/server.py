@@ -14,7 +14,7 @@ import logging
 import socket
 import time
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rinions import _native
 from rinions.errors import RelayError
@@ -29,6 +29,9 @@ from rinions.net.relay.ports import (
 )
 from rinions.net.relay.relay_native import NativeDataPort
 from rinions.net.relay.state import RelayCore
+
+if TYPE_CHECKING:
+    from rinions.net.relay.cluster import Cluster
 
 log = logging.getLogger("rinions.relay")
 
@@ -67,8 +70,10 @@ class RelayServer:
         native: bool | None = None,
         spin_us: int = DEFAULT_SPIN_US,
         split_min: int | None = None,
+        cluster: Cluster | None = None,
     ) -> None:
         self.config = config
+        self.cluster = cluster  #: the other relay nodes (``--cluster``), closed with us
         #: "c" or "python", chosen once (NativeUnavailable when "c" is asked for but not built)
         self.engine = _native.choose_engine(legacy_engine(engine, native), "relay")
         self.spin_us = spin_us
@@ -85,7 +90,7 @@ class RelayServer:
             else None
         )
         self.datalog = datalog
-        self.core = RelayCore(config, self._open_port, datalog=datalog)
+        self.core = RelayCore(config, self._open_port, datalog=datalog, peers=cluster)
         self.login_port = 0
         self._login_transport: asyncio.DatagramTransport | None = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -167,7 +172,10 @@ class RelayServer:
 
     def stats(self) -> dict[str, Any]:
         """Counters: datagrams/bytes in and out, drops by reason, groups, registrants."""
-        return self.core.snapshot()
+        figures = self.core.snapshot()
+        if self.cluster is not None:
+            figures["cluster"] = self.cluster.snapshot()
+        return figures
 
     def group_ports(self) -> dict[bytes, int]:
         return {name: g.port for name, g in self.core.groups.items()}
@@ -186,10 +194,14 @@ class RelayServer:
         self._ports.clear()
         if self.datalog is not None:
             self.datalog.close()
+        if self.cluster is not None:
+            self.cluster.close()
         self._closed.set()
 
     async def wait_closed(self) -> None:
         await self._closed.wait()
+        if self.cluster is not None:
+            await self.cluster.wait_closed()
 
 
 __all__ = ["DEFAULT_SPIN_US", "SPLIT_MIN_SENDS", "RelayServer", "legacy_engine"]

@@ -22,7 +22,7 @@ import secrets
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -41,6 +41,9 @@ from rinions.formats import (
 from rinions.net import codec as protocol
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.stats import DROP_REASONS, DropLog, Stats, TokenBucket, int_to_ip
+
+if TYPE_CHECKING:
+    from rinions.net.relay.cluster_peers import Peers
 
 log = logging.getLogger("rinions.relay")
 
@@ -98,6 +101,7 @@ class Registrant:
     uuid_field: bytes  #: the 36 uuid bytes as registered
     ip_text: str
     index: int = 0
+    pinned: bool = False  #: not a client: the cluster's copy to other nodes (Group.pin)
 
     @property
     def uuid(self) -> bytes:
@@ -118,8 +122,12 @@ class Group:
         now: float,
         datalog: DataLogSink | None = None,
         opener: int = 0,
+        peers: Peers | None = None,
     ) -> None:
         self.name = name
+        self.peers = peers
+        self.pinned = 0  #: members that are not clients (counted by no rule)
+        self._local: tuple[int, np.ndarray] = (-1, np.zeros(0, np.int64))
         self.opener = opener  #: host-order IPv4 of the LOGIN that opened it (budgets)
         self.pending = True  #: nobody has REGISTered yet (closed after pending_timeout)
         self.key = key
@@ -241,6 +249,29 @@ class Group:
             # allow list here covers every data-port command
             return self.drop("forbidden", ip, now)
         self.last_activity = now
+        code = self._register(data, ip, sport, now, claimed=self.peers is None)
+        if code is None:  # other nodes first: the claim's answer comes through admit()
+            assert self.peers is not None
+            self.peers.claim(self, bytes(data), ip, sport)
+        else:
+            self.answer(data, ip, sport, code)
+
+    def admit(self, data: bytes, ip: int, sport: int, now: float) -> int:
+        """The cluster granted the REGIST's UUID: register (checked again, the group may
+        have changed meanwhile) and answer; returns the reply code."""
+        code = self._register(data, ip, sport, now, claimed=True)
+        assert code is not None
+        self.answer(data, ip, sport, code)
+        return code
+
+    def answer(self, data: bytes | memoryview, ip: int, sport: int, code: int) -> None:
+        out = protocol.patch_reply(data, code, port=sport)
+        self.transport.sendto(out, ip, sport)
+        self._count_out(1, len(out))
+
+    def _register(
+        self, data: bytes | memoryview, ip: int, sport: int, now: float, claimed: bool
+    ) -> int | None:
         uuid_field = bytes(data[HDR_OFF_UUID:_UUID_END])
         existing = self.by_uuid.get(uuid_key(uuid_field))
         same_sender = self.by_ident.get((ip, sport))
@@ -248,9 +279,11 @@ class Group:
             code = Reply.REGIST_ALRDY  # a repeated REGIST from the same socket
         elif existing is not None:
             code = Reply.REGIST_DUPLI
-        elif len(self.members) >= self.config.max_registrants:
+        elif len(self.members) - self.pinned >= self.config.max_registrants:
             self.drop("group_full", ip, now)
             code = Reply.NG
+        elif not claimed:
+            return None
         else:
             member = Registrant(ip, sport, uuid_field, int_to_ip(ip))
             self._add(member, now)
@@ -261,9 +294,7 @@ class Group:
                 "regist group=%s uuid=%s from=%s:%d members=%d",
                 _text(self.name), _text(member.uuid), member.ip_text, sport, len(self.members),
             )  # fmt: skip
-        out = protocol.patch_reply(data, code, port=sport)
-        self.transport.sendto(out, ip, sport)
-        self._count_out(1, len(out))
+        return code
 
     def _to_datalog(self, data: bytes | memoryview, member: Registrant) -> None:
         assert self.datalog is not None
@@ -298,6 +329,28 @@ class Group:
             why, _text(self.name), _text(member.uuid), member.ip_text, member.nat_port,
             len(self.members),
         )  # fmt: skip
+        if self.peers is not None:
+            self.peers.released(self, member)
+
+    def pin(self, ip: int, port: int, label: bytes) -> None:
+        """Add a member that is not a client (the cluster's copy of every forward to the
+        other nodes): it never expires and counts for no rule."""
+        member = Registrant(ip, port, label.ljust(UUID_LENGTH, b"\0"), int_to_ip(ip), pinned=True)
+        self._add(member, float("inf"))  # never silent
+        self.pinned += 1
+
+    def deliver(self, data: bytes | memoryview, now: float) -> None:
+        """A datagram a member at another node sent: to this node's clients (their rate
+        requests apply), never back to the other nodes."""
+        if self._local[0] != self.dests.version:  # the clients' indices, per membership
+            picks = [i for i, m in enumerate(self.members) if not m.pinned]
+            self._local = (self.dests.version, np.array(picks, np.int64))
+        local = self._local[1]
+        if self.throttled:
+            local = local[self.due[local] <= now]
+            self.due[local] = np.maximum(self.due[local] + self.period[local], now)
+        if len(local):
+            self._count_out(self.transport.fanout(data, self.dests, local), len(data))
 
     def expire(self, now: float) -> int:
         """Remove registrants silent for ``registrant_timeout``; each is announced to the
@@ -312,7 +365,8 @@ class Group:
 
     def idle(self, now: float) -> bool:
         """Empty and without a handled command for ``max_idle_time``: close it."""
-        return not self.members and now - self.last_activity > self.config.max_idle_time
+        quiet = now - self.last_activity > self.config.max_idle_time
+        return quiet and len(self.members) <= self.pinned
 
 
 def uuid_key(field: bytes | memoryview) -> bytes:
@@ -350,8 +404,10 @@ class RelayCore:
         *,
         datalog: DataLogSink | None = None,
         rng: random.Random | None = None,
+        peers: Peers | None = None,
     ) -> None:
         self.config = config
+        self.peers = peers
         self.open_port = open_port
         self.datalog = datalog
         self.stats = Stats()
@@ -445,12 +501,15 @@ class RelayCore:
             transport = self.open_port(port)
             if transport is None:
                 continue
-            key = new_relay_key().encode("ascii")
-            group = Group(name, key, port, transport, self.config, now, self.datalog, ip)
+            peers = self.peers
+            key = new_relay_key().encode("ascii") if peers is None else peers.relay_key(name)
+            group = Group(name, key, port, transport, self.config, now, self.datalog, ip, peers)
             self.groups[name] = group
             self.by_port[port] = group
             self.stats.groups_opened += 1
             log.info("group open name=%s port=%d", _text(name), port)
+            if peers is not None:
+                peers.opened(group)
             return group
         return None
 
@@ -470,6 +529,8 @@ class RelayCore:
     def close_group(self, group: Group, why: str = "closed") -> None:
         self.groups.pop(group.name, None)
         self.by_port.pop(group.port, None)
+        if self.peers is not None:
+            self.peers.closed(group)
         group.transport.close()
         with group.transport.hold():  # the I/O layer's last counts are in
             self.stats.add(group.stats)
@@ -486,7 +547,7 @@ class RelayCore:
         for group in list(self.groups.values()):
             with group.transport.hold():  # the I/O layer may keep counts of its own until then
                 total.add(group.stats)
-        members = sum(len(g.members) for g in list(self.groups.values()))
+        members = sum(len(g.members) - g.pinned for g in list(self.groups.values()))
         return total.snapshot(len(self.groups), members)
 
 

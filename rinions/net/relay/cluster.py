@@ -1,0 +1,440 @@
+"""Relay nodes joined through NATS (``rinions relay --cluster nats://HOST:4222``).
+
+Every node serves any group; a group's members may log in at different nodes. The rules are
+in :mod:`rinions.net.relay.cluster_rules`; this is the I/O, on the relay's event loop:
+
+* **Out**: each group here has one *pinned* member (:meth:`Group.pin`), the cluster's tap, a
+  loopback UDP socket of this module. Whatever the group forwards (TRANSFER, DELETE, the
+  server's expiry DELETE) reaches it like any member, by the C fast path or the Python one
+  unchanged, and goes into the group's NATS subject once, batched.
+* **In**: batches from the other nodes go to this node's members only
+  (:meth:`Group.deliver`, their rate requests applied).
+* **Claims**: a REGIST is answered once its UUID is claimed in the JetStream key-value
+  bucket; LOGOUT and expiry delete the claim. Heartbeats tell which nodes are alive: a dead
+  node's claims may be taken over :data:`~rinions.net.relay.cluster_rules.DEAD_AFTER`
+  seconds after its last heartbeat.
+* **NATS lost**: local members keep being served (nothing local waits for NATS); datagrams
+  for other nodes are dropped and counted, a REGIST is decided locally, and when NATS is
+  back the node re-creates the bucket if it is gone and claims its members again (a UUID
+  that a live node took meanwhile is logged and counted as a conflict: both keep serving).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import secrets
+import socket
+import time
+from collections.abc import Coroutine
+from typing import TYPE_CHECKING, Any
+
+from rinions.errors import ConfigError, RelayError
+from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
+from rinions.net.relay import cluster_rules as rules
+from rinions.net.relay.cluster_rules import Claim, Decision
+
+if TYPE_CHECKING:
+    from rinions.net.relay.state import Group, Registrant
+
+log = logging.getLogger("rinions.relay")
+
+TAP_LABEL = b"rinions-cluster"  #: the uuid field of the pinned member
+_LOOPBACK = 0x7F000001
+_DRAIN_MAX = 4096  #: datagrams read from the tap per wake-up
+_TAP_BUFFER = 8 * 1024 * 1024
+_COUNTERS = (
+    "datagrams_out", "messages_out", "bytes_out", "datagrams_in", "messages_in", "bytes_in",
+    "bad_batches", "dropped_offline", "claims", "refused", "taken_over", "unconfirmed",
+    "conflicts", "reconnects",
+)  # fmt: skip
+
+
+def _nats() -> Any:
+    try:
+        import nats
+    except ImportError:
+        raise ConfigError("--cluster needs nats-py: pip install 'rinions[cluster]'") from None
+    return nats
+
+
+class Cluster:
+    """This node's link to the others; the relay core's :class:`~.cluster_peers.Peers`.
+    Create it with :meth:`connect` on the relay's event loop."""
+
+    def __init__(self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float) -> None:
+        self.nc = nc
+        self.kv = kv
+        self.node = node
+        self.instance = secrets.token_hex(8)
+        self.loop = asyncio.get_running_loop()
+        self.counts = dict.fromkeys(_COUNTERS, 0)
+        self._salt = salt
+        self.liveness = rules.Liveness(self.instance, time.monotonic(), dead_after)
+        self._groups: dict[int, Group] = {}  #: by data port
+        self._by_subject: dict[str, Group] = {}
+        self._subs: dict[str, Any] = {}
+        self._claims: dict[str, tuple[Claim, int]] = {}  #: key -> (claim, revision); 0 = local
+        self._outbox: dict[int, list[bytes]] = {}
+        self._wake = asyncio.Event()
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._closing = False
+        self._closed = asyncio.Event()
+        tap = self._tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tap.bind(("127.0.0.1", 0))
+        tap.setblocking(False)
+        with contextlib.suppress(OSError):
+            tap.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _TAP_BUFFER)
+        self.tap_port = tap.getsockname()[1]
+        self.loop.add_reader(tap.fileno(), self._drain)
+        self._spawn(self._publisher())
+        self._spawn(self._heartbeats())
+
+    @classmethod
+    async def connect(
+        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER
+    ) -> Cluster:
+        """Connect to NATS at ``url`` (RelayError, one line, when it cannot be reached or
+        lacks JetStream), fetch the cluster salt and start serving."""
+        nats = _nats()
+        node = node or default_node_name()
+        holder: list[Cluster] = []
+
+        async def on_disconnect() -> None:
+            if not (holder and holder[0]._closing):
+                log.warning("cluster: NATS connection lost; serving local members only")
+
+        async def on_reconnect() -> None:
+            if holder:
+                holder[0]._reconnected()
+
+        async def on_error(exc: Exception) -> None:
+            log.debug("cluster: NATS: %s", exc)
+
+        try:
+            nc = await nats.connect(
+                url, name=f"rinions relay {node}", no_echo=True, allow_reconnect=True,
+                max_reconnect_attempts=-1, reconnect_time_wait=0.5, connect_timeout=3,
+                ping_interval=5, disconnected_cb=on_disconnect, reconnected_cb=on_reconnect,
+                error_cb=on_error,
+            )  # fmt: skip
+        except Exception as exc:
+            raise RelayError(f"--cluster {url}: cannot reach NATS ({exc or type(exc).__name__}):"
+                             " start nats-server -js there or fix the address") from None
+        try:
+            kv = await _bucket(nc)
+            salt = await _salt(kv, secrets.token_hex(16).encode())
+        except Exception as exc:
+            await nc.close()
+            raise RelayError(f"--cluster {url}: no JetStream key-value store ({exc}): start "
+                             "nats-server with -js") from None
+        cluster = cls(nc, kv, salt, node, dead_after)
+        holder.append(cluster)
+        await nc.subscribe(rules.HEARTBEAT_SUBJECT, cb=cluster._on_heartbeat)
+        log.info("cluster: node %s (%s) joined through %s", node, cluster.instance, url)
+        return cluster
+
+    # -- the Peers interface (called by the relay core) ----------------------------------
+
+    def relay_key(self, name: bytes) -> bytes:
+        return rules.relay_key(self._salt, name)
+
+    def opened(self, group: Group) -> None:
+        group.pin(_LOOPBACK, self.tap_port, TAP_LABEL)
+        subject = rules.group_subject(group.name)
+        self._groups[group.port] = group
+        self._by_subject[subject] = group
+        self._spawn(self._subscribe(subject))
+
+    def closed(self, group: Group) -> None:
+        if self._groups.get(group.port) is group:
+            del self._groups[group.port]
+        subject = rules.group_subject(group.name)
+        if self._by_subject.get(subject) is group:
+            del self._by_subject[subject]
+            sub = self._subs.pop(subject, None)
+            if sub is not None:
+                self._spawn(sub.unsubscribe())
+
+    def claim(self, group: Group, data: bytes, ip: int, sport: int) -> None:
+        self._threadsafe(self._claim(group, data, ip, sport))
+
+    def released(self, group: Group, member: Registrant) -> None:
+        self._threadsafe(self._release(rules.claim_key(group.name, member.uuid_field)))
+
+    # -- life -------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop (the relay server calls it); :meth:`wait_closed` until NATS is let go."""
+        if self._closing:
+            return
+        self._closing = True
+        self.loop.remove_reader(self._tap.fileno())
+        self._tap.close()
+        for task in list(self._tasks):
+            task.cancel()
+        task = self.loop.create_task(self._close_nats())
+        task.add_done_callback(lambda _: self._closed.set())
+
+    async def _close_nats(self) -> None:
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.nc.close(), 2.0)
+
+    async def wait_closed(self) -> None:
+        await self._closed.wait()
+
+    def snapshot(self) -> dict[str, object]:
+        now = time.monotonic()
+        return {
+            "node": self.node, "instance": self.instance, "connected": self.nc.is_connected,
+            "nodes": self.liveness.nodes(now), "claims": len(self._claims),
+            "groups": len(self._groups), **self.counts,
+        }  # fmt: skip
+
+    def _spawn(self, coro: Coroutine[Any, Any, Any]) -> None:
+        task = self.loop.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def _threadsafe(self, coro: Coroutine[Any, Any, Any]) -> None:
+        """Start ``coro`` on the loop, from any thread (C data ports have their own)."""
+        try:
+            self.loop.call_soon_threadsafe(self._spawn, coro)
+        except RuntimeError:  # the loop is closed: shutting down
+            coro.close()
+
+    # -- datagrams out: tap -> NATS ------------------------------------------------------
+
+    def _drain(self) -> None:
+        """Read what the groups forwarded to the tap (by data port) and wake the publisher."""
+        outbox, recv = self._outbox, self._tap.recvfrom
+        for _ in range(_DRAIN_MAX):
+            try:
+                data, (_, port) = recv(2048)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            queue = outbox.get(port)
+            if queue is None:
+                queue = outbox[port] = []
+            queue.append(data)
+        if outbox:
+            self._wake.set()
+
+    async def _publisher(self) -> None:
+        counts = self.counts
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            outbox, self._outbox = self._outbox, {}
+            connected = self.nc.is_connected
+            for port, datagrams in outbox.items():
+                group = self._groups.get(port)
+                if group is None:
+                    continue
+                if not connected:
+                    counts["dropped_offline"] += len(datagrams)
+                    continue
+                subject = rules.group_subject(group.name)
+                for payload in rules.pack(datagrams):
+                    try:
+                        await self.nc.publish(subject, payload)
+                    except Exception as exc:  # disconnected meanwhile
+                        log.debug("cluster: publish failed: %s", exc)
+                        counts["dropped_offline"] += len(datagrams)
+                        break
+                    counts["messages_out"] += 1
+                    counts["bytes_out"] += len(payload)
+                counts["datagrams_out"] += len(datagrams)
+
+    # -- datagrams in: NATS -> this node's members --------------------------------------
+
+    async def _subscribe(self, subject: str) -> None:
+        sub = await self.nc.subscribe(subject, cb=self._on_batch, pending_msgs_limit=65536)
+        if self._by_subject.get(subject) is None or subject in self._subs:
+            await sub.unsubscribe()  # closed (or subscribed) again meanwhile
+        else:
+            self._subs[subject] = sub
+
+    async def _on_batch(self, msg: Any) -> None:
+        group = self._by_subject.get(msg.subject)
+        if group is None:
+            return
+        counts = self.counts
+        counts["messages_in"] += 1
+        counts["bytes_in"] += len(msg.data)
+        try:
+            datagrams = rules.unpack(msg.data)
+        except ValueError as exc:
+            counts["bad_batches"] += 1
+            log.debug("cluster: dropped a batch on %s: %s", msg.subject, exc)
+            return
+        counts["datagrams_in"] += len(datagrams)
+        now = time.monotonic()
+        with group.transport.hold():
+            for datagram in datagrams:
+                group.deliver(datagram, now)
+
+    # -- liveness ---------------------------------------------------------------------
+
+    async def _heartbeats(self) -> None:
+        beat = json.dumps({"node": self.node, "instance": self.instance}).encode()
+        while True:
+            if self.nc.is_connected:
+                with contextlib.suppress(Exception):
+                    await self.nc.publish(rules.HEARTBEAT_SUBJECT, beat)
+            await asyncio.sleep(rules.HEARTBEAT_INTERVAL)
+
+    async def _on_heartbeat(self, msg: Any) -> None:
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            self.liveness.heard(str(json.loads(msg.data)["instance"]), time.monotonic())
+
+    # -- claims -----------------------------------------------------------------------
+
+    async def _claim(self, group: Group, data: bytes, ip: int, sport: int) -> None:
+        uuid_field = data[HDR_OFF_UUID : HDR_OFF_UUID + UUID_LENGTH]
+        key = rules.claim_key(group.name, uuid_field)
+        mine = Claim(self.node, self.instance, ip, sport)
+        revision: int | None = 0  # 0: decided locally (NATS unreachable)
+        if self.nc.is_connected:
+            try:
+                revision = await asyncio.wait_for(self._take(key, mine), rules.CLAIM_TIMEOUT)
+            except Exception as exc:
+                log.warning("cluster: claim of %s undecided (%s): granted locally", key, exc)
+                revision = 0
+        if revision == 0:
+            self.counts["unconfirmed"] += 1
+        if self._groups.get(group.port) is not group:  # closed meanwhile
+            if revision:
+                await self._delete(key, revision)
+            return
+        with group.transport.hold():
+            if revision is None:
+                group.answer(data, ip, sport, Reply.REGIST_DUPLI)
+                code = Reply.REGIST_DUPLI
+            else:
+                code = group.admit(data, ip, sport, time.monotonic())
+        if revision is None:
+            self.counts["refused"] += 1
+        elif code == Reply.OK:
+            self.counts["claims"] += 1
+            self._claims[key] = (mine, revision)
+        elif code == Reply.NG and revision:  # the group filled up meanwhile
+            await self._delete(key, revision)
+
+    async def _take(self, key: str, mine: Claim) -> int | None:
+        """Claim ``key`` in the bucket: its revision, or None when a live node holds it."""
+        errors = _nats().js.errors
+        value = mine.encode()
+        try:
+            return int(await self.kv.create(key, value))
+        except errors.KeyWrongLastSequenceError:
+            pass
+        try:
+            entry = await self.kv.get(key)
+        except errors.KeyNotFoundError:  # released meanwhile
+            return int(await self.kv.create(key, value))
+        existing = Claim.decode(entry.value or b"")
+        now = time.monotonic()
+        alive = existing is not None and self.liveness.alive(existing.instance, now)
+        decision = rules.decide(existing, mine, alive)
+        if decision is Decision.TAKEN:
+            return None
+        try:
+            revision = int(await self.kv.update(key, value, last=entry.revision))
+        except errors.KeyWrongLastSequenceError:
+            return None  # another node was quicker
+        if decision is Decision.TAKE:
+            self.counts["taken_over"] += 1
+            log.info("cluster: took over %s from dead node %s", key,
+                     existing.node if existing else "?")  # fmt: skip
+        return revision
+
+    async def _release(self, key: str) -> None:
+        held = self._claims.pop(key, None)
+        if held is not None and held[1]:
+            await self._delete(key, held[1])
+
+    async def _delete(self, key: str, revision: int) -> None:
+        """Delete our claim unless someone took it over since (then it is theirs)."""
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.kv.delete(key, last=revision), rules.CLAIM_TIMEOUT)
+
+    # -- NATS back --------------------------------------------------------------------
+
+    def _reconnected(self) -> None:
+        self.counts["reconnects"] += 1
+        self.liveness.restart(time.monotonic())
+        log.info("cluster: NATS connection back; claiming %d members again", len(self._claims))
+        self._spawn(self._reassert())
+
+    async def _reassert(self) -> None:
+        """After a NATS restart the bucket may be gone (memory storage): create it and the
+        salt again, then claim every member of ours once more."""
+        try:
+            self.kv = await _bucket(self.nc)
+            salt = await _salt(self.kv, self._salt)
+        except Exception as exc:
+            log.warning("cluster: bucket not back yet (%s)", exc)
+            return
+        if salt != self._salt:
+            log.error("cluster: the bucket holds another salt: relay keys differ between nodes"
+                      " until the groups close")  # fmt: skip
+        for key, (mine, _) in list(self._claims.items()):
+            try:
+                revision = await self._take(key, mine)
+            except Exception as exc:
+                log.warning("cluster: claiming %s again failed: %s", key, exc)
+                continue
+            if revision is None:
+                self.counts["conflicts"] += 1
+                log.warning("cluster: %s was claimed by another node while NATS was away", key)
+            elif key in self._claims:
+                self._claims[key] = (mine, revision)
+
+
+async def _bucket(nc: Any) -> Any:
+    """The claims bucket, created when missing (memory storage: claims are soft state that
+    the nodes write again after a NATS restart)."""
+    from nats.js.api import KeyValueConfig, StorageType
+
+    js = nc.jetstream(timeout=2.0)
+    config = KeyValueConfig(bucket=rules.BUCKET, history=1, storage=StorageType.MEMORY)
+    return await js.create_key_value(config)
+
+
+async def _salt(kv: Any, proposal: bytes) -> bytes:
+    """The cluster's salt: the one stored, or ``proposal`` when there is none yet."""
+    errors = _nats().js.errors
+    try:
+        await kv.create(rules.SALT_KEY, proposal)
+        return proposal
+    except errors.KeyWrongLastSequenceError:
+        return bytes((await kv.get(rules.SALT_KEY)).value)
+
+
+def check_url(url: str) -> None:
+    """A one-line ConfigError for a ``--cluster`` value that is not a NATS URL, or when
+    nats-py is missing."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError:
+        parts, port = None, None
+    if parts is None or parts.scheme not in ("nats", "tls") or not parts.hostname:
+        raise ConfigError(f"--cluster {url!r}: give the NATS server as nats://HOST:4222")
+    del port
+    _nats()
+
+
+def default_node_name() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+__all__ = ["TAP_LABEL", "Cluster", "check_url", "default_node_name"]

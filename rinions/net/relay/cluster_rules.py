@@ -1,0 +1,188 @@
+"""The rules relay nodes share through NATS, without I/O: names, batches, claims, liveness.
+
+:mod:`rinions.net.relay.cluster` does the talking; everything it decides is here, with time
+passed in, so it is tested without a NATS server.
+
+* Each group has one NATS subject (:func:`group_subject`). A node sends every datagram its
+  group forwards once into it, several datagrams to one NATS message (:func:`pack`); every
+  other node serving the group fans them out to its own members.
+* The relay key of a group is the same on every node: an HMAC of the group name under a
+  cluster salt the first node stored in the key-value bucket (:func:`relay_key`), so a
+  LOGIN is answered at once, without asking NATS.
+* A UUID is claimed in the bucket (JetStream key-value ``create``, atomic across nodes).
+  An existing claim is ours, free to take over (its node stopped sending heartbeats), or
+  someone else's: REGIST_DUPLI (:func:`decide`).
+"""
+
+from __future__ import annotations
+
+import base64
+import enum
+import hashlib
+import hmac
+import json
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+from rinions.formats import KEY_LENGTH
+
+BUCKET = "rinions"  #: the JetStream key-value bucket of claims and the salt
+SALT_KEY = "salt"
+SUBJECT_PREFIX = "rinions.group."
+HEARTBEAT_SUBJECT = "rinions.nodes"
+HEARTBEAT_INTERVAL = 0.5  #: s between a node's heartbeats
+#: s without a heartbeat after which a node counts as dead and its claims may be taken over
+#: (its members need a few seconds more to notice the silence and log in elsewhere)
+DEAD_AFTER = 2.0
+CLAIM_TIMEOUT = 1.0  #: s a REGIST waits for the bucket before it is decided locally
+MAX_BATCH_BYTES = 60_000  #: payload of one NATS message (the server's default limit: 1 MB)
+
+BATCH_MAGIC = b"RN1"  #: leads every batch: format version 1
+_LEN = struct.Struct(">H")
+
+
+def group_token(name: bytes) -> str:
+    """The group name as NATS subject and key text (any bytes: hex)."""
+    return name.hex() or "-"
+
+
+def group_subject(name: bytes) -> str:
+    return SUBJECT_PREFIX + group_token(name)
+
+
+def claim_key(name: bytes, uuid_field: bytes) -> str:
+    """The bucket key of a UUID in a group; the UUID compared as the relay does (up to the
+    NUL, ASCII case folded)."""
+    uuid = uuid_field.split(b"\0", 1)[0].lower()
+    return f"claim.{group_token(name)}.{uuid.hex() or '-'}"
+
+
+def relay_key(salt: bytes, name: bytes) -> bytes:
+    """16 characters in the original's alphabet (base64 with ``/`` -> ``x``, ``+`` -> ``X``),
+    the same on every node for one salt and group name."""
+    digest = hmac.new(salt, b"rinions relay key\0" + name, hashlib.sha256).digest()
+    text = base64.b64encode(digest[:12]).decode("ascii")
+    return text.replace("/", "x").replace("+", "X").encode("ascii")[:KEY_LENGTH]
+
+
+# -- batches ------------------------------------------------------------------------------
+
+
+def pack(datagrams: Iterable[bytes | memoryview], limit: int = MAX_BATCH_BYTES) -> Iterator[bytes]:
+    """NATS payloads carrying ``datagrams`` in order: ``RN1`` then (u16 length, bytes) each,
+    every payload at most ``limit`` bytes (one datagram over it travels alone)."""
+    parts: list[bytes | memoryview] = [BATCH_MAGIC]
+    size = len(BATCH_MAGIC)
+    for datagram in datagrams:
+        n = len(datagram)
+        if n > 0xFFFF:
+            raise ValueError(f"a datagram of {n} bytes does not fit a batch entry")
+        if size + 2 + n > limit and len(parts) > 1:
+            yield b"".join(parts)
+            parts, size = [BATCH_MAGIC], len(BATCH_MAGIC)
+        parts += (_LEN.pack(n), datagram)
+        size += 2 + n
+    if len(parts) > 1:
+        yield b"".join(parts)
+
+
+def unpack(payload: bytes) -> list[memoryview]:
+    """The datagrams of one batch; ValueError when it is not a whole batch of ours."""
+    if payload[: len(BATCH_MAGIC)] != BATCH_MAGIC:
+        raise ValueError("not a rinions batch (or a newer version)")
+    view = memoryview(payload)
+    out = []
+    at, end = len(BATCH_MAGIC), len(payload)
+    while at < end:
+        if at + 2 > end:
+            raise ValueError("batch cut inside a length")
+        (n,) = _LEN.unpack_from(payload, at)
+        at += 2
+        if at + n > end:
+            raise ValueError("batch cut inside a datagram")
+        out.append(view[at : at + n])
+        at += n
+    return out
+
+
+# -- claims -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Claim:
+    """Who holds a UUID: the node (its name for people, its instance for the rules) and the
+    member's address there."""
+
+    node: str
+    instance: str  #: random per node process: a restarted node is a new instance
+    ip: int
+    port: int
+
+    def encode(self) -> bytes:
+        fields = {"node": self.node, "instance": self.instance, "ip": self.ip, "port": self.port}
+        return json.dumps(fields, separators=(",", ":")).encode()
+
+    @classmethod
+    def decode(cls, raw: bytes) -> Claim | None:
+        """None for a value that is not a claim (written by something else)."""
+        try:
+            fields = json.loads(raw)
+            return cls(str(fields["node"]), str(fields["instance"]), int(fields["ip"]),
+                       int(fields["port"]))  # fmt: skip
+        except (ValueError, KeyError, TypeError):
+            return None
+
+
+class Decision(enum.Enum):
+    OURS = "ours"  #: this node's own claim (a repeated REGIST, a stale entry of ours)
+    TAKE = "take"  #: its node is dead or the value is not a claim: overwrite it
+    TAKEN = "taken"  #: held by a member at a live node: REGIST_DUPLI
+
+
+def decide(existing: Claim | None, mine: Claim, owner_alive: bool) -> Decision:
+    """What a REGIST meets when the UUID's key exists already. This node's own entries are
+    its to overwrite: the relay core checked its local members before asking."""
+    if existing is None:
+        return Decision.TAKE
+    if existing.instance == mine.instance:
+        return Decision.OURS
+    return Decision.TAKEN if owner_alive else Decision.TAKE
+
+
+class Liveness:
+    """Which node instances sent a heartbeat lately. Right after (re)connecting nothing is
+    known yet, so for ``dead_after`` every other instance counts as alive: a node never takes
+    over claims before it could have heard their owners."""
+
+    def __init__(self, me: str, now: float, dead_after: float = DEAD_AFTER) -> None:
+        self.me = me
+        self.dead_after = dead_after
+        self._since = now
+        self._heard: dict[str, float] = {}
+
+    def restart(self, now: float) -> None:
+        """Forget what was heard (NATS came back: the others may have changed)."""
+        self._since = now
+        self._heard.clear()
+
+    def heard(self, instance: str, now: float) -> None:
+        self._heard[instance] = now
+
+    def alive(self, instance: str, now: float) -> bool:
+        if instance == self.me:
+            return True
+        last = self._heard.get(instance, self._since)
+        return now - last <= self.dead_after
+
+    def nodes(self, now: float) -> list[str]:
+        """The other instances alive now."""
+        return sorted(i for i, t in self._heard.items() if now - t <= self.dead_after)
+
+
+__all__ = [
+    "BATCH_MAGIC", "BUCKET", "CLAIM_TIMEOUT", "DEAD_AFTER", "HEARTBEAT_INTERVAL",
+    "HEARTBEAT_SUBJECT", "MAX_BATCH_BYTES", "SALT_KEY", "SUBJECT_PREFIX", "Claim", "Decision",
+    "Liveness", "claim_key", "decide", "group_subject", "group_token", "pack", "relay_key",
+    "unpack",
+]  # fmt: skip

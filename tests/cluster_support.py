@@ -1,0 +1,117 @@
+"""Helpers for the cluster tests: a real nats-server and relay nodes as real processes."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tool_support import need
+
+from rinions.formats import HEADER_SIZE, Command
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class NatsServer:
+    """``nats-server -js`` on a free loopback port, with its store in ``folder``; stop() and
+    start() again keep the port (a NATS restart)."""
+
+    def __init__(self, folder: Path) -> None:
+        self.binary = need(shutil.which("nats-server"), "nats-server (Debian package nats-server)")
+        self.folder = folder
+        self.port = free_port()
+        self.monitor_port = free_port()
+        self.url = f"nats://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> NatsServer:
+        command = [self.binary, "-a", "127.0.0.1", "-p", str(self.port), "-js",
+                   "-sd", str(self.folder), "-m", str(self.monitor_port)]  # fmt: skip
+        log = open(self.folder / "nats.log", "ab")  # noqa: SIM115 (the server keeps it)
+        self.proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    return self
+            except OSError:
+                if self.proc.poll() is not None:
+                    break
+                time.sleep(0.05)
+        raise RuntimeError(f"nats-server did not start: {(self.folder / 'nats.log').read_text()}")
+
+    def varz(self) -> dict:
+        import json
+        from urllib.request import urlopen
+
+        with urlopen(f"http://127.0.0.1:{self.monitor_port}/varz", timeout=2) as answer:
+            return json.load(answer)
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(10)
+            self.proc = None
+
+
+class RelayNode:
+    """``rinions relay --cluster URL`` as a real process (killed for real by :meth:`kill`)."""
+
+    def __init__(self, url: str, name: str, data_ports: tuple[int, int], folder: Path,
+                 engine: str = "auto") -> None:  # fmt: skip
+        self.name = name
+        self.port = free_port(socket.SOCK_DGRAM)
+        self.log_path = folder / f"relay-{name}.log"
+        command = [sys.executable, "-m", "rinions.relay", "--bind", "127.0.0.1", "-p",
+                   str(self.port), "--min-port", str(data_ports[0]), "--max-port",
+                   str(data_ports[1]), "--cluster", url, "--node-name", name, "--engine",
+                   engine, "-d"]  # fmt: skip
+        log = open(self.log_path, "ab")  # noqa: SIM115 (the relay keeps it)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        log.close()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return ("127.0.0.1", self.port)
+
+    def wait_ready(self, timeout: float = 20.0) -> RelayNode:
+        """Until the login port answers (ERROR to a non-LOGIN probe: no group is opened)."""
+        probe = bytes([int(Command.LOGOUT)]) + bytes(HEADER_SIZE - 1)
+        deadline = time.monotonic() + timeout
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.settimeout(0.2)
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    break
+                sock.sendto(probe, self.address)
+                try:
+                    sock.recvfrom(2048)
+                    return self
+                except (TimeoutError, ConnectionRefusedError):
+                    continue
+        raise RuntimeError(f"relay {self.name} did not start: {self.log_path.read_text()}")
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
