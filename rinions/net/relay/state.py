@@ -337,6 +337,7 @@ class Group:
         other nodes): it never expires and counts for no rule."""
         member = Registrant(ip, port, label.ljust(UUID_LENGTH, b"\0"), int_to_ip(ip), pinned=True)
         self._add(member, float("inf"))  # never silent
+        self.due[member.index] = float("-inf")  # and never throttled
         self.pinned += 1
 
     def deliver(self, data: bytes | memoryview, now: float) -> None:

@@ -1,0 +1,134 @@
+"""Three relay nodes joined through a real nats-server, four real clients in one group.
+
+The issue's must-show: everyone sees everyone across nodes; a node killed (a real process
+kill) has its clients back in the group within 10 s, measured; NATS restarted, local
+forwarding never stops and cross-node forwarding resumes.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from contextlib import ExitStack
+
+import pytest
+from client_support import make_uuid, pose, quick_config, running_client, wait_for
+from cluster_support import NatsServer, RelayNode
+from conftest import unique_prefix
+
+pytest.importorskip("nats", reason="nats-py: pip install 'rinions[cluster]'")
+
+_BASE = 34000 + (os.getpid() % 100) * 30  # data ports of this test process: 3 nodes x 10
+
+
+class Seen:
+    """Per observing client: when each other UUID's frame last arrived, and how many."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, float] = {}
+        self.count: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def observer(self, own: str):
+        def observe(uuid, channel, msec, frame) -> None:
+            text = uuid.decode() if isinstance(uuid, bytes) else str(uuid)
+            if text != own:
+                with self._lock:
+                    self.last[text] = time.monotonic()
+                    self.count[text] = self.count.get(text, 0) + 1
+
+        return observe
+
+    def fresh(self, uuid: str, within: float = 0.5) -> bool:
+        return time.monotonic() - self.last.get(uuid, -1e9) < within
+
+
+class Streamer:
+    """Every client sends a frame about 30 times a second."""
+
+    def __init__(self, clients) -> None:
+        self._clients = list(clients)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        frame = pose(0.25)
+        while not self._stop.wait(1 / 30):
+            for client in self._clients:
+                client.send_frame(frame)
+
+    def __enter__(self) -> Streamer:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+@pytest.fixture
+def nats_server(tmp_path):
+    server = NatsServer(tmp_path).start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_path):
+    nodes = [RelayNode(nats_server.url, name, (_BASE + 10 * i, _BASE + 10 * i + 9), tmp_path)
+             for i, name in enumerate("abc")]  # fmt: skip
+    try:
+        for node in nodes:
+            node.wait_ready()
+        a, b, c = (node.address for node in nodes)
+        # each client starts at its own node and knows the others, in order
+        homes = [(a, b, c), (a, b, c), (b, c, a), (c, a, b)]
+        uuids = [make_uuid() for _ in homes]
+        seen = [Seen() for _ in homes]
+        with ExitStack() as stack:
+            clients = []
+            for i, relays in enumerate(homes):
+                cfg = quick_config(relays[0][1], group="CLUSTER", uuid=uuids[i], relays=relays,
+                                   keepalive=1.0, silence_timeout=None, reply_timeout=1.0)  # fmt: skip
+                assert cfg.effective_silence_timeout == 3.0  # several relays: move on quickly
+                client, _ = stack.enter_context(
+                    running_client(cfg, unique_prefix(f"cl{i}"), on_frame=seen[i].observer(uuids[i]))
+                )  # fmt: skip
+                clients.append(client)
+            stack.enter_context(Streamer(clients))
+
+            def everyone_sees_everyone() -> bool:
+                return all(seen[i].fresh(uuids[j]) for i in range(4) for j in range(4) if i != j)
+
+            assert wait_for(everyone_sees_everyone, timeout=10), [s.count for s in seen]
+            keys = {client.session.key for client in clients}
+            assert len(keys) == 1, "one relay key for the group on every node"
+
+            # -- node b killed: its client (2) comes back through node c within 10 s
+            nodes[1].kill()
+            killed = time.monotonic()
+            assert wait_for(lambda: not seen[0].fresh(uuids[2]), timeout=5)  # it was cut off
+            assert wait_for(everyone_sees_everyone, timeout=10), [s.count for s in seen]
+            back = time.monotonic() - killed
+            assert back < 10.0, f"back in the group after {back:.1f} s"
+            assert clients[2].session.data_addr[0] == "127.0.0.1"
+            assert clients[2].stats().joins >= 2
+
+            # -- NATS restarted: local forwarding never stops, cross-node comes back
+            nats_server.stop()
+            stopped = time.monotonic()
+            gaps = []
+            while time.monotonic() - stopped < 1.5:  # clients 0 and 1 share node a
+                gaps.append(time.monotonic() - seen[0].last.get(uuids[1], 0))
+                time.sleep(0.05)
+            assert max(gaps) < 0.5, "local forwarding went on without NATS"
+            assert wait_for(lambda: not seen[0].fresh(uuids[3]), timeout=3)  # c is cut off
+            nats_server.start()
+            assert wait_for(everyone_sees_everyone, timeout=15), [s.count for s in seen]
+            print(f"node loss: back in {back:.2f} s; NATS restart: resumed after "
+                  f"{time.monotonic() - stopped:.2f} s")  # fmt: skip
+    finally:
+        for node in nodes:
+            node.stop()
