@@ -115,6 +115,7 @@ class Cluster:
             log.debug("cluster: NATS: %s", exc)
 
         try:
+            await _reachable(url)  # nats-py would retry a first connect for ever
             nc = await nats.connect(
                 url, name=f"rinions relay {node}", no_echo=True, allow_reconnect=True,
                 max_reconnect_attempts=-1, reconnect_time_wait=0.5, connect_timeout=3,
@@ -180,6 +181,13 @@ class Cluster:
         task.add_done_callback(lambda _: self._closed.set())
 
     async def _close_nats(self) -> None:
+        """Release our claims (a node that stops cleanly frees its members' UUIDs at once;
+        a killed one after DEAD_AFTER), then let go of NATS."""
+        claims, self._claims = self._claims, {}
+        if self.nc.is_connected and claims:
+            deletes = [self._delete(key, rev) for key, (_, rev) in claims.items() if rev]
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.gather(*deletes), rules.CLAIM_TIMEOUT)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self.nc.close(), 2.0)
 
@@ -395,6 +403,17 @@ class Cluster:
                 log.warning("cluster: %s was claimed by another node while NATS was away", key)
             elif key in self._claims:
                 self._claims[key] = (mine, revision)
+
+
+async def _reachable(url: str, timeout: float = 3.0) -> None:
+    """OSError unless a TCP connection to the URL's server opens within ``timeout``."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    _, writer = await asyncio.wait_for(
+        asyncio.open_connection(parts.hostname, parts.port or 4222), timeout
+    )
+    writer.close()
 
 
 async def _bucket(nc: Any) -> Any:

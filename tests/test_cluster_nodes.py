@@ -1,0 +1,191 @@
+"""Relay nodes in this process (both engines) joined through a real nats-server: one relay
+key, REGIST_DUPLI, LOGOUT and expiry across nodes, a dead node's claim taken over, and the
+``--cluster`` errors."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from client_support import make_uuid, transfer, wait_for
+from cluster_support import NatsServer
+
+from rinions.errors import ConfigError, RelayError
+from rinions.formats import Command, Reply
+from rinions.net import codec as protocol
+from rinions.net.relay import cluster_rules as rules
+from rinions.net.relay.config import RelayConfig
+from rinions.relay import RelayThread
+
+nats = pytest.importorskip("nats", reason="nats-py: pip install 'rinions[cluster]'")
+
+_BASE = 37000 + (os.getpid() % 100) * 20
+
+
+@pytest.fixture(scope="module")
+def nats_server(tmp_path_factory):
+    server = NatsServer(tmp_path_factory.mktemp("nats")).start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(params=["python", "c"])
+def nodes(request, nats_server):
+    """Two relay nodes (a, b) with short expiry, on the engine of the test."""
+    if request.param == "c":
+        from rinions import _native
+
+        if not _native.available("relay"):
+            pytest.skip("platform: the C relay engine is not built here")
+    made = []
+    for i in range(2):
+        low = _BASE + 10 * i
+        config = RelayConfig(min_data_port=low, max_data_port=low + 9, registrant_timeout=1.5,
+                             housekeeping_interval=0.2)  # fmt: skip
+        made.append(RelayThread(config=config, engine=request.param, cluster=nats_server.url,
+                                node_name=f"n{i}").start())  # fmt: skip
+    try:
+        yield made
+    finally:
+        for node in made:
+            node.stop()
+
+
+class Member:
+    """A raw client socket: LOGIN and REGIST at one node, then datagrams by hand."""
+
+    def __init__(self, node: RelayThread, group: str = "NODES") -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(2.0)
+        self.port = self.sock.getsockname()[1]
+        self.sock.sendto(protocol.login(group), ("127.0.0.1", node.login_port))
+        reply = protocol.decode_header(self.sock.recv(2048))
+        assert reply.reply == Reply.OK
+        self.key = reply.key[:16]
+        self.data = ("127.0.0.1", reply.port)
+
+    def regist(self, uuid: str) -> int:
+        self.uuid = uuid
+        self.sock.sendto(protocol.regist(self.key, uuid), self.data)
+        return self.receive(Command.REGIST).reply
+
+    def receive(self, command: int, timeout: float = 2.0) -> protocol.Header:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            header = protocol.decode_header(self.sock.recv(2048))
+            if header.command == command:
+                return header
+        raise TimeoutError(f"no {command!r}")
+
+    def send(self, datagram: bytes) -> None:
+        self.sock.sendto(datagram, self.data)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_one_key_dupli_across_nodes_and_release_on_logout(nodes):
+    a, b = nodes
+    at_a, at_b = Member(a), Member(b)
+    assert at_a.key == at_b.key and at_a.data != at_b.data
+    uuid = make_uuid()
+    assert at_a.regist(uuid) == Reply.OK
+    assert at_b.regist(uuid.upper()) == Reply.REGIST_DUPLI  # compared as one relay does
+    at_a.send(protocol.logout(at_a.key, uuid, at_a.port))
+
+    def free() -> bool:
+        return at_b.regist(uuid) == Reply.OK
+
+    assert wait_for(free, timeout=3, interval=0.1)
+    other = make_uuid()
+    assert at_a.regist(other) == Reply.OK
+    at_b.send(transfer(uuid, 7, 0.5, key=at_b.key, port=at_b.port))
+    got = at_a.receive(Command.TRANSFER)  # b's member reaches a's through NATS
+    assert got.uuid.decode() == uuid and got.key[:16] == at_a.key
+    assert b.stats()["cluster"]["claims"] >= 1
+    at_a.close()
+    at_b.close()
+
+
+def test_expiry_at_one_node_is_announced_at_the_other_and_frees_the_uuid(nodes):
+    a, b = nodes
+    quiet, watcher = Member(a, "EXPIRY"), Member(b, "EXPIRY")
+    silent_uuid = make_uuid()
+    assert quiet.regist(silent_uuid) == Reply.OK
+    assert watcher.regist(make_uuid()) == Reply.OK
+    deadline = time.monotonic() + 6
+    announced = None
+    while time.monotonic() < deadline and announced is None:
+        watcher.send(protocol.alive(watcher.key, watcher.uuid, watcher.port, 0))  # stay fresh
+        try:
+            header = watcher.receive(Command.DELETE, timeout=0.3)
+        except (TimeoutError, socket.timeout):
+            continue
+        if header.uuid.decode() == silent_uuid:
+            announced = header
+    assert announced is not None, "the server DELETE of the expired member reached node b"
+    assert announced.key[:16] == watcher.key
+    fresh = Member(b, "EXPIRY")  # the expired UUID's claim went with it
+    assert wait_for(lambda: fresh.regist(silent_uuid) == Reply.OK, timeout=3, interval=0.2)
+    for member in (quiet, watcher, fresh):
+        member.close()
+
+
+async def _write_claim(url: str, key: str, claim: rules.Claim) -> None:
+    nc = await nats.connect(url)
+    try:
+        kv = await nc.jetstream().key_value(rules.BUCKET)
+        await kv.put(key, claim.encode())
+    finally:
+        await nc.close()
+
+
+def test_a_dead_nodes_claim_is_taken_over_after_its_heartbeats_stop(nodes, nats_server):
+    a, _ = nodes
+    member = Member(a, "DEAD")
+    uuid = make_uuid()
+    ghost = rules.Claim("gone", "0123456789abcdef", 0x7F000001, 1234)  # never sends heartbeats
+    asyncio.run(_write_claim(nats_server.url, rules.claim_key(b"DEAD", uuid.encode()), ghost))
+    started = time.monotonic()
+    answers = []
+    while time.monotonic() - started < 6:
+        answers.append(member.regist(uuid))
+        if answers[-1] == Reply.OK:
+            break
+        time.sleep(0.2)
+    assert answers[-1] == Reply.OK
+    assert a.stats()["cluster"]["taken_over"] >= 1
+    member.close()
+
+
+def test_cluster_errors_are_one_line(nats_server):
+    from rinions.net.relay.cluster import check_url
+
+    with pytest.raises(ConfigError, match="nats://HOST:4222"):
+        check_url("localhost:4222")
+    closed = socket.socket()
+    closed.bind(("127.0.0.1", 0))
+    port = closed.getsockname()[1]
+    closed.close()
+    with pytest.raises(RelayError, match="cannot reach NATS"):
+        RelayThread(cluster=f"nats://127.0.0.1:{port}").start(timeout=20)
+    run = subprocess.run([sys.executable, "-m", "rinions.relay", "--cluster", "nowhere"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert run.returncode == 2
+    assert run.stderr.strip().count("\n") == 0 and "--cluster" in run.stderr
+
+
+def test_without_nats_py_the_error_names_the_extra(monkeypatch):
+    from rinions.net.relay.cluster import check_url
+
+    monkeypatch.setitem(sys.modules, "nats", None)  # import nats -> ImportError
+    with pytest.raises(ConfigError, match=r"pip install 'rinions\[cluster\]'"):
+        check_url("nats://127.0.0.1:4222")
