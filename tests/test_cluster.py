@@ -91,11 +91,13 @@ def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_pa
             clients = []
             for i, relays in enumerate(homes):
                 cfg = quick_config(relays[0][1], group="CLUSTER", uuid=uuids[i], relays=relays,
-                                   keepalive=1.0, silence_timeout=None, reply_timeout=1.0)  # fmt: skip
+                                   keepalive=1.0, silence_timeout=None,
+                                   reply_timeout=1.0)  # fmt: skip
                 assert cfg.effective_silence_timeout == 3.0  # several relays: move on quickly
+                observe = seen[i].observer(uuids[i])
                 client, _ = stack.enter_context(
-                    running_client(cfg, unique_prefix(f"cl{i}"), on_frame=seen[i].observer(uuids[i]))
-                )  # fmt: skip
+                    running_client(cfg, unique_prefix(f"cl{i}"), on_frame=observe)
+                )
                 clients.append(client)
             stack.enter_context(Streamer(clients))
 
