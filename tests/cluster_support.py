@@ -26,7 +26,8 @@ class NatsServer:
     start() again keep the port (a NATS restart)."""
 
     def __init__(self, folder: Path) -> None:
-        self.binary = need(shutil.which("nats-server"), "nats-server (Debian package nats-server)")
+        found = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin")
+        self.binary = need(found, "nats-server (Debian package nats-server)")
         self.folder = folder
         self.port = free_port()
         self.monitor_port = free_port()
