@@ -115,7 +115,7 @@ async def serve(
     if cluster:
         from rinions.net.relay.cluster import Cluster
 
-        peers = await Cluster.connect(cluster, node_name)
+        peers = await Cluster.connect(cluster, node_name, engine=legacy_engine(engine, native))
     server = RelayServer(cfg, engine=engine, native=native, spin_us=spin_us,
                          split_min=split_min, cluster=peers)  # fmt: skip
     try:

@@ -32,10 +32,12 @@ import time
 from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
+from rinions import _native
 from rinions.errors import ConfigError, RelayError
 from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
 from rinions.net.relay import cluster_rules as rules
 from rinions.net.relay.cluster_rules import Claim, Decision
+from rinions.net.relay.relay_native import NativeTap
 
 if TYPE_CHECKING:
     from rinions.net.relay.state import Group, Registrant
@@ -65,7 +67,9 @@ class Cluster:
     """This node's link to the others; the relay core's :class:`~.cluster_peers.Peers`.
     Create it with :meth:`connect` on the relay's event loop."""
 
-    def __init__(self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float) -> None:
+    def __init__(
+        self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float, engine: str = "auto"
+    ) -> None:
         self.nc = nc
         self.kv = kv
         self.node = node
@@ -89,16 +93,24 @@ class Cluster:
         with contextlib.suppress(OSError):
             tap.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _TAP_BUFFER)
         self.tap_port = tap.getsockname()[1]
+        #: "c": the tap is read with recvmmsg (relay_native.NativeTap); "python": recvfrom
+        self.engine = _native.choose_engine(engine, "fanout")
+        if self.engine == "c":
+            self._read = NativeTap(tap).drain
+        else:
+            self._read = lambda limit: python_drain(tap, limit)
         self.loop.add_reader(tap.fileno(), self._drain)
         self._spawn(self._publisher())
         self._spawn(self._heartbeats())
 
     @classmethod
     async def connect(
-        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER
+        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER,
+        engine: str = "auto",
     ) -> Cluster:
         """Connect to NATS at ``url`` (RelayError, one line, when it cannot be reached or
-        lacks JetStream), fetch the cluster salt and start serving."""
+        lacks JetStream), fetch the cluster salt and start serving. ``engine`` as the
+        relay's: "c" reads the tap in C."""
         nats = _nats()
         node = node or default_node_name()
         holder: list[Cluster] = []
@@ -132,7 +144,7 @@ class Cluster:
             await nc.close()
             raise RelayError(f"--cluster {url}: no JetStream key-value store ({exc}): start "
                              "nats-server with -js") from None
-        cluster = cls(nc, kv, salt, node, dead_after)
+        cluster = cls(nc, kv, salt, node, dead_after, engine)
         holder.append(cluster)
         await nc.subscribe(rules.HEARTBEAT_SUBJECT, cb=cluster._on_heartbeat)
         log.info("cluster: node %s (%s) joined through %s", node, cluster.instance, url)
@@ -218,14 +230,13 @@ class Cluster:
 
     def _drain(self) -> None:
         """Read what the groups forwarded to the tap (by data port) and wake the publisher."""
-        outbox, recv = self._outbox, self._tap.recvfrom
-        for _ in range(_DRAIN_MAX):
-            try:
-                data, (_, port) = recv(2048)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                break
+        outbox = self._outbox
+        try:
+            arrived = self._read(_DRAIN_MAX)
+        except OSError as exc:
+            log.debug("cluster: tap: %s", exc)
+            return
+        for port, data in arrived:
             queue = outbox.get(port)
             if queue is None:
                 queue = outbox[port] = []
@@ -283,7 +294,7 @@ class Cluster:
             return
         counts["datagrams_in"] += len(datagrams)
         now = time.monotonic()
-        with group.transport.hold():
+        with group.transport.hold_batch():  # type: ignore[attr-defined]
             for datagram in datagrams:
                 group.deliver(datagram, now)
 
@@ -436,6 +447,18 @@ async def _salt(kv: Any, proposal: bytes) -> bytes:
         return bytes((await kv.get(rules.SALT_KEY)).value)
 
 
+def python_drain(sock: socket.socket, limit: int) -> list[tuple[int, bytes]]:
+    """Up to ``limit`` waiting datagrams as (source port, bytes) (NativeTap in Python)."""
+    out = []
+    for _ in range(limit):
+        try:
+            data, (_, port) = sock.recvfrom(2048)
+        except (BlockingIOError, InterruptedError):
+            break
+        out.append((port, data))
+    return out
+
+
 def check_url(url: str) -> None:
     """A one-line ConfigError for a ``--cluster`` value that is not a NATS URL, or when
     nats-py is missing."""
@@ -456,4 +479,4 @@ def default_node_name() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-__all__ = ["TAP_LABEL", "Cluster", "check_url", "default_node_name"]
+__all__ = ["TAP_LABEL", "Cluster", "check_url", "default_node_name", "python_drain"]

@@ -13,6 +13,7 @@ import logging
 import socket
 import time
 from collections.abc import Iterable
+from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -38,6 +39,9 @@ class DataPort(Transport, Protocol):
 
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as one receive batch."""
+
+    def hold_batch(self) -> AbstractContextManager[object]:
+        """:meth:`hold`; fan-outs inside may be sent together when it ends."""
 
     def join(self, timeout: float = 2.0) -> None:
         """Wait until the port has let go of its socket (after :meth:`close`)."""
@@ -90,6 +94,8 @@ class PythonDataPort(asyncio.DatagramProtocol):
     def hold(self) -> contextlib.nullcontext[None]:
         """Nothing to hold: the group is only touched on the loop's thread."""
         return contextlib.nullcontext()
+
+    hold_batch = hold  #: each send goes out at once
 
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as if they had arrived at

@@ -156,6 +156,18 @@ class NativeDataPort:
             finally:
                 self._lib.rn_relay_lock_release(self._clock)
 
+    @contextlib.contextmanager
+    def hold_batch(self) -> Iterator[None]:
+        """:meth:`hold`, with the fan-outs made inside sent together when it ends (one
+        ``sendmmsg`` for many datagrams: the cluster's deliveries from other nodes)."""
+        with self.hold():
+            self._collect = True
+            try:
+                yield
+            finally:
+                self._collect = False
+                self._flush()
+
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as one receive batch at
         ``now``, on the caller's thread, exactly as the serving thread handles one (the test
@@ -442,4 +454,37 @@ class NativeDataPort:
             self._helper = None
 
 
-__all__ = ["WAIT_MS", "NativeDataPort"]
+class NativeTap:
+    """Reads what waits on a socket with one ``recvmmsg`` per 64 datagrams (the cluster's tap,
+    :mod:`rinions.net.relay.cluster`); :func:`rinions.net.relay.cluster.python_drain` is the
+    same in Python."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        ffi, lib = _native.require("fanout")
+        self._lib = lib
+        self.fd = sock.fileno()
+        self._slot, self._batch = lib.RN_FANOUT_SLOT, lib.RN_FANOUT_BATCH
+        self._buf = ffi.new("unsigned char[]", self._slot * self._batch)
+        self._view = memoryview(ffi.buffer(self._buf))
+        self._lens = ffi.new("int32_t[]", self._batch)
+        self._ips = ffi.new("uint32_t[]", self._batch)
+        self._ports = ffi.new("uint16_t[]", self._batch)
+
+    def drain(self, limit: int) -> list[tuple[int, bytes]]:
+        """Up to about ``limit`` waiting datagrams as (source port, bytes), in order."""
+        out: list[tuple[int, bytes]] = []
+        lib, view, slot, lens, ports = self._lib, self._view, self._slot, self._lens, self._ports
+        while len(out) < limit:
+            n = lib.rn_recv_batch(self.fd, self._buf, slot, self._batch, lens, self._ips, ports)
+            if n <= 0:
+                break
+            for i in range(n):
+                size = lens[i]
+                if size >= 0:
+                    out.append((socket.ntohs(ports[i]), bytes(view[i * slot : i * slot + size])))
+            if n < self._batch:
+                break
+        return out
+
+
+__all__ = ["WAIT_MS", "NativeDataPort", "NativeTap"]

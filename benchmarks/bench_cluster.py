@@ -1,0 +1,270 @@
+"""Relay nodes joined through NATS: what crossing from one node to another costs.
+
+Side by side in one run, on loopback, each relay in its own process (``python -m
+rinions.relay``) and a real ``nats-server -js``:
+
+* **alone**: one relay; the sender and the timed receiver are members at it;
+* **pair**: two nodes (``--cluster``) sharing the group; the sender is a member at node A,
+  the receivers at node B, so every datagram crosses NATS.
+
+Printed: member datagrams per second carried from A to B at the highest rate the timed
+receiver got (nearly) all of (504-byte TRANSFERs, a 21-member group's frame size), how many
+shared one NATS message, the delay p50/p99 (feeder send -> receiver) at half that rate for
+both set-ups and the difference (the added delay), and the bytes crossing NATS per member
+datagram, counted by the NATS server itself (``/varz``): into it once, out of it once per
+remote *node*, with three members at node B (not once per remote member).
+
+Usage: python benchmarks/bench_cluster.py [--quick] [--engine c|python]
+Needs nats-server (Debian package) and nats-py (``pip install 'rinions[cluster]'``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from urllib.request import urlopen
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_relay import (  # noqa: E402
+    HOST,
+    Relay,
+    feed,
+    fine_timer_slack,
+    free_port,
+    packets,
+    timed_receiver,
+)
+
+from rinions.formats import Command, Reply  # noqa: E402
+from rinions.net import codec as protocol  # noqa: E402
+
+LOSSLESS = 0.995  #: share of the datagrams the receiver must get for a rate to count
+DELAY_COUNT = 20000
+
+
+class Nats:
+    """``nats-server -js`` on free ports; ``varz()`` reads its counters."""
+
+    def __init__(self, folder: str) -> None:
+        binary = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin")
+        if binary is None:
+            raise SystemExit("nats-server is not installed (Debian: apt install nats-server)")
+        self.port, self.monitor = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+        self.url = f"nats://{HOST}:{self.port}"
+        self.proc = subprocess.Popen([binary, "-a", HOST, "-p", str(self.port), "-js", "-sd",
+                                      folder, "-m", str(self.monitor)],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        for _ in range(100):
+            try:
+                self.varz()
+                return
+            except OSError:
+                time.sleep(0.05)
+        raise SystemExit("nats-server did not start")
+
+    def varz(self) -> dict:
+        with urlopen(f"http://{HOST}:{self.monitor}/varz", timeout=2) as answer:
+            return json.load(answer)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def member(relay: Relay, uuid: str, group: str = "BENCH") -> tuple[socket.socket, bytes, tuple]:
+    """A socket registered at ``relay``: (socket, relay key, data address, NAT port)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    sock.bind((HOST, 0))
+    sock.settimeout(0.5)
+    for _ in range(60):  # the relay may still be starting
+        sock.sendto(protocol.login(group), (HOST, relay.login_port))
+        try:
+            login = protocol.decode_header(sock.recv(2048))
+            break
+        except socket.timeout:
+            continue
+    else:
+        raise SystemExit("relay did not answer LOGIN")
+    data = (HOST, login.port)
+    sock.sendto(protocol.regist(login.key, uuid), data)
+    while True:
+        reply = protocol.decode_header(sock.recv(2048))
+        if reply.command == Command.REGIST:
+            break
+    assert reply.reply == Reply.OK, reply
+    return sock, login.key, (data, reply.port)
+
+
+def counting_receiver(sock: socket.socket, conn) -> None:  # pragma: no cover (child)
+    """Child process: datagrams received until 1 s of silence."""
+    sock.settimeout(1.0)
+    got = 0
+    try:
+        while True:
+            sock.recv(2048)
+            got += 1
+    except OSError:
+        pass
+    conn.send(got)
+
+
+def carried(receiver: socket.socket, dest, pkts, rate: float, count: int) -> tuple[float, int]:
+    """Feed ``count`` datagrams at ``rate``; returns (achieved rate, received)."""
+    parent, child = mp.Pipe()
+    proc = mp.Process(target=counting_receiver, args=(receiver, child))
+    proc.start()
+    time.sleep(0.3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        achieved = feed(tx, dest, pkts, rate, count)
+    got = parent.recv()
+    proc.join(5)
+    return achieved, got
+
+
+def delay(receiver: socket.socket, dest, pkts, rate: float) -> tuple[float, float]:
+    stamps = np.zeros(DELAY_COUNT, np.int64)
+    parent, child = mp.Pipe()
+    proc = mp.Process(target=timed_receiver, args=(receiver, DELAY_COUNT, child))
+    proc.start()
+    time.sleep(0.3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        feed(tx, dest, pkts, rate, DELAY_COUNT, stamps)
+    arrivals = parent.recv()
+    proc.join(5)
+    ok = arrivals > 0
+    p50, p99 = np.percentile((arrivals[ok] - stamps[ok]) / 1000.0, [50, 99])
+    return float(p50), float(p99)
+
+
+def nats_floor(url: str, count: int = 3000) -> tuple[float, float]:
+    """p50/p99 (us) of one nats-py publish -> callback hop between two connections of one
+    process: what any NATS message costs here, before the relay does anything."""
+    import asyncio
+
+    import nats
+
+    async def run() -> list[int]:
+        pub, sub = await nats.connect(url), await nats.connect(url)
+        lat: list[int] = []
+
+        async def arrived(msg) -> None:
+            lat.append(time.perf_counter_ns() - int(msg.data))
+
+        await sub.subscribe("bench.floor", cb=arrived)
+        await sub.flush()
+        for _ in range(count):
+            await pub.publish("bench.floor", str(time.perf_counter_ns()).encode())
+            await asyncio.sleep(0.0005)
+        await asyncio.sleep(0.5)
+        await pub.close()
+        await sub.close()
+        return lat
+
+    p50, p99 = np.percentile(np.array(asyncio.run(run())) / 1000.0, [50, 99])
+    return float(p50), float(p99)
+
+
+def drain(sock: socket.socket) -> None:
+    sock.setblocking(False)
+    try:
+        while True:
+            sock.recv(2048)
+    except OSError:
+        pass
+    sock.settimeout(0.5)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="shorter steps")
+    parser.add_argument("--engine", default="c", choices=("c", "python"))
+    args = parser.parse_args()
+    fine_timer_slack()
+    seconds = 1.0 if args.quick else 2.0
+    folder = tempfile.mkdtemp(prefix="bench-cluster-")
+    nats = Nats(folder)
+    alone = Relay(args.engine)
+    node_a = Relay(args.engine, ["--cluster", nats.url, "--node-name", "a"])
+    node_b = Relay(args.engine, ["--cluster", nats.url, "--node-name", "b"])
+    try:
+        # alone: sender and receiver at one relay
+        tx_alone, key_alone, (data_alone, nat_alone) = member(alone, f"{1:036d}")
+        rx_alone, _, _ = member(alone, f"{2:036d}")
+        # pair: the sender at node a, the timed member at node b (two more join later)
+        tx_pair, key_pair, (data_pair, nat_pair) = member(node_a, f"{1:036d}")
+        rx_pair = [member(node_b, f"{2:036d}")[0]]
+        time.sleep(0.5)  # node b's subscription to the group's subject
+        pkts_alone = packets(key_alone, f"{1:036d}".encode(), nat_alone)
+        pkts_pair = packets(key_pair, f"{1:036d}".encode(), nat_pair)
+
+        best = 0.0
+        rows = []
+        for rate in (25e3, 50e3, 75e3, 100e3, 125e3, 150e3, 200e3):
+            count = int(rate * seconds)
+            before = nats.varz()
+            achieved, got = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
+            after = nats.varz()
+            drain(tx_pair)
+            ins = after["in_bytes"] - before["in_bytes"]
+            outs = after["out_bytes"] - before["out_bytes"]
+            msgs = after["in_msgs"] - before["in_msgs"]
+            rows.append((achieved, got / count, ins / count, outs / count, count / max(msgs, 1)))
+            print(f"  pair  {achieved:9.0f}/s offered: {got / count:6.1%} carried to node b, "
+                  f"NATS in {ins / count:5.0f} B, out {outs / count:5.0f} B per datagram, "
+                  f"{count / max(msgs, 1):5.1f} datagrams per NATS message", flush=True)  # fmt: skip
+            if got / count < LOSSLESS:
+                break
+            best = achieved
+        if best == 0.0:
+            raise SystemExit("node b got too little even at the lowest rate")
+        half = best / 2
+        drain(rx_alone)
+        drain(rx_pair[0])
+        d_alone = delay(rx_alone, data_alone, pkts_alone, half)
+        d_pair = delay(rx_pair[0], data_pair, pkts_pair, half)
+        # bytes through NATS with three members at node b: still one copy per remote node
+        rx_pair += [member(node_b, f"{i:036d}")[0] for i in (3, 4)]
+        time.sleep(0.3)
+        count = int(min(half, 25e3) * seconds)
+        before = nats.varz()
+        carried(rx_pair[0], data_pair, pkts_pair, min(half, 25e3), count)
+        after = nats.varz()
+        in_b = (after["in_bytes"] - before["in_bytes"]) / count
+        out_b = (after["out_bytes"] - before["out_bytes"]) / count
+        stats_a = node_a.stats()["cluster"]
+        floor = nats_floor(nats.url)
+        print()
+        print(f"engine {args.engine}, 504-byte TRANSFERs, loopback, 2 cores shared by every "
+              "process of the run")  # fmt: skip
+        print(f"carried node a -> node b:   {best:9.0f} datagrams/s  (target >= 100000)")
+        print(f"delay at {half:.0f}/s        alone p50 {d_alone[0]:7.1f} us  p99 "
+              f"{d_alone[1]:7.1f} us")  # fmt: skip
+        print(f"                            pair  p50 {d_pair[0]:7.1f} us  p99 {d_pair[1]:7.1f} us")
+        print(f"added p99:                  {d_pair[1] - d_alone[1]:9.1f} us  (target < 1000)")
+        print(f"one nats-py hop (floor):    p50 {floor[0]:7.1f} us  p99 {floor[1]:7.1f} us "
+              "(publish -> callback, no relay)")  # fmt: skip
+        print(f"NATS bytes per datagram:    in {in_b:.0f}, out {out_b:.0f} (504-byte datagram; "
+              f"3 members at the one remote node: {out_b / 504:.2f} copies)")  # fmt: skip
+        print(f"datagrams per NATS message: {stats_a['datagrams_out'] / max(stats_a['messages_out'], 1):.1f} "
+              "(whole run, node a)")  # fmt: skip
+    finally:
+        for relay in (alone, node_a, node_b):
+            relay.close()
+        nats.close()
+        shutil.rmtree(folder, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
