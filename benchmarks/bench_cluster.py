@@ -61,9 +61,10 @@ class Nats:
             raise SystemExit("nats-server is not installed (Debian: apt install nats-server)")
         self.port, self.monitor = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
         self.url = f"nats://{HOST}:{self.port}"
-        self.proc = subprocess.Popen([binary, "-a", HOST, "-p", str(self.port), "-js", "-sd",
-                                      folder, "-m", str(self.monitor)],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        command = [binary, "-a", HOST, "-p", str(self.port), "-js", "-sd", folder, "-m",
+                   str(self.monitor)]  # fmt: skip
+        quiet = subprocess.DEVNULL
+        self.proc = subprocess.Popen(command, stdout=quiet, stderr=quiet)
         for _ in range(100):
             try:
                 self.varz()
@@ -222,7 +223,8 @@ def main() -> int:
             rows.append((achieved, got / count, ins / count, outs / count, count / max(msgs, 1)))
             print(f"  pair  {achieved:9.0f}/s offered: {got / count:6.1%} carried to node b, "
                   f"NATS in {ins / count:5.0f} B, out {outs / count:5.0f} B per datagram, "
-                  f"{count / max(msgs, 1):5.1f} datagrams per NATS message", flush=True)  # fmt: skip
+                  f"{count / max(msgs, 1):5.1f} datagrams per NATS message",
+                  flush=True)  # fmt: skip
             if got / count < LOSSLESS:
                 break
             best = achieved
@@ -256,8 +258,8 @@ def main() -> int:
               "(publish -> callback, no relay)")  # fmt: skip
         print(f"NATS bytes per datagram:    in {in_b:.0f}, out {out_b:.0f} (504-byte datagram; "
               f"3 members at the one remote node: {out_b / 504:.2f} copies)")  # fmt: skip
-        print(f"datagrams per NATS message: {stats_a['datagrams_out'] / max(stats_a['messages_out'], 1):.1f} "
-              "(whole run, node a)")  # fmt: skip
+        per_message = stats_a["datagrams_out"] / max(stats_a["messages_out"], 1)
+        print(f"datagrams per NATS message: {per_message:.1f} (whole run, node a)")
     finally:
         for relay in (alone, node_a, node_b):
             relay.close()
