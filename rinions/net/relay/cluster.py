@@ -394,12 +394,14 @@ class Cluster:
     async def _reassert(self) -> None:
         """After a NATS restart the bucket may be gone (memory storage): create it and the
         salt again, then claim every member of ours once more."""
-        try:
-            self.kv = await _bucket(self.nc)
-            salt = await _salt(self.kv, self._salt)
-        except Exception as exc:
-            log.warning("cluster: bucket not back yet (%s)", exc)
-            return
+        while True:  # JetStream may need a moment after the server came back
+            try:
+                self.kv = await _bucket(self.nc)
+                salt = await _salt(self.kv, self._salt)
+                break
+            except Exception as exc:
+                log.debug("cluster: bucket not back yet (%s)", exc)
+                await asyncio.sleep(rules.HEARTBEAT_INTERVAL)
         if salt != self._salt:
             log.error("cluster: the bucket holds another salt: relay keys differ between nodes"
                       " until the groups close")  # fmt: skip
