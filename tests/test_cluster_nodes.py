@@ -79,8 +79,12 @@ class Member:
 
     def receive(self, command: int, timeout: float = 2.0) -> protocol.Header:
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            header = protocol.decode_header(self.sock.recv(2048))
+        while (left := deadline - time.monotonic()) > 0:
+            self.sock.settimeout(left)
+            try:
+                header = protocol.decode_header(self.sock.recv(2048))
+            except (TimeoutError, socket.timeout):
+                break
             if header.command == command:
                 return header
         raise TimeoutError(f"no {command!r}")
@@ -127,7 +131,7 @@ def test_expiry_at_one_node_is_announced_at_the_other_and_frees_the_uuid(nodes):
         watcher.send(protocol.alive(watcher.key, watcher.uuid, watcher.port, 0))  # stay fresh
         try:
             header = watcher.receive(Command.DELETE, timeout=0.3)
-        except (TimeoutError, socket.timeout):
+        except TimeoutError:
             continue
         if header.uuid.decode() == silent_uuid:
             announced = header
