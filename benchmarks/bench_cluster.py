@@ -211,7 +211,7 @@ def main() -> int:
 
         best = 0.0
         rows = []
-        for rate in (25e3, 50e3, 75e3, 100e3, 125e3, 150e3, 200e3):
+        for rate in (10e3, 25e3, 50e3, 75e3, 100e3, 125e3, 150e3, 200e3):
             count = int(rate * seconds)
             before = nats.varz()
             achieved, got = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
