@@ -170,6 +170,27 @@ def test_a_dead_nodes_claim_is_taken_over_after_its_heartbeats_stop(nodes, nats_
     member.close()
 
 
+async def _claim_exists(url: str, key: str) -> bool:
+    nc = await nats.connect(url)
+    try:
+        kv = await nc.jetstream().key_value(rules.BUCKET)
+        await kv.get(key)
+        return True
+    except nats.js.errors.KeyNotFoundError:
+        return False
+    finally:
+        await nc.close()
+
+
+def test_claims_of_a_dead_node_nobody_takes_over_are_swept(nodes, nats_server):
+    key = rules.claim_key(b"SWEPT", make_uuid().encode())
+    ghost = rules.Claim("gone", "fedcba9876543210", 0x7F000001, 1234)
+    asyncio.run(_write_claim(nats_server.url, key, ghost))
+    assert wait_for(lambda: not asyncio.run(_claim_exists(nats_server.url, key)), timeout=12,
+                    interval=0.5)  # fmt: skip
+    assert sum(node.stats()["cluster"]["swept"] for node in nodes) >= 1
+
+
 def test_cluster_errors_are_one_line(nats_server):
     from rinions.net.relay.cluster import check_url
 

@@ -51,7 +51,7 @@ _TAP_BUFFER = 8 * 1024 * 1024
 _COUNTERS = (
     "datagrams_out", "messages_out", "bytes_out", "datagrams_in", "messages_in", "bytes_in",
     "bad_batches", "dropped_offline", "claims", "refused", "taken_over", "unconfirmed",
-    "conflicts", "reconnects",
+    "conflicts", "reconnects", "swept",
 )  # fmt: skip
 
 
@@ -302,11 +302,40 @@ class Cluster:
 
     async def _heartbeats(self) -> None:
         beat = json.dumps({"node": self.node, "instance": self.instance}).encode()
+        next_sweep = time.monotonic() + rules.SWEEP_INTERVAL
         while True:
             if self.nc.is_connected:
                 with contextlib.suppress(Exception):
                     await self.nc.publish(rules.HEARTBEAT_SUBJECT, beat)
+                if time.monotonic() >= next_sweep:
+                    next_sweep = time.monotonic() + rules.SWEEP_INTERVAL
+                    try:
+                        await asyncio.wait_for(self._sweep(), rules.SWEEP_INTERVAL)
+                    except Exception as exc:
+                        log.debug("cluster: sweep: %s", exc)
             await asyncio.sleep(rules.HEARTBEAT_INTERVAL)
+
+    async def _sweep(self) -> None:
+        """Delete the claims of dead nodes that nobody took over (garbage otherwise): done
+        by the live instance with the lowest id only."""
+        now = time.monotonic()
+        if min([self.instance, *self.liveness.nodes(now)]) != self.instance:
+            return
+        watcher = await self.kv.watchall(ignore_deletes=True)
+        dead = []
+        try:
+            async for entry in watcher:
+                if entry is None:  # every key seen
+                    break
+                claim = Claim.decode(entry.value or b"")
+                if entry.key.startswith("claim.") and claim is not None and \
+                        not self.liveness.alive(claim.instance, now):  # fmt: skip
+                    dead.append((entry.key, entry.revision))
+        finally:
+            await watcher.stop()
+        for key, revision in dead:
+            await self._delete(key, revision)
+        self.counts["swept"] += len(dead)
 
     async def _on_heartbeat(self, msg: Any) -> None:
         with contextlib.suppress(ValueError, KeyError, TypeError):

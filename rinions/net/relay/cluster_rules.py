@@ -35,6 +35,7 @@ HEARTBEAT_INTERVAL = 0.5  #: s between a node's heartbeats
 #: s without a heartbeat after which a node counts as dead and its claims may be taken over
 #: (its members need a few seconds more to notice the silence and log in elsewhere)
 DEAD_AFTER = 2.0
+SWEEP_INTERVAL = 3.0  #: s between looks for dead nodes' claims nobody took over
 CLAIM_TIMEOUT = 1.0  #: s a REGIST waits for the bucket before it is decided locally
 MAX_BATCH_BYTES = 60_000  #: payload of one NATS message (the server's default limit: 1 MB)
 
@@ -182,7 +183,8 @@ class Liveness:
 
 __all__ = [
     "BATCH_MAGIC", "BUCKET", "CLAIM_TIMEOUT", "DEAD_AFTER", "HEARTBEAT_INTERVAL",
-    "HEARTBEAT_SUBJECT", "MAX_BATCH_BYTES", "SALT_KEY", "SUBJECT_PREFIX", "Claim", "Decision",
+    "HEARTBEAT_SUBJECT", "MAX_BATCH_BYTES", "SALT_KEY", "SUBJECT_PREFIX", "SWEEP_INTERVAL",
+    "Claim", "Decision",
     "Liveness", "claim_key", "decide", "group_subject", "group_token", "pack", "relay_key",
     "unpack",
 ]  # fmt: skip
