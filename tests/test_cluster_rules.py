@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import time
 
 import numpy as np
 import pytest
@@ -274,3 +275,42 @@ def test_the_tap_is_fed_by_the_throttled_path_too():
         group.handle(transfer("u" * 36, 1, 0.5, key=group.key, port=4001), LOOP, 5000, 1 + i / 1e3)
     assert [t for _, t in wire.sent].count(TAP) == 5
     assert np.isinf(group.last_seen[0])
+
+
+# -- the tap readers: C and Python alike ---------------------------------------------------
+
+
+def test_the_c_tap_reader_returns_what_the_python_one_does():
+    import socket
+
+    from rinions import _native
+    from rinions.net.relay.cluster import python_drain
+
+    if not _native.available("fanout"):
+        pytest.skip("platform: the C relay engine is not built here")
+    from rinions.net.relay.relay_native import NativeTap
+
+    taps = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    try:
+        for tap in taps:
+            tap.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            tap.bind(("127.0.0.1", 0))
+            tap.setblocking(False)
+        for s in senders:
+            s.bind(("127.0.0.1", 0))
+        sent = []
+        for i in range(100):  # more than one recvmmsg batch
+            data = bytes([i % 251]) * (1 + (i * 37) % 1400)
+            sender = senders[i % 3]
+            for tap in taps:
+                sender.sendto(data, tap.getsockname())
+            sent.append((sender.getsockname()[1], data))
+        time.sleep(0.05)
+        native = NativeTap(taps[0]).drain(4096)
+        python = python_drain(taps[1], 4096)
+        assert native == python == sent
+        assert NativeTap(taps[0]).drain(10) == [] == python_drain(taps[1], 10)
+    finally:
+        for sock in taps + senders:
+            sock.close()
