@@ -8,8 +8,12 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Protocol
 
+import numpy as np
+
+from rinions.formats import UUID_LENGTH
+
 if TYPE_CHECKING:
-    from rinions.net.relay.state import Group, Registrant
+    from rinions.net.relay.state import Destinations, Group, Registrant, Transport
 
 
 class Peers(Protocol):
@@ -34,4 +38,49 @@ class Peers(Protocol):
         """A member left this node (LOGOUT, expiry): its claim goes."""
 
 
-__all__ = ["Peers"]
+class PinnedMembers:
+    """The cluster's half of :class:`~rinions.net.relay.state.Group` (a mixin on the group's
+    own state): the pinned member that copies every forward to the other nodes, and the
+    delivery of their datagrams to this node's clients."""
+
+    members: list[Registrant]
+    dests: Destinations
+    transport: Transport
+    due: np.ndarray
+    period: np.ndarray
+    throttled: bool
+    pinned: int
+    _local: tuple[int, np.ndarray]
+
+    def _add(self, member: Registrant, now: float) -> None:
+        raise NotImplementedError
+
+    def _count_out(self, sent: int, size: int) -> None:
+        raise NotImplementedError
+
+    def pin(self, ip: int, port: int, label: bytes) -> None:
+        """Add a member that is not a client (the cluster's copy of every forward to the
+        other nodes): it never expires and counts for no rule."""
+        from rinions.net.relay.state import Registrant, int_to_ip  # (state imports us)
+
+        field = label.ljust(UUID_LENGTH, b"\0")
+        member = Registrant(ip, port, field, int_to_ip(ip), pinned=True)
+        self._add(member, float("inf"))  # never silent
+        self.due[member.index] = float("-inf")  # and never throttled
+        self.pinned += 1
+
+    def deliver(self, data: bytes | memoryview, now: float) -> None:
+        """A datagram a member at another node sent: to this node's clients (their rate
+        requests apply), never back to the other nodes."""
+        if self._local[0] != self.dests.version:  # the clients' indices, per membership
+            picks = [i for i, m in enumerate(self.members) if not m.pinned]
+            self._local = (self.dests.version, np.array(picks, np.int64))
+        local = self._local[1]
+        if self.throttled:
+            local = local[self.due[local] <= now]
+            self.due[local] = np.maximum(self.due[local] + self.period[local], now)
+        if len(local):
+            self._count_out(self.transport.fanout(data, self.dests, local), len(data))
+
+
+__all__ = ["Peers", "PinnedMembers"]

@@ -39,6 +39,7 @@ from rinions.formats import (
     Reply,
 )
 from rinions.net import codec as protocol
+from rinions.net.relay.cluster_peers import PinnedMembers
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.stats import DROP_REASONS, DropLog, Stats, TokenBucket, int_to_ip
 
@@ -109,7 +110,7 @@ class Registrant:
         return self.uuid_field if nul < 0 else self.uuid_field[:nul]
 
 
-class Group:
+class Group(PinnedMembers):
     """One relay group: a data port, a relay key and its registrants."""
 
     def __init__(
@@ -331,27 +332,6 @@ class Group:
         )  # fmt: skip
         if self.peers is not None:
             self.peers.released(self, member)
-
-    def pin(self, ip: int, port: int, label: bytes) -> None:
-        """Add a member that is not a client (the cluster's copy of every forward to the
-        other nodes): it never expires and counts for no rule."""
-        member = Registrant(ip, port, label.ljust(UUID_LENGTH, b"\0"), int_to_ip(ip), pinned=True)
-        self._add(member, float("inf"))  # never silent
-        self.due[member.index] = float("-inf")  # and never throttled
-        self.pinned += 1
-
-    def deliver(self, data: bytes | memoryview, now: float) -> None:
-        """A datagram a member at another node sent: to this node's clients (their rate
-        requests apply), never back to the other nodes."""
-        if self._local[0] != self.dests.version:  # the clients' indices, per membership
-            picks = [i for i, m in enumerate(self.members) if not m.pinned]
-            self._local = (self.dests.version, np.array(picks, np.int64))
-        local = self._local[1]
-        if self.throttled:
-            local = local[self.due[local] <= now]
-            self.due[local] = np.maximum(self.due[local] + self.period[local], now)
-        if len(local):
-            self._count_out(self.transport.fanout(data, self.dests, local), len(data))
 
     def expire(self, now: float) -> int:
         """Remove registrants silent for ``registrant_timeout``; each is announced to the
