@@ -146,6 +146,9 @@ class Wire:
         self.sent += [(bytes(data), t) for t in targets]
         return len(targets)
 
+    def fanout_many(self, datagrams, dests, idx):
+        return sum(self.fanout(d, dests, idx) for d in datagrams)
+
     def sendto(self, data, ip, port):
         self.sent.append((bytes(data), ("127.0.0.1", port)))
 
@@ -240,14 +243,14 @@ def test_forwards_reach_the_tap_and_deliveries_reach_only_local_clients():
     assert sorted(t for _, t in wire.sent) == [("127.0.0.1", 4001), ("127.0.0.1", 4002), TAP]
     wire.sent.clear()
     remote = transfer("r" * 36, 1, 0.5, key=group.key, port=7000)
-    group.deliver(remote, 1.0)
-    assert sorted(t for _, t in wire.sent) == [("127.0.0.1", 4001), ("127.0.0.1", 4002)]
+    group.deliver([remote, remote], 1.0)
+    assert sorted(t for _, t in wire.sent) == [("127.0.0.1", 4001)] * 2 + [("127.0.0.1", 4002)] * 2
     # a client's rate request applies to other nodes' datagrams as to local ones
     alive = protocol.alive(group.key, b"v" * 36, 4002, 1)  # 1 fps
     group.handle(alive, LOOP, 4002, 1.0)
     wire.sent.clear()
     for i in range(10):
-        group.deliver(remote, 1.0 + i * 0.01)
+        group.deliver([remote], 1.0 + i * 0.01)
     to_v = [t for _, t in wire.sent if t == ("127.0.0.1", 4002)]
     to_u = [t for _, t in wire.sent if t == ("127.0.0.1", 4001)]
     assert len(to_u) == 10 and 1 <= len(to_v) <= 2  # 1 fps over 0.1 s (due may lag a period)
@@ -314,3 +317,43 @@ def test_the_c_tap_reader_returns_what_the_python_one_does():
     finally:
         for sock in taps + senders:
             sock.close()
+
+
+def test_fanout_many_sends_the_same_in_both_engines():
+    import socket
+
+    from rinions import _native
+    from rinions.net.relay.ports import PythonDataPort
+    from rinions.net.relay.state import Destinations, Registrant
+
+    if not _native.available("relay"):
+        pytest.skip("platform: the C relay engine is not built here")
+    from rinions.net.relay.relay_native import NativeDataPort
+
+    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    for r in receivers:
+        r.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        r.bind(("127.0.0.1", 0))
+        r.settimeout(1.0)
+    dests = Destinations()
+    dests.rebuild([Registrant(LOOP, r.getsockname()[1], b"u" * 36, "127.0.0.1", i)
+                   for i, r in enumerate(receivers)])  # fmt: skip
+    datagrams = [bytes([i]) * (64 + i * 7) for i in range(100)]  # more than one batch
+    got = {}
+    for name, make in (("c", NativeDataPort), ("python", PythonDataPort)):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        port = make(sock, sock.getsockname()[1])
+        try:
+            sent = port.fanout_many(datagrams, dests, np.array([0, 2]))
+        finally:
+            port.close()
+        assert sent == 2 * len(datagrams)
+        got[name] = [[receivers[k].recv(2048) for _ in datagrams] for k in (0, 2)]
+    assert got["c"] == got["python"] == [datagrams, datagrams]
+    receivers[1].setblocking(False)
+    with pytest.raises(BlockingIOError):
+        receivers[1].recv(2048)  # not picked
+    for r in receivers:
+        r.close()

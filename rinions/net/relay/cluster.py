@@ -294,9 +294,8 @@ class Cluster:
             return
         counts["datagrams_in"] += len(datagrams)
         now = time.monotonic()
-        with group.transport.hold_batch():  # type: ignore[attr-defined]
-            for datagram in datagrams:
-                group.deliver(datagram, now)
+        with group.transport.hold():
+            group.deliver(datagrams, now)
 
     # -- liveness ---------------------------------------------------------------------
 

@@ -6,6 +6,7 @@ given; without one they are a single relay, exactly as before.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -13,7 +14,8 @@ import numpy as np
 from rinions.formats import UUID_LENGTH
 
 if TYPE_CHECKING:
-    from rinions.net.relay.state import Destinations, Group, Registrant, Transport
+    from rinions.net.relay.ports import DataPort
+    from rinions.net.relay.state import Destinations, Group, Registrant, Stats
 
 
 class Peers(Protocol):
@@ -45,11 +47,12 @@ class PinnedMembers:
 
     members: list[Registrant]
     dests: Destinations
-    transport: Transport
+    transport: DataPort
     due: np.ndarray
     period: np.ndarray
     throttled: bool
     pinned: int
+    stats: Stats
     _local: tuple[int, np.ndarray]
 
     def _add(self, member: Registrant, now: float) -> None:
@@ -69,18 +72,25 @@ class PinnedMembers:
         self.due[member.index] = float("-inf")  # and never throttled
         self.pinned += 1
 
-    def deliver(self, data: bytes | memoryview, now: float) -> None:
-        """A datagram a member at another node sent: to this node's clients (their rate
-        requests apply), never back to the other nodes."""
+    def deliver(self, datagrams: Sequence[bytes | memoryview], now: float) -> None:
+        """Datagrams members at other nodes sent, in order: to this node's clients (their
+        rate requests apply), never back to the other nodes."""
         if self._local[0] != self.dests.version:  # the clients' indices, per membership
             picks = [i for i, m in enumerate(self.members) if not m.pinned]
             self._local = (self.dests.version, np.array(picks, np.int64))
         local = self._local[1]
-        if self.throttled:
-            local = local[self.due[local] <= now]
-            self.due[local] = np.maximum(self.due[local] + self.period[local], now)
-        if len(local):
-            self._count_out(self.transport.fanout(data, self.dests, local), len(data))
+        if not len(local):
+            return
+        if not self.throttled:  # one call for the lot (a few sendmmsg in the C engine)
+            sent = self.transport.fanout_many(datagrams, self.dests, local)
+            self.stats.datagrams_out += sent
+            self.stats.bytes_out += sent * sum(map(len, datagrams)) // len(datagrams)
+            return
+        for data in datagrams:
+            due = local[self.due[local] <= now]
+            self.due[due] = np.maximum(self.due[due] + self.period[due], now)
+            if len(due):
+                self._count_out(self.transport.fanout(data, self.dests, due), len(data))
 
 
 __all__ = ["Peers", "PinnedMembers"]

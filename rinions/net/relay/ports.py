@@ -12,8 +12,7 @@ import contextlib
 import logging
 import socket
 import time
-from collections.abc import Iterable
-from contextlib import AbstractContextManager
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -40,8 +39,10 @@ class DataPort(Transport, Protocol):
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as one receive batch."""
 
-    def hold_batch(self) -> AbstractContextManager[object]:
-        """:meth:`hold`; fan-outs inside may be sent together when it ends."""
+    def fanout_many(
+        self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
+    ) -> int:
+        """:meth:`fanout` of each datagram in order; returns the datagrams sent."""
 
     def join(self, timeout: float = 2.0) -> None:
         """Wait until the port has let go of its socket (after :meth:`close`)."""
@@ -95,7 +96,6 @@ class PythonDataPort(asyncio.DatagramProtocol):
         """Nothing to hold: the group is only touched on the loop's thread."""
         return contextlib.nullcontext()
 
-    hold_batch = hold  #: each send goes out at once
 
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as if they had arrived at
@@ -141,6 +141,11 @@ class PythonDataPort(asyncio.DatagramProtocol):
         for address in targets:
             self._send(data, address)
         return len(targets)
+
+    def fanout_many(
+        self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
+    ) -> int:
+        return sum(self.fanout(data, dests, idx) for data in datagrams)
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         self._send(data, (int_to_ip(ip), port))

@@ -28,7 +28,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -156,18 +156,6 @@ class NativeDataPort:
             finally:
                 self._lib.rn_relay_lock_release(self._clock)
 
-    @contextlib.contextmanager
-    def hold_batch(self) -> Iterator[None]:
-        """:meth:`hold`, with the fan-outs made inside sent together when it ends (one
-        ``sendmmsg`` for many datagrams: the cluster's deliveries from other nodes)."""
-        with self.hold():
-            self._collect = True
-            try:
-                yield
-            finally:
-                self._collect = False
-                self._flush()
-
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as one receive batch at
         ``now``, on the caller's thread, exactly as the serving thread handles one (the test
@@ -215,6 +203,32 @@ class NativeDataPort:
         if sent < count and self.group is not None:
             self.group.stats.drops["send_failed"] += count - max(sent, 0)
         return max(sent, 0)
+
+    def fanout_many(
+        self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
+    ) -> int:
+        """:meth:`fanout` of each datagram in order, a few ``sendmmsg`` for them all (the
+        cluster's deliveries from other nodes; called under :meth:`hold`)."""
+        count = dests.count if idx is None else len(idx)
+        if count == 0 or not datagrams:
+            return 0
+        ffi, lib, cap = self._ffi, self._lib, self._batch
+        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
+        tables = self._tables_for(dests)
+        b_data, b_len, b_idx, b_count = self._b_data, self._b_len, self._b_idx, self._b_count
+        sent = 0
+        for start in range(0, len(datagrams), cap):
+            chunk = datagrams[start : start + cap]
+            keep = [ffi.from_buffer(d) for d in chunk]  # alive until sent
+            for j, cdata in enumerate(keep):
+                b_data[j], b_len[j], b_idx[j], b_count[j] = cdata, len(chunk[j]), picks, count
+            sent += lib.rn_fanout_batch(self.fd, b_data, b_len, b_idx, b_count, len(chunk),
+                                        tables.ip_c, tables.port_c, 0, tables.count,
+                                        ffi.NULL)  # fmt: skip
+        failed = len(datagrams) * count - sent
+        if failed and self.group is not None:
+            self.group.stats.drops["send_failed"] += failed
+        return sent
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         if self._items:  # a reply goes out after the datagrams handled before it
