@@ -214,11 +214,12 @@ def main() -> int:
         rows = []
         for rate in (10e3, 25e3, 50e3, 75e3, 100e3, 125e3, 150e3, 200e3):
             count = int(rate * seconds)
-            before = nats.varz()
-            achieved, got = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
-            if got / count < LOSSLESS:  # once more: a step can meet a burst of other work
+            for _ in range(2):  # once more on loss: a step can meet a burst of other work
+                before = nats.varz()
                 achieved, got = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
-            after = nats.varz()
+                after = nats.varz()
+                if got / count >= LOSSLESS:
+                    break
             drain(tx_pair)
             ins = after["in_bytes"] - before["in_bytes"]
             outs = after["out_bytes"] - before["out_bytes"]
