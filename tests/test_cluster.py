@@ -128,9 +128,10 @@ def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_pa
             assert max(gaps) < 0.5, "local forwarding went on without NATS"
             assert wait_for(lambda: not seen[0].fresh(uuids[3]), timeout=3)  # c is cut off
             nats_server.start()
+            restarted = time.monotonic()
             assert wait_for(everyone_sees_everyone, timeout=15), [s.count for s in seen]
-            print(f"node loss: back in {back:.2f} s; NATS restart: resumed after "
-                  f"{time.monotonic() - stopped:.2f} s")  # fmt: skip
+            print(f"node loss: back in {back:.2f} s; NATS restart: everyone again "
+                  f"{time.monotonic() - restarted:.2f} s after NATS was back")  # fmt: skip
     finally:
         for node in nodes:
             node.stop()
