@@ -111,13 +111,18 @@ async def serve(
     (:mod:`rinions.net.relay.cluster`), named ``node_name`` (default host name and pid).
     """
     cfg = replace(config or RelayConfig(), bind=host, login_port=login_port)
-    peers = None
+    engine, peers = legacy_engine(engine, native), None
     if cluster:
         from rinions.net.relay.cluster import Cluster
 
-        peers = await Cluster.connect(cluster, node_name, engine=legacy_engine(engine, native))
-    server = RelayServer(cfg, engine=engine, native=native, spin_us=spin_us,
-                         split_min=split_min, cluster=peers)  # fmt: skip
+        peers = await Cluster.connect(cluster, node_name, engine=engine)
+    try:
+        server = RelayServer(cfg, engine=engine, spin_us=spin_us, split_min=split_min,
+                             cluster=peers)  # fmt: skip
+    except BaseException:
+        if peers is not None:
+            peers.close()
+        raise
     try:
         await server.start()
     except BaseException:
