@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import shutil
 import socket
 import subprocess
@@ -149,6 +150,16 @@ def delay(receiver: socket.socket, dest, pkts, rate: float) -> tuple[float, floa
     return float(p50), float(p99)
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_of(pids: list[int]) -> np.ndarray:
+    return np.array([cpu_seconds(pid) for pid in pids])
+
+
 def nats_floor(url: str, count: int = 3000) -> tuple[float, float]:
     """p50/p99 (us) of one nats-py publish -> callback hop between two connections of one
     process: what any NATS message costs here, before the relay does anything."""
@@ -214,10 +225,11 @@ def main() -> int:
         rows = []
         for rate in (10e3, 25e3, 50e3, 75e3, 100e3, 125e3, 150e3, 200e3):
             count = int(rate * seconds)
+            pair_pids = [node_a.proc.pid, node_b.proc.pid, nats.proc.pid]
             for _ in range(2):  # once more on loss: a step can meet a burst of other work
-                before = nats.varz()
+                before, cpu0 = nats.varz(), cpu_of(pair_pids)
                 achieved, got = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
-                after = nats.varz()
+                after, cpu1 = nats.varz(), cpu_of(pair_pids)
                 if got / count >= LOSSLESS:
                     break
             drain(tx_pair)
@@ -231,7 +243,11 @@ def main() -> int:
                   flush=True)  # fmt: skip
             if got / count < LOSSLESS:
                 break
-            best = achieved
+            best, cpu_parts = achieved, (cpu1 - cpu0) / count
+            cpu_pair = float(cpu_parts.sum())
+            cpu0 = cpu_seconds(alone.proc.pid)  # the same step through one relay
+            carried(rx_alone, data_alone, pkts_alone, rate, count)
+            cpu_alone = (cpu_seconds(alone.proc.pid) - cpu0) / count
         if best == 0.0:
             raise SystemExit("node b got too little even at the lowest rate")
         half = best / 2
@@ -264,6 +280,12 @@ def main() -> int:
         print(f"                            pair  p50 {d_pair[0]:7.1f} us  p99 {d_pair[1]:7.1f} us")
         print(f"added p99:                  {added:9.1f} us  (target < 1000; median of "
               f"{REPEATS} alternating runs)")  # fmt: skip
+        print(f"CPU per datagram at {best:.0f}/s: alone {cpu_alone * 1e6:5.1f} us (the relay), "
+              f"pair {cpu_pair * 1e6:5.1f} us (both nodes and nats-server): "
+              f"{(cpu_pair - cpu_alone) * 1e6:.1f} us more, i.e. about "
+              f"{2 / max(cpu_pair, 1e-9):.0f} datagrams/s on 2 idle cores")  # fmt: skip
+        print("  of which node a {:.1f} us, node b {:.1f} us, nats-server {:.1f} us".format(
+              *(cpu_parts * 1e6)))  # fmt: skip
         print(f"one nats-py hop (floor):    p50 {floor[0]:7.1f} us  p99 {floor[1]:7.1f} us "
               "(publish -> callback, no relay)")  # fmt: skip
         print(f"NATS bytes per datagram:    in {in_b:.0f}, out {out_b:.0f} (504-byte datagram; "
