@@ -25,7 +25,6 @@ import asyncio
 import contextlib
 import json
 import logging
-import os
 import secrets
 import socket
 import time
@@ -33,9 +32,18 @@ from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
 from rinions import _native
-from rinions.errors import ConfigError, RelayError
+from rinions.errors import RelayError
 from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
 from rinions.net.relay import cluster_rules as rules
+from rinions.net.relay.cluster_link import (
+    bucket,
+    check_url,
+    default_node_name,
+    nats_client,
+    python_drain,
+    reachable,
+    salt_of,
+)
 from rinions.net.relay.cluster_rules import Claim, Decision
 from rinions.net.relay.relay_native import NativeTap
 
@@ -53,14 +61,6 @@ _COUNTERS = (
     "bad_batches", "dropped_offline", "claims", "refused", "taken_over", "unconfirmed",
     "conflicts", "reconnects", "swept",
 )  # fmt: skip
-
-
-def _nats() -> Any:
-    try:
-        import nats
-    except ImportError:
-        raise ConfigError("--cluster needs nats-py: pip install 'rinions[cluster]'") from None
-    return nats
 
 
 class Cluster:
@@ -111,7 +111,7 @@ class Cluster:
         """Connect to NATS at ``url`` (RelayError, one line, when it cannot be reached or
         lacks JetStream), fetch the cluster salt and start serving. ``engine`` as the
         relay's: "c" reads the tap in C."""
-        nats = _nats()
+        nats = nats_client()
         node = node or default_node_name()
         holder: list[Cluster] = []
 
@@ -127,7 +127,7 @@ class Cluster:
             log.debug("cluster: NATS: %s", exc)
 
         try:
-            await _reachable(url)  # nats-py would retry a first connect for ever
+            await reachable(url)  # nats-py would retry a first connect for ever
             nc = await nats.connect(
                 url, name=f"rinions relay {node}", no_echo=True, allow_reconnect=True,
                 max_reconnect_attempts=-1, reconnect_time_wait=0.5, connect_timeout=3,
@@ -138,8 +138,8 @@ class Cluster:
             raise RelayError(f"--cluster {url}: cannot reach NATS ({exc or type(exc).__name__}):"
                              " start nats-server -js there or fix the address") from None
         try:
-            kv = await _bucket(nc)
-            salt = await _salt(kv, secrets.token_hex(16).encode())
+            kv = await bucket(nc)
+            salt = await salt_of(kv, secrets.token_hex(16).encode())
         except Exception as exc:
             await nc.close()
             raise RelayError(f"--cluster {url}: no JetStream key-value store ({exc}): start "
@@ -189,7 +189,7 @@ class Cluster:
         self._tap.close()
         for task in list(self._tasks):
             task.cancel()
-        task = self.loop.create_task(self._close_nats())
+        task = self.loop.create_task(self._closenats_client())
         task.add_done_callback(lambda _: self._closed.set())
 
     async def _close_nats(self) -> None:
@@ -375,7 +375,7 @@ class Cluster:
 
     async def _take(self, key: str, mine: Claim) -> int | None:
         """Claim ``key`` in the bucket: its revision, or None when a live node holds it."""
-        errors = _nats().js.errors
+        errors = nats_client().js.errors
         value = mine.encode()
         try:
             return int(await self.kv.create(key, value))
@@ -424,8 +424,8 @@ class Cluster:
         salt again, then claim every member of ours once more."""
         while True:  # JetStream may need a moment after the server came back
             try:
-                self.kv = await _bucket(self.nc)
-                salt = await _salt(self.kv, self._salt)
+                self.kv = await bucket(self.nc)
+                salt = await salt_of(self.kv, self._salt)
                 break
             except Exception as exc:
                 log.debug("cluster: bucket not back yet (%s)", exc)
@@ -444,69 +444,6 @@ class Cluster:
                 log.warning("cluster: %s was claimed by another node while NATS was away", key)
             elif key in self._claims:
                 self._claims[key] = (mine, revision)
-
-
-async def _reachable(url: str, timeout: float = 3.0) -> None:
-    """OSError unless a TCP connection to the URL's server opens within ``timeout``."""
-    from urllib.parse import urlsplit
-
-    parts = urlsplit(url)
-    _, writer = await asyncio.wait_for(
-        asyncio.open_connection(parts.hostname, parts.port or 4222), timeout
-    )
-    writer.close()
-
-
-async def _bucket(nc: Any) -> Any:
-    """The claims bucket, created when missing (memory storage: claims are soft state that
-    the nodes write again after a NATS restart)."""
-    from nats.js.api import KeyValueConfig, StorageType
-
-    js = nc.jetstream(timeout=2.0)
-    config = KeyValueConfig(bucket=rules.BUCKET, history=1, storage=StorageType.MEMORY)
-    return await js.create_key_value(config)
-
-
-async def _salt(kv: Any, proposal: bytes) -> bytes:
-    """The cluster's salt: the one stored, or ``proposal`` when there is none yet."""
-    errors = _nats().js.errors
-    try:
-        await kv.create(rules.SALT_KEY, proposal)
-        return proposal
-    except errors.KeyWrongLastSequenceError:
-        return bytes((await kv.get(rules.SALT_KEY)).value)
-
-
-def python_drain(sock: socket.socket, limit: int) -> list[tuple[int, bytes]]:
-    """Up to ``limit`` waiting datagrams as (source port, bytes) (NativeTap in Python)."""
-    out = []
-    for _ in range(limit):
-        try:
-            data, (_, port) = sock.recvfrom(2048)
-        except (BlockingIOError, InterruptedError):
-            break
-        out.append((port, data))
-    return out
-
-
-def check_url(url: str) -> None:
-    """A one-line ConfigError for a ``--cluster`` value that is not a NATS URL, or when
-    nats-py is missing."""
-    from urllib.parse import urlsplit
-
-    try:
-        parts = urlsplit(url)
-        port = parts.port
-    except ValueError:
-        parts, port = None, None
-    if parts is None or parts.scheme not in ("nats", "tls") or not parts.hostname:
-        raise ConfigError(f"--cluster {url!r}: give the NATS server as nats://HOST:4222")
-    del port
-    _nats()
-
-
-def default_node_name() -> str:
-    return f"{socket.gethostname()}-{os.getpid()}"
 
 
 __all__ = ["TAP_LABEL", "Cluster", "check_url", "default_node_name", "python_drain"]

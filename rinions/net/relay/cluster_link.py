@@ -1,0 +1,88 @@
+"""The NATS side of relay nodes (:mod:`rinions.net.relay.cluster`): the client package, the
+checks of ``--cluster``, the key-value bucket and its salt, and the tap read in Python."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+from typing import Any
+
+from rinions.errors import ConfigError
+from rinions.net.relay import cluster_rules as rules
+
+
+def nats_client() -> Any:
+    """The nats-py package, or a one-line ConfigError saying how to install it."""
+    try:
+        import nats
+    except ImportError:
+        raise ConfigError("--cluster needs nats-py: pip install 'rinions[cluster]'") from None
+    return nats
+
+
+async def reachable(url: str, timeout: float = 3.0) -> None:
+    """OSError unless a TCP connection to the URL's server opens within ``timeout``."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    _, writer = await asyncio.wait_for(
+        asyncio.open_connection(parts.hostname, parts.port or 4222), timeout
+    )
+    writer.close()
+
+
+async def bucket(nc: Any) -> Any:
+    """The claims bucket, created when missing (memory storage: claims are soft state that
+    the nodes write again after a NATS restart)."""
+    from nats.js.api import KeyValueConfig, StorageType
+
+    js = nc.jetstream(timeout=2.0)
+    config = KeyValueConfig(bucket=rules.BUCKET, history=1, storage=StorageType.MEMORY)
+    return await js.create_key_value(config)
+
+
+async def salt_of(kv: Any, proposal: bytes) -> bytes:
+    """The cluster's salt: the one stored, or ``proposal`` when there is none yet."""
+    errors = nats_client().js.errors
+    try:
+        await kv.create(rules.SALT_KEY, proposal)
+        return proposal
+    except errors.KeyWrongLastSequenceError:
+        return bytes((await kv.get(rules.SALT_KEY)).value)
+
+
+def python_drain(sock: socket.socket, limit: int) -> list[tuple[int, bytes]]:
+    """Up to ``limit`` waiting datagrams as (source port, bytes) (NativeTap in Python)."""
+    out = []
+    for _ in range(limit):
+        try:
+            data, (_, port) = sock.recvfrom(2048)
+        except (BlockingIOError, InterruptedError):
+            break
+        out.append((port, data))
+    return out
+
+
+def check_url(url: str) -> None:
+    """A one-line ConfigError for a ``--cluster`` value that is not a NATS URL, or when
+    nats-py is missing."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError:
+        parts, port = None, None
+    if parts is None or parts.scheme not in ("nats", "tls") or not parts.hostname:
+        raise ConfigError(f"--cluster {url!r}: give the NATS server as nats://HOST:4222")
+    del port
+    nats_client()
+
+
+def default_node_name() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+__all__ = ["bucket", "check_url", "default_node_name", "nats_client", "python_drain",
+           "reachable", "salt_of"]  # fmt: skip
