@@ -143,6 +143,22 @@ def test_expiry_at_one_node_is_announced_at_the_other_and_frees_the_uuid(nodes):
         member.close()
 
 
+def test_a_node_that_stops_cleanly_releases_its_members_at_once(nodes):
+    a, b = nodes
+    leaving, staying = Member(a, "CLEAN"), Member(b, "CLEAN")
+    uuid = make_uuid()
+    assert leaving.regist(uuid) == Reply.OK
+    assert staying.regist(uuid) == Reply.REGIST_DUPLI
+    started = time.monotonic()
+    a.stop()
+    assert time.monotonic() - started < 3.0, "the node let go of NATS promptly"
+    fresh = Member(b, "CLEAN")
+    # released by the stop itself, well before a take-over (DEAD_AFTER) could free it
+    assert wait_for(lambda: fresh.regist(uuid) == Reply.OK, timeout=1.0, interval=0.1)
+    for member in (leaving, staying, fresh):
+        member.close()
+
+
 async def _write_claim(url: str, key: str, claim: rules.Claim) -> None:
     nc = await nats.connect(url)
     try:

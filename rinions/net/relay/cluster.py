@@ -189,7 +189,7 @@ class Cluster:
         self._tap.close()
         for task in list(self._tasks):
             task.cancel()
-        task = self.loop.create_task(self._closenats_client())
+        task = self.loop.create_task(self._close_nats())
         task.add_done_callback(lambda _: self._closed.set())
 
     async def _close_nats(self) -> None:
