@@ -171,6 +171,7 @@ def client_config(cfg: RunConfig) -> Any:
         output="both" if cfg.effective_output == "both" else "net",
         playout=cfg.playout,
         group_secret=cfg.group_secret,
+        relays=cfg.relay_addresses,
     )
 
 

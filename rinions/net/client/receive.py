@@ -20,7 +20,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING
 
-from rinions.errors import ProtocolError, RelayError, RelayRefused
+from rinions.errors import ProtocolError, RelayError, RelayRefused, RelayUnreachable
 from rinions.formats import (
     HDR_OFF_COM,
     HDR_OFF_KEY,
@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     from rinions.net.client.channels_native import NativeRemoteChannels
     from rinions.net.client.config import ClientConfig
     from rinions.net.client.group_auth import ClientAuth
+    from rinions.net.client.relays import RelayRotation
     from rinions.net.client.session import Session
     from rinions.net.codec import Codec
 
@@ -91,6 +92,7 @@ class ReceiveLoop:
     _in: RateMeter
     _out: RateMeter
     _backoff: Backoff
+    _relays: RelayRotation
     _session: Session | None
     _previous: Session | None
     _state: str
@@ -339,6 +341,7 @@ class ReceiveLoop:
         if quiet > self._silence or self._probe_unanswered(session, now):
             log.warning("relay %s silent for %.1f s; joining again", session.data_addr, quiet)
             self._lose_session(f"relay silent for {quiet:.1f} s", now)
+            self._relays.failed()  # the next join goes to the next relay, at once
             return
         probe_after = min(self._silence / 3, PROBE_AFTER)
         if self._echo_missing(session, now):
@@ -400,7 +403,8 @@ class ReceiveLoop:
         except RelayError as exc:
             if self._stopping.is_set():
                 return
-            delay = self._backoff.next_delay()
+            round_failed = not isinstance(exc, RelayUnreachable) or self._relays.failed()
+            delay = self._backoff.next_delay() if round_failed else 0.0
             self._note_refusal(exc, now)
             self._last_error = str(exc)
             self._next_join_at = time.monotonic() + delay

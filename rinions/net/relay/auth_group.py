@@ -96,7 +96,7 @@ class AuthGroup(Group):
             self._remove(here, "replaced")  # another UUID of ours on the same socket
         if existing is not None:
             code = Reply.REGIST_ALRDY
-        elif len(self.members) >= self.config.max_registrants:
+        elif len(self.members) - self.pinned >= self.config.max_registrants:
             self.drop("group_full", ip, now)
             code = Reply.NG
         else:

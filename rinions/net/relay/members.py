@@ -63,6 +63,7 @@ class Registrant:
     uuid_field: bytes  #: the 36 uuid bytes as registered
     ip_text: str
     index: int = 0
+    pinned: bool = False  #: not a client: the cluster's copy to other nodes (Group.pin)
 
     @property
     def uuid(self) -> bytes:

@@ -28,7 +28,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -203,6 +203,32 @@ class NativeDataPort:
         if sent < count and self.group is not None:
             self.group.stats.drops["send_failed"] += count - max(sent, 0)
         return max(sent, 0)
+
+    def fanout_many(
+        self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
+    ) -> int:
+        """:meth:`fanout` of each datagram in order, a few ``sendmmsg`` for them all (the
+        cluster's deliveries from other nodes; called under :meth:`hold`)."""
+        count = dests.count if idx is None else len(idx)
+        if count == 0 or not datagrams:
+            return 0
+        ffi, lib, cap = self._ffi, self._lib, self._batch
+        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
+        tables = self._tables_for(dests)
+        b_data, b_len, b_idx, b_count = self._b_data, self._b_len, self._b_idx, self._b_count
+        sent = 0
+        for start in range(0, len(datagrams), cap):
+            chunk = datagrams[start : start + cap]
+            keep = [ffi.from_buffer(d) for d in chunk]  # alive until sent
+            for j, cdata in enumerate(keep):
+                b_data[j], b_len[j], b_idx[j], b_count[j] = cdata, len(chunk[j]), picks, count
+            sent += lib.rn_fanout_batch(self.fd, b_data, b_len, b_idx, b_count, len(chunk),
+                                        tables.ip_c, tables.port_c, 0, tables.count,
+                                        ffi.NULL)  # fmt: skip
+        failed = len(datagrams) * count - sent
+        if failed and self.group is not None:
+            self.group.stats.drops["send_failed"] += failed
+        return sent
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         if self._items:  # a reply goes out after the datagrams handled before it
@@ -442,4 +468,37 @@ class NativeDataPort:
             self._helper = None
 
 
-__all__ = ["WAIT_MS", "NativeDataPort"]
+class NativeTap:
+    """Reads what waits on a socket with one ``recvmmsg`` per 64 datagrams (the cluster's tap,
+    :mod:`rinions.net.relay.cluster`); :func:`rinions.net.relay.cluster.python_drain` is the
+    same in Python."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        ffi, lib = _native.require("fanout")
+        self._lib = lib
+        self.fd = sock.fileno()
+        self._slot, self._batch = lib.RN_FANOUT_SLOT, lib.RN_FANOUT_BATCH
+        self._buf = ffi.new("unsigned char[]", self._slot * self._batch)
+        self._view = memoryview(ffi.buffer(self._buf))
+        self._lens = ffi.new("int32_t[]", self._batch)
+        self._ips = ffi.new("uint32_t[]", self._batch)
+        self._ports = ffi.new("uint16_t[]", self._batch)
+
+    def drain(self, limit: int) -> list[tuple[int, bytes]]:
+        """Up to about ``limit`` waiting datagrams as (source port, bytes), in order."""
+        out: list[tuple[int, bytes]] = []
+        lib, view, slot, lens, ports = self._lib, self._view, self._slot, self._lens, self._ports
+        while len(out) < limit:
+            n = lib.rn_recv_batch(self.fd, self._buf, slot, self._batch, lens, self._ips, ports)
+            if n <= 0:
+                break
+            for i in range(n):
+                size = lens[i]
+                if size >= 0:
+                    out.append((socket.ntohs(ports[i]), bytes(view[i * slot : i * slot + size])))
+            if n < self._batch:
+                break
+        return out
+
+
+__all__ = ["WAIT_MS", "NativeDataPort", "NativeTap"]

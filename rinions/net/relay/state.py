@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import random
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from rinions.formats import (
 )
 from rinions.net import codec as protocol
 from rinions.net.group_auth import login_verify_key
+from rinions.net.relay.cluster_peers import PinnedMembers
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.members import (
     DataLogSink,
@@ -47,6 +48,9 @@ from rinions.net.relay.members import (
     uuid_key,
 )
 from rinions.net.relay.stats import DROP_REASONS, DropLog, Stats, TokenBucket, int_to_ip
+
+if TYPE_CHECKING:
+    from rinions.net.relay.cluster_peers import Peers
 
 log = logging.getLogger("rinions.relay")
 
@@ -60,7 +64,7 @@ _UNPROVEN = np.inf  #: ``due`` of a member that has not proven it receives
 _LOG_FAMILY = frozenset({int(Command.LOG), int(Command.LOG_START), int(Command.LOG_STOP)})
 
 
-class Group:
+class Group(PinnedMembers):
     """One relay group: a data port, a relay key and its registrants."""
 
     def __init__(
@@ -73,8 +77,12 @@ class Group:
         now: float,
         datalog: DataLogSink | None = None,
         opener: int = 0,
+        peers: Peers | None = None,
     ) -> None:
         self.name = name
+        self.peers = peers
+        self.pinned = 0  #: members that are not clients (counted by no rule)
+        self._local: tuple[int, np.ndarray] = (-1, np.zeros(0, np.int64))
         self.opener = opener  #: host-order IPv4 of the LOGIN that opened it (budgets)
         self.pending = True  #: nobody has REGISTered yet (closed after pending_timeout)
         self.key = key
@@ -221,6 +229,29 @@ class Group:
             # allow list here covers every data-port command
             return self.drop("forbidden", ip, now)
         self.last_activity = now
+        code = self._register(data, ip, sport, now, claimed=self.peers is None)
+        if code is None:  # other nodes first: the claim's answer comes through admit()
+            assert self.peers is not None
+            self.peers.claim(self, bytes(data), ip, sport)
+        else:
+            self.answer(data, ip, sport, code)
+
+    def admit(self, data: bytes, ip: int, sport: int, now: float) -> int:
+        """The cluster granted the REGIST's UUID: register (checked again, the group may
+        have changed meanwhile) and answer; returns the reply code."""
+        code = self._register(data, ip, sport, now, claimed=True)
+        assert code is not None
+        self.answer(data, ip, sport, code)
+        return code
+
+    def answer(self, data: bytes | memoryview, ip: int, sport: int, code: int) -> None:
+        out = protocol.patch_reply(data, code, port=sport)
+        self.transport.sendto(out, ip, sport)
+        self._count_out(1, len(out))
+
+    def _register(
+        self, data: bytes | memoryview, ip: int, sport: int, now: float, claimed: bool
+    ) -> int | None:
         uuid_field = bytes(data[HDR_OFF_UUID:_UUID_END])
         existing = self.by_uuid.get(uuid_key(uuid_field))
         same_sender = self.by_ident.get((ip, sport))
@@ -235,12 +266,14 @@ class Group:
             code = Reply.REGIST_ALRDY  # a repeated REGIST from the same socket
         elif existing is not None:
             code = Reply.REGIST_DUPLI
-        elif len(self.members) >= self.config.max_registrants:
+        elif len(self.members) - self.pinned >= self.config.max_registrants:
             self.drop("group_full", ip, now)
             code = Reply.NG
         elif sum(m.ip == ip for m in self.members) >= self.config.max_members_per_source:
             self.drop("source_budget", ip, now)
             code = Reply.NG
+        elif not claimed:
+            return None
         else:
             member = Registrant(ip, sport, uuid_field, int_to_ip(ip))
             self._add(member, now)
@@ -252,9 +285,7 @@ class Group:
                 printable(self.name), printable(member.uuid), member.ip_text, sport,
                 len(self.members),
             )  # fmt: skip
-        out = protocol.patch_reply(data, code, port=sport)
-        self.transport.sendto(out, ip, sport)
-        self._count_out(1, len(out))
+        return code
 
     def _to_datalog(self, data: bytes | memoryview, member: Registrant) -> None:
         assert self.datalog is not None
@@ -296,6 +327,8 @@ class Group:
             why, printable(self.name), printable(member.uuid), member.ip_text, member.nat_port,
             len(self.members),
         )  # fmt: skip
+        if self.peers is not None:
+            self.peers.released(self, member)
 
     def expire(self, now: float) -> int:
         """Remove registrants silent for ``registrant_timeout``; each is announced to the
@@ -309,7 +342,8 @@ class Group:
 
     def idle(self, now: float) -> bool:
         """Empty and without a handled command for ``max_idle_time``: close it."""
-        return not self.members and now - self.last_activity > self.config.max_idle_time
+        quiet = now - self.last_activity > self.config.max_idle_time
+        return quiet and len(self.members) <= self.pinned
 
 
 def _auth() -> Any:
@@ -333,8 +367,10 @@ class RelayCore:
         *,
         datalog: DataLogSink | None = None,
         rng: random.Random | None = None,
+        peers: Peers | None = None,
     ) -> None:
         self.config = config
+        self.peers = peers
         self.open_port = open_port
         self.datalog = datalog
         self.stats = Stats()
@@ -432,8 +468,9 @@ class RelayCore:
             transport = self.open_port(port)
             if transport is None:
                 continue
-            key = new_relay_key().encode("ascii")
-            args = (name, key, port, transport, self.config, now, self.datalog, ip)
+            peers = self.peers
+            key = new_relay_key().encode("ascii") if peers is None else peers.relay_key(name)
+            args = (name, key, port, transport, self.config, now, self.datalog, ip, peers)
             if verify_key is None:
                 group = Group(*args)
             else:
@@ -442,6 +479,8 @@ class RelayCore:
             self.by_port[port] = group
             self.stats.groups_opened += 1
             log.info("group open name=%s port=%d", printable(name), port)
+            if peers is not None:
+                peers.opened(group)
             return group
         return None
 
@@ -461,6 +500,8 @@ class RelayCore:
     def close_group(self, group: Group, why: str = "closed") -> None:
         self.groups.pop(group.ident, None)
         self.by_port.pop(group.port, None)
+        if self.peers is not None:
+            self.peers.closed(group)
         group.transport.close()
         with group.transport.hold():  # the I/O layer's last counts are in
             self.stats.add(group.stats)
@@ -477,7 +518,7 @@ class RelayCore:
         for group in list(self.groups.values()):
             with group.transport.hold():  # the I/O layer may keep counts of its own until then
                 total.add(group.stats)
-        members = sum(len(g.members) for g in list(self.groups.values()))
+        members = sum(len(g.members) - g.pinned for g in list(self.groups.values()))
         return total.snapshot(len(self.groups), members)
 
 

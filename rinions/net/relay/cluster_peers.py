@@ -1,0 +1,96 @@
+"""The seam between the relay core and other relay nodes (:mod:`rinions.net.relay.cluster`).
+
+:class:`~rinions.net.relay.state.RelayCore` and its groups call a :class:`Peers` when one is
+given; without one they are a single relay, exactly as before.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from rinions.formats import UUID_LENGTH
+
+if TYPE_CHECKING:
+    from rinions.net.relay.ports import DataPort
+    from rinions.net.relay.state import Destinations, Group, Registrant, Stats
+
+
+class Peers(Protocol):
+    """Other relay nodes serving the same groups."""
+
+    def relay_key(self, name: bytes) -> bytes:
+        """The group's 16-character relay key, the same on every node (original clients drop
+        datagrams whose key differs from their LOGIN's)."""
+
+    def opened(self, group: Group) -> None:
+        """A group opened here (its data port is not served yet)."""
+
+    def closed(self, group: Group) -> None:
+        """The group closes here."""
+
+    def claim(self, group: Group, data: bytes, ip: int, sport: int) -> None:
+        """Claim the REGIST ``data``'s UUID across the nodes, then answer it: with
+        :meth:`Group.admit` when granted, else :meth:`Group.answer` (REGIST_DUPLI). Called
+        from the thread serving the group's data port."""
+
+    def released(self, group: Group, member: Registrant) -> None:
+        """A member left this node (LOGOUT, expiry): its claim goes."""
+
+
+class PinnedMembers:
+    """The cluster's half of :class:`~rinions.net.relay.state.Group` (a mixin on the group's
+    own state): the pinned member that copies every forward to the other nodes, and the
+    delivery of their datagrams to this node's clients."""
+
+    members: list[Registrant]
+    dests: Destinations
+    transport: DataPort
+    due: np.ndarray
+    period: np.ndarray
+    throttled: bool
+    pinned: int
+    stats: Stats
+    _local: tuple[int, np.ndarray]
+
+    def _add(self, member: Registrant, now: float) -> None:
+        raise NotImplementedError
+
+    def _count_out(self, sent: int, size: int) -> None:
+        raise NotImplementedError
+
+    def pin(self, ip: int, port: int, label: bytes) -> None:
+        """Add a member that is not a client (the cluster's copy of every forward to the
+        other nodes): it never expires and counts for no rule."""
+        from rinions.net.relay.state import Registrant, int_to_ip  # (state imports us)
+
+        field = label.ljust(UUID_LENGTH, b"\0")
+        member = Registrant(ip, port, field, int_to_ip(ip), pinned=True)
+        self._add(member, float("inf"))  # never silent
+        self.due[member.index] = float("-inf")  # and never throttled
+        self.pinned += 1
+
+    def deliver(self, datagrams: Sequence[bytes | memoryview], now: float) -> None:
+        """Datagrams members at other nodes sent, in order: to this node's clients (their
+        rate requests apply), never back to the other nodes."""
+        if self._local[0] != self.dests.version:  # the clients' indices, per membership
+            picks = [i for i, m in enumerate(self.members) if not m.pinned]
+            self._local = (self.dests.version, np.array(picks, np.int64))
+        local = self._local[1]
+        if not len(local):
+            return
+        if not self.throttled:  # one call for the lot (a few sendmmsg in the C engine)
+            sent = self.transport.fanout_many(datagrams, self.dests, local)
+            self.stats.datagrams_out += sent
+            self.stats.bytes_out += sent * sum(map(len, datagrams)) // len(datagrams)
+            return
+        for data in datagrams:
+            due = local[self.due[local] <= now]
+            self.due[due] = np.maximum(self.due[due] + self.period[due], now)
+            if len(due):
+                self._count_out(self.transport.fanout(data, self.dests, due), len(data))
+
+
+__all__ = ["Peers", "PinnedMembers"]
