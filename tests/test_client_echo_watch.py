@@ -31,8 +31,8 @@ from client_support import (
 from rinions.formats import Command
 from rinions.net import codec as protocol
 from rinions.net.client.config import DEFAULT_KEEPALIVE
-from rinions.net.netem.forge import ForgedSource
 from rinions.net.client.receive import ECHO_AFTER
+from rinions.net.netem.forge import ForgedSource
 from rinions.relay import RelayThread
 
 

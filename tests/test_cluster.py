@@ -102,9 +102,14 @@ def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_pa
             stack.enter_context(Streamer(clients))
 
             def everyone_sees_everyone() -> bool:
-                return all(seen[i].fresh(uuids[j]) for i in range(4) for j in range(4) if i != j)
+                return not missing()
 
-            assert wait_for(everyone_sees_everyone, timeout=10), [s.count for s in seen]
+            def missing() -> list[tuple[int, int]]:
+                """(viewer, sender) pairs with no fresh frame."""
+                return [(i, j) for i in range(4) for j in range(4)
+                        if i != j and not seen[i].fresh(uuids[j])]  # fmt: skip
+
+            assert wait_for(everyone_sees_everyone, timeout=10), missing()
             keys = {client.session.key for client in clients}
             assert len(keys) == 1, "one relay key for the group on every node"
 
@@ -112,7 +117,7 @@ def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_pa
             nodes[1].kill()
             killed = time.monotonic()
             assert wait_for(lambda: not seen[0].fresh(uuids[2]), timeout=5)  # it was cut off
-            assert wait_for(everyone_sees_everyone, timeout=10), [s.count for s in seen]
+            assert wait_for(everyone_sees_everyone, timeout=10), missing()
             back = time.monotonic() - killed
             assert back < 10.0, f"back in the group after {back:.1f} s"
             assert clients[2].session.data_addr[0] == "127.0.0.1"
@@ -129,7 +134,7 @@ def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_pa
             assert wait_for(lambda: not seen[0].fresh(uuids[3]), timeout=3)  # c is cut off
             nats_server.start()
             restarted = time.monotonic()
-            assert wait_for(everyone_sees_everyone, timeout=15), [s.count for s in seen]
+            assert wait_for(everyone_sees_everyone, timeout=15), missing()
             print(f"node loss: back in {back:.2f} s; NATS restart: everyone again "
                   f"{time.monotonic() - restarted:.2f} s after NATS was back")  # fmt: skip
     finally:

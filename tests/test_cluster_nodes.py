@@ -75,7 +75,10 @@ class Member:
     def regist(self, uuid: str) -> int:
         self.uuid = uuid
         self.sock.sendto(protocol.regist(self.key, uuid), self.data)
-        return self.receive(Command.REGIST).reply
+        reply = self.receive(Command.REGIST).reply
+        if reply == Reply.OK:  # as an original client: an ALIVE proves it receives
+            self.send(protocol.alive(self.key, uuid, self.port, 0))
+        return reply
 
     def receive(self, command: int, timeout: float = 2.0) -> protocol.Header:
         deadline = time.monotonic() + timeout

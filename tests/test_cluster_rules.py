@@ -201,7 +201,10 @@ def _regist(group: Group, peers: FakePeers, uuid: str, port: int, now: float = 0
     group.handle(protocol.regist(group.key, uuid.encode()), LOOP, port, now)
     assert peers.claims, "a REGIST waits for the cluster's claim"
     _, data, ip, sport = peers.claims.pop()
-    return group.admit(data, ip, sport, now)
+    code = group.admit(data, ip, sport, now)
+    # as an original client: an ALIVE from the registered socket proves it receives
+    group.handle(protocol.alive(group.key, uuid.encode(), port, 0), LOOP, port, now)
+    return code
 
 
 def test_regist_waits_for_the_claim_and_the_tap_counts_for_no_rule():
@@ -255,6 +258,50 @@ def test_forwards_reach_the_tap_and_deliveries_reach_only_local_clients():
     to_u = [t for _, t in wire.sent if t == ("127.0.0.1", 4001)]
     assert len(to_u) == 10 and 1 <= len(to_v) <= 2  # 1 fps over 0.1 s (due may lag a period)
     assert not any(t == TAP for _, t in wire.sent)
+
+
+def test_a_rate_limited_receiver_gets_a_batch_spread_over_its_time():
+    """Batches from another node hold what its members sent since the last one: a receiver
+    asking for 100 fps gets what fits 100 fps of that time, not one datagram per batch."""
+    core, wire, peers = _core()
+    group = _open(core)
+    _regist(group, peers, "u" * 36, 4001)
+    _regist(group, peers, "v" * 36, 4002)
+    group.handle(protocol.alive(group.key, b"v" * 36, 4002, 100), LOOP, 4002, 1.0)  # 100 fps
+    remote = [transfer("r" * 36, k, 0.5, key=group.key, port=7000) for k in range(10)]
+    wire.sent.clear()
+    for b in range(20):  # ten datagrams every 0.1 s: 100 per second, what v asked for
+        group.deliver(remote, 2.0 + 0.1 * b)
+    to_v = sum(1 for _, t in wire.sent if t == ("127.0.0.1", 4002))
+    to_u = sum(1 for _, t in wire.sent if t == ("127.0.0.1", 4001))
+    assert to_u == 200
+    assert 180 <= to_v <= 200
+
+
+def test_other_nodes_get_their_share_of_a_receiver_busy_with_local_senders():
+    """Local senders alone fill v's 60 fps; batches from another node still get a fair part
+    of it, and v never gets more than its rate (plus the delivery burst) in all."""
+    from rinions.net.relay.cluster_peers import DELIVERY_BURST
+
+    core, wire, peers = _core()
+    group = _open(core)
+    for uuid, port in (("u" * 36, 4001), ("w" * 36, 4003), ("v" * 36, 4002)):
+        _regist(group, peers, uuid, port)
+    group.handle(protocol.alive(group.key, b"v" * 36, 4002, 60), LOOP, 4002, 1.0)
+    remote = [transfer("r" * 36, k, 0.5, key=group.key, port=7000) for k in range(4)]
+    wire.sent.clear()
+    t = 2.0
+    for step in range(240):  # 4 s: u and w each at 30 fps, a batch of 4 every 0.133 s
+        t = 2.0 + step / 60
+        sender, port = (("u" * 36, 4001), ("w" * 36, 4003))[step % 2]
+        group.handle(transfer(sender, step, 0.1, key=group.key, port=port), LOOP, port, t)
+        if step % 8 == 7:
+            group.deliver(remote, t + 0.001)
+    to_v = [d for d, a in wire.sent if a == ("127.0.0.1", 4002)]
+    from_remote = sum(1 for d in to_v if d[21:22] == b"r")
+    period = (1000 // 60) / 1000
+    assert len(to_v) <= (t - 2.0 + DELIVERY_BURST) / period + 2
+    assert from_remote >= 0.25 * len(remote) * 30  # a fair part of the 120 it was sent
 
 
 def test_delete_and_expiry_announcements_go_to_the_tap():

@@ -157,7 +157,7 @@ class Cluster:
 
     def opened(self, group: Group) -> None:
         group.pin(_LOOPBACK, self.tap_port, TAP_LABEL)
-        subject = rules.group_subject(group.name)
+        subject = rules.group_subject(group.ident)
         self._groups[group.port] = group
         self._by_subject[subject] = group
         self._spawn(self._subscribe(subject))
@@ -165,7 +165,7 @@ class Cluster:
     def closed(self, group: Group) -> None:
         if self._groups.get(group.port) is group:
             del self._groups[group.port]
-        subject = rules.group_subject(group.name)
+        subject = rules.group_subject(group.ident)
         if self._by_subject.get(subject) is group:
             del self._by_subject[subject]
             sub = self._subs.pop(subject, None)
@@ -258,7 +258,7 @@ class Cluster:
                 if not connected:
                     counts["dropped_offline"] += len(datagrams)
                     continue
-                subject = rules.group_subject(group.name)
+                subject = rules.group_subject(group.ident)
                 for payload in rules.pack(datagrams):
                     try:
                         await self.nc.publish(subject, payload)

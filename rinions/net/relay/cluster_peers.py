@@ -40,6 +40,12 @@ class Peers(Protocol):
         """A member left this node (LOGOUT, expiry): its claim goes."""
 
 
+#: s a batch is taken to span at most (a node's batches are a few ms apart)
+MAX_BATCH_SPAN = 0.25
+#: s of a receiver's rate that other nodes' batches may use ahead (see deliver)
+DELIVERY_BURST = 0.1
+
+
 class PinnedMembers:
     """The cluster's half of :class:`~rinions.net.relay.state.Group` (a mixin on the group's
     own state): the pinned member that copies every forward to the other nodes, and the
@@ -54,6 +60,11 @@ class PinnedMembers:
     pinned: int
     stats: Stats
     _local: tuple[int, np.ndarray]
+    _delivered_at: float = float("-inf")  #: when the last batch was delivered
+    unproven: int
+
+    def _rethrottle(self) -> None:
+        raise NotImplementedError
 
     def _add(self, member: Registrant, now: float) -> None:
         raise NotImplementedError
@@ -69,8 +80,10 @@ class PinnedMembers:
         field = label.ljust(UUID_LENGTH, b"\0")
         member = Registrant(ip, port, field, int_to_ip(ip), pinned=True)
         self._add(member, float("inf"))  # never silent
-        self.due[member.index] = float("-inf")  # and never throttled
+        self.due[member.index] = 0.0  # it receives (no ALIVE to prove it); period 0: always due
+        self.unproven -= 1
         self.pinned += 1
+        self._rethrottle()
 
     def deliver(self, datagrams: Sequence[bytes | memoryview], now: float) -> None:
         """Datagrams members at other nodes sent, in order: to this node's clients (their
@@ -86,9 +99,20 @@ class PinnedMembers:
             self.stats.datagrams_out += sent
             self.stats.bytes_out += sent * sum(map(len, datagrams)) // len(datagrams)
             return
-        for data in datagrams:
-            due = local[self.due[local] <= now]
-            self.due[due] = np.maximum(self.due[due] + self.period[due], now)
+        # A batch holds what the other node's members sent since the last one: spread over
+        # that time, its datagrams meet the rate rule as they would have one by one (with
+        # one ``now`` for all, a receiver asking for any limit got one datagram per batch).
+        # And they may use up to DELIVERY_BURST of the receiver's coming rate: local
+        # datagrams arrive one by one and would otherwise take every slot before a batch
+        # lands. Each passing datagram still moves ``due`` on by the receiver's period, so
+        # over any time T a receiver gets at most (T + DELIVERY_BURST) / period.
+        span = min(max(now - self._delivered_at, 0.0), MAX_BATCH_SPAN)
+        self._delivered_at = now
+        n = len(datagrams)
+        for j, data in enumerate(datagrams):
+            at = now - span * (n - 1 - j) / n
+            due = local[self.due[local] <= at + DELIVERY_BURST]
+            self.due[due] = np.maximum(self.due[due] + self.period[due], at)
             if len(due):
                 self._count_out(self.transport.fanout(data, self.dests, due), len(data))
 
