@@ -198,7 +198,11 @@ def join_group(relay: Relay, receivers: list[socket.socket]) -> tuple[bytes, int
     for i, r in enumerate(receivers):
         r.settimeout(2)
         r.sendto(protocol.regist(h.key, f"{i:036d}"), (HOST, h.port))
-        assert protocol.decode_header(r.recv(2048)).reply == 1
+        reply = protocol.decode_header(r.recv(2048))
+        assert reply.reply == 1
+        # as an original client: an ALIVE from the receive socket proves it receives (the
+        # relay sends a new member nothing before one), and asks for no rate limit
+        r.sendto(protocol.alive(h.key, f"{i:036d}", reply.port, 0), (HOST, h.port))
     return h.key, h.port
 
 

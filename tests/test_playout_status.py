@@ -26,7 +26,29 @@ def test_status_path_derives_from_the_prefix(tmp_path, monkeypatch) -> None:
     write_atomically(status_path("abc_"), {"x": 1})
     assert read_status("abc_") == {"x": 1}
     assert read_status("nobody_") is None
-    assert [p.name for p in tmp_path.iterdir()] == ["rinions-status-abc_.json"]  # no temp left
+    names = sorted(p.name for p in tmp_path.iterdir())  # no temp left; the readers' asks
+    assert names == ["rinions-status-abc_.json", "rinions-status-abc_.want",
+                     "rinions-status-nobody_.want"]  # fmt: skip
+
+
+def test_the_client_rewrites_its_status_only_while_someone_reads(tmp_path) -> None:
+    """Each write holds the client's GIL a little; with nobody reading it is not written."""
+    from rinions.net.client.status_file import StatusWriter, ask_for
+
+    path = tmp_path / "rinions-status-x.json"
+    writes = []
+    writer = StatusWriter(path, lambda: writes.append(1) or {"channels": []}, interval=0.02)
+    writer.start()
+    try:
+        assert wait_for(lambda: len(writes) == 1)  # once at the start
+        time.sleep(0.2)
+        assert len(writes) == 1 and not writer.wanted()
+        ask_for(path)
+        assert writer.wanted()
+        assert wait_for(lambda: len(writes) >= 4)
+    finally:
+        writer.stop()
+    assert not path.exists()
 
 
 def test_status_line_shows_the_slowest_remote_within_80_columns() -> None:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rinions.net.client.status_file import STATUS_DIR_ENV, status_dir, status_path
+from rinions.net.client.status_file import STATUS_DIR_ENV, ask_for, status_dir, status_path
 
 __all__ = ["STATUS_DIR_ENV", "StatusReader", "status_dir", "status_path", "write_status"]
 
@@ -80,11 +80,16 @@ class StatusReader:
     path: Path
     state: str = "absent"  #: absent | ok | stale | invalid
     _mtime: float | None = None
+    _asked: float = float("-inf")
     _body: dict[str, Any] = field(default_factory=dict)
 
     def poll(self, now: float | None = None) -> str:
-        """Reload the file if it changed; return the state."""
+        """Reload the file if it changed; return the state. Asks the client to keep it
+        current (at most once a second)."""
         now = time.time() if now is None else now
+        if not now - self._asked < 1.0:
+            self._asked = now
+            ask_for(self.path)
         try:
             mtime = self.path.stat().st_mtime
         except OSError:

@@ -146,6 +146,7 @@ class NetworkClient(ReceiveLoop):
         self._sent_at_echo = 0
         self._echoes_seen = 0
         self._last_expire = 0.0
+        self._next_check = 0.0
         self._alive_requested = False
         self._next_join_at = 0.0
         self._max_kbps = config.max_kbps

@@ -61,6 +61,7 @@ PROBE_TIMEOUT = 2.0  #: s without any answer after a probe: the relay is gone, j
 #: our REGIST from our socket takes it back
 ECHO_AFTER = 2.0
 ECHO_MIN_FRAMES = 10  #: ... and at least this many frames sent meanwhile
+CHECK_EVERY = 0.02  #: s between the keep-alive, silence and expiry checks of the loop
 TAKEN_FATAL_AFTER = 30.0  #: s our UUID stays taken before the run ends with that error
 _KEY_END = HDR_OFF_KEY + KEY_LENGTH
 _UUID_END = HDR_OFF_UUID + UUID_LENGTH
@@ -107,6 +108,7 @@ class ReceiveLoop:
     _sent_at_echo: int
     _echoes_seen: int
     _last_expire: float
+    _next_check: float
     _alive_requested: bool
     _next_join_at: float
     _max_kbps: int
@@ -151,10 +153,14 @@ class ReceiveLoop:
                 self._rejoin_when_due(now)
                 self._prepare_socket(sock)  # join() used Python timeouts
                 continue
-            self._keep_alive(session, now)
-            if self._session is not session:
-                continue
-            self._expire_quietly(now)
+            if now >= self._next_check:  # not per datagram: 20 clients on two cores add up
+                self._next_check = now + CHECK_EVERY
+                if self._native is not None:
+                    self._absorb_native_counters(self._native, now)
+                self._keep_alive(session, now)
+                if self._session is not session:
+                    continue
+                self._expire_quietly(now)
             try:
                 receive(session, sock)  # returns after a datagram or after the tick
             except (BlockingIOError, TimeoutError, InterruptedError):
@@ -201,8 +207,8 @@ class ReceiveLoop:
         try:
             data = native.poll(sock.fileno(), self._tick_ms)
             now = time.monotonic()
-            self._absorb_native_counters(native, now)
             if data is not None:
+                self._absorb_native_counters(native, now)  # it counted this one
                 self._dispatch(memoryview(data), now)
         except OSError:
             raise

@@ -22,7 +22,10 @@ from typing import Any, Callable
 from rinions.net.client.playout import HISTOGRAM_EDGES_MS, ChannelFigures
 
 SCHEMA_VERSION = 1
-INTERVAL = 1.0  #: s between rewrites (each costs about 0.3 ms: 20 clients on a machine add up)
+INTERVAL = 1.0  #: s between rewrites while someone reads
+#: s a reader's last ask keeps the client writing: each write holds the client's GIL for a
+#: few tenths of a millisecond, which 20 clients on two cores showed in their e2e p99
+WANTED_FOR = 10.0
 DELAY_NOTE = (
     "delay_ms is the minute-clock difference (receiver's clock minus the sender's stamp): "
     "the one-way delay only when both hosts' clocks are synchronised (NTP); rtt_ms is our "
@@ -71,8 +74,22 @@ def write_atomically(path: Path, record: dict) -> None:
         raise
 
 
+def want_path(path: Path) -> Path:
+    """The file a reader touches to ask the client writing ``path`` to keep it current."""
+    return path.with_suffix(".want")
+
+
+def ask_for(path: Path) -> None:
+    """Say that someone reads the status file ``path`` (its client writes it once a second
+    until ``WANTED_FOR`` s after the last ask)."""
+    with contextlib.suppress(OSError):
+        want_path(path).touch()
+
+
 def read_status(prefix: str) -> dict | None:
-    """The status a client of ``prefix`` last wrote, or None (no client, or unreadable)."""
+    """The status a client of ``prefix`` last wrote, or None (no client, or unreadable);
+    asks the client to keep it current."""
+    ask_for(status_path(prefix))
     try:
         return json.loads(status_path(prefix).read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -109,11 +126,24 @@ class StatusWriter:
         record.update(version=SCHEMA_VERSION, time=time.time(), pid=os.getpid(), note=DELAY_NOTE)
         write_atomically(self.path, record)
 
+    def wanted(self) -> bool:
+        """Whether a reader asked within ``WANTED_FOR`` s (:func:`ask_for`)."""
+        try:
+            return time.time() - want_path(self.path).stat().st_mtime <= WANTED_FOR
+        except OSError:
+            return False
+
     def _run(self) -> None:
+        first = True  # once at the start: a reader finds the client at once
         while not self._stop.is_set():
-            with contextlib.suppress(OSError):  # a full temp dir must not stop the client
-                self.write_once()
+            if first or self.wanted():
+                with contextlib.suppress(OSError):  # a full temp dir must not stop the client
+                    self.write_once()
+            first = False
             self._stop.wait(self._interval)
 
 
-__all__ = ["StatusWriter", "channel_record", "read_status", "status_path", "write_atomically"]
+__all__ = [
+    "StatusWriter", "ask_for", "channel_record", "read_status", "status_path", "want_path",
+    "write_atomically",
+]  # fmt: skip
