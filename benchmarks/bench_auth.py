@@ -26,29 +26,19 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from rinions.formats import Flag, Reply  # noqa: E402
-from rinions.frame import PoseFrame  # noqa: E402
+from bench_relay import free_port, paper_frame  # noqa: E402
+
+from rinions.formats import Reply  # noqa: E402
 from rinions.net import codec as protocol  # noqa: E402
 from rinions.net.group_auth import GroupKeys  # noqa: E402
 
 HOST = "127.0.0.1"
 MEMBERS = 21
 SECRET = "benchmark group secret"
-ROT15 = [0, 1, 2, 3, 4, 10, 11, 12, 13, 15, 16, 17, 18, 20, 21]
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
-def paper_frame() -> PoseFrame:
-    f = PoseFrame()
-    f.flags[ROT15] = Flag.ROTATION | Flag.TRACKING | Flag.AVATAR_TRAILER
-    f.flags[0] |= Flag.POSITION
-    return f
 
 
 class Group:

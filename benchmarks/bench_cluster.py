@@ -42,8 +42,8 @@ from bench_relay import (  # noqa: E402
     feed,
     fine_timer_slack,
     free_port,
+    measure_delay,
     packets,
-    timed_receiver,
 )
 
 from rinions.formats import Command, Reply  # noqa: E402
@@ -136,18 +136,8 @@ def carried(receiver: socket.socket, dest, pkts, rate: float, count: int) -> tup
 
 
 def delay(receiver: socket.socket, dest, pkts, rate: float) -> tuple[float, float]:
-    stamps = np.zeros(DELAY_COUNT, np.int64)
-    parent, child = mp.Pipe()
-    proc = mp.Process(target=timed_receiver, args=(receiver, DELAY_COUNT, child))
-    proc.start()
-    time.sleep(0.3)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        feed(tx, dest, pkts, rate, DELAY_COUNT, stamps)
-    arrivals = parent.recv()
-    proc.join(5)
-    ok = arrivals > 0
-    p50, p99 = np.percentile((arrivals[ok] - stamps[ok]) / 1000.0, [50, 99])
-    return float(p50), float(p99)
+    p50, p99, _ = measure_delay(receiver, dest, pkts, rate, DELAY_COUNT)
+    return p50, p99
 
 
 def cpu_seconds(pid: int) -> float:

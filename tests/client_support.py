@@ -155,8 +155,31 @@ class FakeRelay:
         self.sock.close()
 
 
+class Streamer:
+    """Calls ``send_frame`` on some clients at about 30 fps, in one thread."""
+
+    def __init__(self, clients, frames) -> None:
+        self._clients = list(zip(clients, frames))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(1 / 30):
+            for client, frame in self._clients:
+                client.send_frame(frame)
+
+    def __enter__(self) -> Streamer:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 __all__ = [
     "JOINT_COUNT",
+    "Streamer",
     "KEY",
     "FakeRelay",
     "engine_for_clients",

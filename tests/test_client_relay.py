@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import os
 import socket
-import threading
 import time
 from contextlib import ExitStack
 
 import numpy as np
 import pytest
-from client_support import make_uuid, pose, quick_config, running_client, wait_for
+from client_support import Streamer, make_uuid, pose, quick_config, running_client, wait_for
 from conftest import unique_prefix
 
 from rinions.formats import Reply
@@ -37,28 +36,6 @@ def relay():
         yield server
     finally:
         server.stop()
-
-
-class Streamer:
-    """Calls ``send_frame`` on some clients at about 30 fps, in one thread."""
-
-    def __init__(self, clients, frames) -> None:
-        self._clients = list(zip(clients, frames))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.wait(1 / 30):
-            for client, frame in self._clients:
-                client.send_frame(frame)
-
-    def __enter__(self) -> Streamer:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
 
 
 def _same_pose(got, want) -> None:

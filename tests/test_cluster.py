@@ -13,7 +13,7 @@ import time
 from contextlib import ExitStack
 
 import pytest
-from client_support import make_uuid, pose, quick_config, running_client, wait_for
+from client_support import Streamer, make_uuid, pose, quick_config, running_client, wait_for
 from cluster_support import NatsServer, RelayNode
 from conftest import unique_prefix
 
@@ -42,29 +42,6 @@ class Seen:
 
     def fresh(self, uuid: str, within: float = 0.5) -> bool:
         return time.monotonic() - self.last.get(uuid, -1e9) < within
-
-
-class Streamer:
-    """Every client sends a frame about 30 times a second."""
-
-    def __init__(self, clients) -> None:
-        self._clients = list(clients)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        frame = pose(0.25)
-        while not self._stop.wait(1 / 30):
-            for client in self._clients:
-                client.send_frame(frame)
-
-    def __enter__(self) -> Streamer:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
 
 
 @pytest.fixture
@@ -99,7 +76,7 @@ def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_pa
                     running_client(cfg, unique_prefix(f"cl{i}"), on_frame=observe)
                 )
                 clients.append(client)
-            stack.enter_context(Streamer(clients))
+            stack.enter_context(Streamer(clients, [pose(0.25)] * len(clients)))
 
             def everyone_sees_everyone() -> bool:
                 return not missing()
