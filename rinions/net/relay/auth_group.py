@@ -46,15 +46,7 @@ class AuthGroup(Group):
         self, data: bytes | memoryview, ip: int, sport: int, now: float
     ) -> Registrant | None:
         """The member registered from exactly (ip, sport) whose UUID matches, else drop."""
-        member = self.by_ident.get((ip, sport))
-        if member is None:
-            self.drop("not_registered", ip, now)
-            return None
-        uuid = data[HDR_OFF_UUID:_UUID_END]
-        if uuid != member.uuid_field and uuid_key(uuid) != uuid_key(member.uuid_field):
-            self.drop("uuid_mismatch", ip, now)
-            return None
-        return member
+        return self._member_at(data, (ip, sport), now)
 
     def _controller(
         self, data: bytes | memoryview, ip: int, sport: int, now: float

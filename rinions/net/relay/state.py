@@ -164,7 +164,15 @@ class Group(PinnedMembers):
     ) -> Registrant | None:
         """The registrant (source IP, header port) whose UUID matches, else drop (the
         original rule: its clients send TRANSFER, DELETE and LOGOUT from other sockets)."""
-        member = self.by_ident.get((ip, (data[_PORT_HI] << 8) | data[_PORT_LO]))
+        return self._member_at(data, (ip, (data[_PORT_HI] << 8) | data[_PORT_LO]), now)
+
+    def _member_at(
+        self, data: bytes | memoryview, ident: tuple[int, int], now: float
+    ) -> Registrant | None:
+        """The registrant known as ``ident`` (IP, port) if the datagram's UUID is its own,
+        else None with the drop counted."""
+        ip = ident[0]
+        member = self.by_ident.get(ident)
         if member is None:
             self.drop("not_registered", ip, now)
             return None
