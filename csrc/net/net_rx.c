@@ -206,12 +206,15 @@ static rx_remote *rx_allocate(rn_rx *rx, const char *key, int len, const char *u
     return slot;
 }
 
-/* A record may reach shared memory: a rotation of sane length, positions within the limit.
- * Only the slots its mode writes are looked at; a drop is counted. */
-static int rx_record_sane(rn_rx *rx, uint16_t mode, const double *pos, const double *rot)
+/* A record may reach shared memory: a rotation of sane length (into *length), positions
+ * within the limit. Only the slots its mode writes are looked at; a drop is counted. */
+static int rx_record_sane(rn_rx *rx, uint16_t mode, const double *pos, const double *rot,
+                          double *length)
 {
+    *length = 1.0;
     if (mode & RN_WIRE_ROTATION) {
         double n = sqrt(rot[0] * rot[0] + rot[1] * rot[1] + rot[2] * rot[2] + rot[3] * rot[3]);
+        *length = n;
         if (!(n >= RX_ROT_MIN && n <= RX_ROT_MAX)) {
             rx->c.absurd_rotation++;
             return 0;
@@ -228,18 +231,12 @@ static int rx_record_sane(rn_rx *rx, uint16_t mode, const double *pos, const dou
     return 1;
 }
 
-/* The record's quaternion as a unit one when its mode writes the rotation. */
-static void rx_normalised(const double *rot, uint16_t mode, double *out)
+/* The record's quaternion divided by its length (1 when the mode writes no rotation). */
+static void rx_normalised(const double *rot, double length, double *out)
 {
     int k;
-    double n;
-    if (!(mode & RN_WIRE_ROTATION)) {
-        memcpy(out, rot, 4 * sizeof(double));
-        return;
-    }
-    n = sqrt(rot[0] * rot[0] + rot[1] * rot[1] + rot[2] * rot[2] + rot[3] * rot[3]);
     for (k = 0; k < 4; k++)
-        out[k] = rot[k] / n;
+        out[k] = rot[k] / length;
 }
 
 void rn_rx_get_limits(rn_rx_limits *out)
@@ -261,6 +258,7 @@ static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int ms
     int len = rx_key(uuid, uuid_len, key);
     rx_remote *remote = rx_find(rx, key, len);
     int k, code = 0, kept = 0, fresh = 0, delay;
+    double length;
 
     if (count <= 0)
         return RN_RX_EMPTY;
@@ -271,12 +269,12 @@ static int rx_write_records(rn_rx *rx, const char *uuid, size_t uuid_len, int ms
         int j = numbers[k];
         if (j >= RN_WIRE_JOINT_COUNT) /* rn_wire_decode_joints never yields one */
             continue;
-        if (!rx_record_sane(rx, modes[k], &positions[3 * k], &rotations[4 * k]))
+        if (!rx_record_sane(rx, modes[k], &positions[3 * k], &rotations[4 * k], &length))
             continue;
         kept++;
         rx->flags[j] = modes[k];
         memcpy(&rx->positions[3 * j], &positions[3 * k], 3 * sizeof(double));
-        rx_normalised(&rotations[4 * k], modes[k], &rx->rotations[4 * j]);
+        rx_normalised(&rotations[4 * k], length, &rx->rotations[4 * j]);
     }
     if (kept == 0)
         return RN_RX_EMPTY;
