@@ -106,6 +106,9 @@ def member(relay: Relay, uuid: str, group: str = "BENCH") -> tuple[socket.socket
         if reply.command == Command.REGIST:
             break
     assert reply.reply == Reply.OK, reply
+    # as an original client: an ALIVE proves the member receives (a relay sends a new member
+    # nothing before one) and asks for no rate limit
+    sock.sendto(protocol.alive(login.key, uuid, reply.port, 0), data)
     return sock, login.key, (data, reply.port)
 
 
