@@ -286,6 +286,46 @@ int rn_recv_batch(intptr_t fd, unsigned char *buf, size_t slot, int max,
 
 #endif
 
+long rn_fanout_packed(intptr_t fd, const unsigned char *body, size_t len, int32_t *idx,
+                      int32_t count, const uint32_t *ip_be, const uint16_t *port_be,
+                      int table_n, int32_t *entries)
+{
+    void *data[RN_FANOUT_BATCH];
+    size_t lens[RN_FANOUT_BATCH];
+    int32_t *idxs[RN_FANOUT_BATCH];
+    int32_t counts[RN_FANOUT_BATCH];
+    size_t at = 0;
+    int32_t k = 0;
+    long sent = 0;
+    int m = 0;
+
+    while (at < len) { /* the whole body first: a bad one sends nothing */
+        size_t n;
+        if (at + 2 > len)
+            return -1;
+        n = ((size_t)body[at] << 8) | body[at + 1];
+        if (at + 2 + n > len)
+            return -1;
+        at += 2 + n;
+        k++;
+    }
+    *entries = k;
+    for (at = 0; at < len;) {
+        size_t n = ((size_t)body[at] << 8) | body[at + 1];
+        data[m] = (void *)(body + at + 2);
+        lens[m] = n;
+        idxs[m] = idx;
+        counts[m] = count;
+        at += 2 + n;
+        if (++m == RN_FANOUT_BATCH || at >= len) {
+            sent += rn_fanout_batch(fd, data, lens, idxs, counts, m, ip_be, port_be, 0, table_n,
+                                    NULL);
+            m = 0;
+        }
+    }
+    return sent;
+}
+
 static int rn_wait_readable(intptr_t fd, int timeout_ms)
 {
 #ifdef _WIN32

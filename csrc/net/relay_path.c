@@ -55,6 +55,73 @@ static int rp_sender(const rn_relay_group *g, const unsigned char *d, uint32_t i
     return -1;
 }
 
+/* The tap's copy of d: into the outbox (counted as a forward), and the bell rung once. */
+static void rp_to_tap(intptr_t fd, rn_relay_group *g, const unsigned char *d, int32_t len)
+{
+    unsigned char bell = 0;
+    int32_t tap = g->tap;
+    if (g->outbox == NULL || g->out_used + 2 + (size_t)len > g->out_cap) {
+        g->out_dropped++;
+        return;
+    }
+    g->outbox[g->out_used] = (unsigned char)(len >> 8);
+    g->outbox[g->out_used + 1] = (unsigned char)(len & 0xFF);
+    memcpy(g->outbox + g->out_used + 2, d, (size_t)len);
+    g->out_used += 2 + (size_t)len;
+    g->datagrams_out++;
+    g->bytes_out += len;
+    if (g->bell) {
+        g->bell = 0;
+        rn_fanout_send(fd, &bell, 1, g->ip_be, g->port_be, &tap, 1);
+    }
+}
+
+/* idx/n without the tap (into g->picks); 1 when the tap was among them. */
+static int rp_without_tap(rn_relay_group *g, const int32_t **idx, int *n)
+{
+    int j, m = 0, found = 0;
+    const int32_t *in = *idx;
+    for (j = 0; j < *n; j++) {
+        int32_t k = in == NULL ? j : in[j];
+        if (k == g->tap)
+            found = 1;
+        else
+            g->picks[m++] = k;
+    }
+    *idx = g->picks;
+    *n = m;
+    return found;
+}
+
+long rn_relay_outbox_take(rn_relay_group *g, rn_relay_lock *lock, unsigned char *dst,
+                          size_t cap, int32_t *count)
+{
+    size_t at = 0;
+    int32_t k = 0;
+    rn_relay_lock_acquire(lock);
+    while (at + 2 <= g->out_used) {
+        size_t entry = 2 + (((size_t)g->outbox[at] << 8) | g->outbox[at + 1]);
+        if (at + entry > cap)
+            break;
+        at += entry;
+        k++;
+    }
+    if (at == 0 && g->out_used > 0 && g->out_used >= 2) { /* one entry over cap: let it go */
+        size_t entry = 2 + (((size_t)g->outbox[0] << 8) | g->outbox[1]);
+        memmove(g->outbox, g->outbox + entry, g->out_used - entry);
+        g->out_used -= entry;
+        g->out_dropped++;
+    }
+    memcpy(dst, g->outbox, at);
+    memmove(g->outbox, g->outbox + at, g->out_used - at);
+    g->out_used -= at;
+    if (g->out_used == 0)
+        g->bell = 1;
+    rn_relay_lock_release(lock);
+    *count = k;
+    return (long)at;
+}
+
 int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf, size_t slot,
                        const int32_t *lens, const uint32_t *ip_be, const uint16_t *port_be,
                        int start, int count, double now)
@@ -93,6 +160,11 @@ int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf,
                 continue;
             idx = g->picks;
             n = m;
+        }
+        if (g->tap >= 0 && g->tap < g->members && rp_without_tap(g, &idx, &n)) {
+            rp_to_tap(fd, g, d, len);
+            if (n == 0)
+                continue;
         }
         if (g->collect) {
             int j = g->items++;

@@ -47,6 +47,16 @@ typedef struct rn_relay_group {
     int32_t **item_idx;
     int32_t *item_count;
     int32_t *item_picks; /* max_items x members */
+    /* the cluster's tap (rinions/net/relay/cluster.py): member `tap` (-1: none) is not sent
+     * to; its copies are appended to the outbox as (u16 big-endian length, bytes) entries,
+     * the body of a cluster batch, and when `bell` is set one 1-byte datagram rings the tap
+     * (then bell is 0 until rn_relay_outbox_take empties the outbox). A copy that does not
+     * fit is counted in out_dropped. */
+    int tap;
+    int bell;
+    unsigned char *outbox;
+    size_t out_cap, out_used;
+    int64_t out_dropped;
 } rn_relay_group;
 
 /* The group's lock: the data-port thread holds it while the fast path touches the group's
@@ -83,5 +93,11 @@ int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned
 int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf, size_t slot,
                        const int32_t *lens, const uint32_t *ip_be, const uint16_t *port_be,
                        int start, int count, double now);
+
+/* Holding the lock, move the outbox's first whole entries, at most cap bytes, to dst;
+ * *count gets their number. Returns the bytes moved (0: empty). Re-arms the bell once the
+ * outbox is empty. */
+long rn_relay_outbox_take(rn_relay_group *g, rn_relay_lock *lock, unsigned char *dst,
+                          size_t cap, int32_t *count);
 
 #endif

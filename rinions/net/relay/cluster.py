@@ -82,7 +82,9 @@ class Cluster:
         self._by_subject: dict[str, Group] = {}
         self._subs: dict[str, Any] = {}
         self._claims: dict[str, tuple[Claim, int]] = {}  #: key -> (claim, revision); 0 = local
-        self._outbox: dict[int, list[bytes]] = {}
+        self._outbox: dict[int, list[bytes]] = {}  #: datagrams the tap got, by data port
+        #: batches the C fast path packed (NativeDataPort.tap_outbox), by data port
+        self._packed: dict[int, list[tuple[bytes, int]]] = {}
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
         self._closing = False
@@ -157,6 +159,7 @@ class Cluster:
 
     def opened(self, group: Group) -> None:
         group.pin(_LOOPBACK, self.tap_port, TAP_LABEL)
+        group.transport.tap_outbox()  # C engine: copies in memory, a 1-byte bell to the tap
         subject = rules.group_subject(group.ident)
         self._groups[group.port] = group
         self._by_subject[subject] = group
@@ -229,46 +232,75 @@ class Cluster:
     # -- datagrams out: tap -> NATS ------------------------------------------------------
 
     def _drain(self) -> None:
-        """Read what the groups forwarded to the tap (by data port) and wake the publisher."""
+        """Read what the groups forwarded to the tap (by data port) and wake the publisher.
+        A 1-byte datagram is a bell: that group's fast path has packed copies waiting."""
         outbox = self._outbox
         try:
             arrived = self._read(_DRAIN_MAX)
         except OSError as exc:
             log.debug("cluster: tap: %s", exc)
             return
+        rung = set()
         for port, data in arrived:
+            if len(data) == 1:
+                rung.add(port)
+                continue
             queue = outbox.get(port)
             if queue is None:
                 queue = outbox[port] = []
             queue.append(data)
-        if outbox:
+        for port in rung:
+            self._collect(port)
+        if outbox or self._packed:
+            self._wake.set()
+
+    def _collect(self, port: int) -> None:
+        group = self._groups.get(port)
+        if group is not None:
+            batches = group.transport.take_tapped(rules.MAX_BATCH_BYTES, rules.BATCH_MAGIC)
+            if batches:
+                self._packed.setdefault(port, []).extend(batches)
+
+    def _collect_all(self) -> None:
+        """Collect every group's packed copies (in case a bell was lost)."""
+        for port in list(self._groups):
+            self._collect(port)
+        if self._packed:
             self._wake.set()
 
     async def _publisher(self) -> None:
-        counts = self.counts
         while True:
             await self._wake.wait()
             self._wake.clear()
             outbox, self._outbox = self._outbox, {}
-            connected = self.nc.is_connected
-            for port, datagrams in outbox.items():
+            packed, self._packed = self._packed, {}
+            for port in packed.keys() | outbox.keys():
                 group = self._groups.get(port)
                 if group is None:
                     continue
-                if not connected:
-                    counts["dropped_offline"] += len(datagrams)
-                    continue
-                subject = rules.group_subject(group.ident)
-                for payload in rules.pack(datagrams):
-                    try:
-                        await self.nc.publish(subject, payload)
-                    except Exception as exc:  # disconnected meanwhile
-                        log.debug("cluster: publish failed: %s", exc)
-                        counts["dropped_offline"] += len(datagrams)
-                        break
-                    counts["messages_out"] += 1
-                    counts["bytes_out"] += len(payload)
-                counts["datagrams_out"] += len(datagrams)
+                batches = packed.get(port, [])  # the fast path's, then the relay logic's
+                if port in outbox:
+                    loose = outbox[port]
+                    batches += [(p, 0) for p in rules.pack(loose)]
+                    batches[-1] = (batches[-1][0], batches[-1][1] + len(loose))
+                await self._publish(rules.group_subject(group.ident), batches)
+
+    async def _publish(self, subject: str, batches: list[tuple[bytes, int]]) -> None:
+        """Batches (payload, datagrams in it) into the group's subject, counted."""
+        counts = self.counts
+        for i, (payload, datagrams) in enumerate(batches):
+            if not self.nc.is_connected:
+                counts["dropped_offline"] += sum(n for _, n in batches[i:])
+                return
+            try:
+                await self.nc.publish(subject, payload)
+            except Exception as exc:  # disconnected meanwhile
+                log.debug("cluster: publish failed: %s", exc)
+                counts["dropped_offline"] += sum(n for _, n in batches[i:])
+                return
+            counts["messages_out"] += 1
+            counts["bytes_out"] += len(payload)
+            counts["datagrams_out"] += datagrams
 
     # -- datagrams in: NATS -> this node's members --------------------------------------
 
@@ -286,16 +318,13 @@ class Cluster:
         counts = self.counts
         counts["messages_in"] += 1
         counts["bytes_in"] += len(msg.data)
+        now = time.monotonic()
         try:
-            datagrams = rules.unpack(msg.data)
+            with group.transport.hold():
+                counts["datagrams_in"] += group.deliver_batch(msg.data, now)
         except ValueError as exc:
             counts["bad_batches"] += 1
             log.debug("cluster: dropped a batch on %s: %s", msg.subject, exc)
-            return
-        counts["datagrams_in"] += len(datagrams)
-        now = time.monotonic()
-        with group.transport.hold():
-            group.deliver(datagrams, now)
 
     # -- liveness ---------------------------------------------------------------------
 
@@ -303,6 +332,7 @@ class Cluster:
         beat = json.dumps({"node": self.node, "instance": self.instance}).encode()
         next_sweep = time.monotonic() + rules.SWEEP_INTERVAL
         while True:
+            self._collect_all()
             if self.nc.is_connected:
                 with contextlib.suppress(Exception):
                     await self.nc.publish(rules.HEARTBEAT_SUBJECT, beat)

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from rinions.formats import UUID_LENGTH
+from rinions.net.relay import cluster_rules as rules
 
 if TYPE_CHECKING:
     from rinions.net.relay.ports import DataPort
@@ -85,13 +86,32 @@ class PinnedMembers:
         self.pinned += 1
         self._rethrottle()
 
+    def deliver_batch(self, payload: bytes, now: float) -> int:
+        """A batch from another node (:func:`~.cluster_rules.pack`) to this node's clients:
+        its datagram count; ValueError, nothing sent, when it is not a whole batch. Without
+        rate limits it is parsed and sent in one call (in C with the C engine)."""
+        body = rules.body_of(payload)
+        local = self._local_members()
+        if not self.throttled and len(local):
+            sent, count = self.transport.fanout_packed(body, self.dests, local)
+            self.stats.datagrams_out += sent
+            self.stats.bytes_out += sent * (len(body) - 2 * count) // max(count, 1)
+            return count
+        datagrams = rules.unpack_body(body)
+        self.deliver(datagrams, now)
+        return len(datagrams)
+
+    def _local_members(self) -> np.ndarray:
+        """Indices of this node's clients (not the pinned member), per membership."""
+        if self._local[0] != self.dests.version:
+            picks = [i for i, m in enumerate(self.members) if not m.pinned]
+            self._local = (self.dests.version, np.array(picks, np.int64))
+        return self._local[1]
+
     def deliver(self, datagrams: Sequence[bytes | memoryview], now: float) -> None:
         """Datagrams members at other nodes sent, in order: to this node's clients (their
         rate requests apply), never back to the other nodes."""
-        if self._local[0] != self.dests.version:  # the clients' indices, per membership
-            picks = [i for i, m in enumerate(self.members) if not m.pinned]
-            self._local = (self.dests.version, np.array(picks, np.int64))
-        local = self._local[1]
+        local = self._local_members()
         if not len(local):
             return
         if not self.throttled:  # one call for the lot (a few sendmmsg in the C engine)

@@ -88,17 +88,28 @@ def pack(datagrams: Iterable[bytes | memoryview], limit: int = MAX_BATCH_BYTES) 
         yield b"".join(parts)
 
 
-def unpack(payload: bytes) -> list[memoryview]:
-    """The datagrams of one batch; ValueError when it is not a whole batch of ours."""
+def body_of(payload: bytes) -> memoryview:
+    """A batch's entries after its magic; ValueError when it is not a batch of ours."""
     if payload[: len(BATCH_MAGIC)] != BATCH_MAGIC:
         raise ValueError("not a rinions batch (or a newer version)")
-    view = memoryview(payload)
+    return memoryview(payload)[len(BATCH_MAGIC) :]
+
+
+def unpack(payload: bytes) -> list[memoryview]:
+    """The datagrams of one batch; ValueError when it is not a whole batch of ours."""
+    return unpack_body(body_of(payload))
+
+
+def unpack_body(body: bytes | memoryview) -> list[memoryview]:
+    """The datagrams of a batch's entries ((u16 length, bytes) each; the C engine's
+    ``rn_fanout_packed`` parses the same); ValueError when one is cut."""
+    view = memoryview(body)
     out = []
-    at, end = len(BATCH_MAGIC), len(payload)
+    at, end = 0, len(view)
     while at < end:
         if at + 2 > end:
             raise ValueError("batch cut inside a length")
-        (n,) = _LEN.unpack_from(payload, at)
+        (n,) = _LEN.unpack_from(view, at)
         at += 2
         if at + n > end:
             raise ValueError("batch cut inside a datagram")

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from rinions.net.relay.cluster_rules import unpack_body
 from rinions.net.relay.config import ip_to_int
 from rinions.net.relay.state import Destinations, Group, RelayCore, Stats, Transport, int_to_ip
 
@@ -43,6 +44,20 @@ class DataPort(Transport, Protocol):
         self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
     ) -> int:
         """:meth:`fanout` of each datagram in order; returns the datagrams sent."""
+
+    def fanout_packed(
+        self, body: bytes | memoryview, dests: Destinations, idx: np.ndarray | None
+    ) -> tuple[int, int]:
+        """:meth:`fanout_many` of the datagrams of a packed batch body
+        (:func:`~rinions.net.relay.cluster_rules.unpack_body`): (sends, datagrams);
+        ValueError, nothing sent, when it is cut."""
+
+    def tap_outbox(self, capacity: int = 4 << 20) -> bool:
+        """Collect the pinned member's copies in memory (True), or keep sending them to it
+        (False: the Python engine)."""
+
+    def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
+        """The collected copies as (``prefix`` + packed entries, count), each <= ``limit``."""
 
     def join(self, timeout: float = 2.0) -> None:
         """Wait until the port has let go of its socket (after :meth:`close`)."""
@@ -146,6 +161,18 @@ class PythonDataPort(asyncio.DatagramProtocol):
         self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
     ) -> int:
         return sum(self.fanout(data, dests, idx) for data in datagrams)
+
+    def fanout_packed(
+        self, body: bytes | memoryview, dests: Destinations, idx: np.ndarray | None
+    ) -> tuple[int, int]:
+        datagrams = unpack_body(body)
+        return self.fanout_many(datagrams, dests, idx), len(datagrams)
+
+    def tap_outbox(self, capacity: int = 4 << 20) -> bool:
+        return False  # the pinned member's copies travel by UDP, as every member's
+
+    def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
+        return []
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         self._send(data, (int_to_ip(ip), port))

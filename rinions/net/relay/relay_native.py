@@ -70,6 +70,8 @@ class _Tables:
             ffi.new("int32_t[]", max(n, 1) * batch),
         )
         self.count = n
+        #: the pinned member (the cluster's tap), whose copies C puts in the outbox; -1: none
+        self.tap = next((i for i, m in enumerate(members) if m.pinned), -1)
 
 
 class NativeDataPort:
@@ -122,6 +124,9 @@ class NativeDataPort:
         g.item_data, g.item_len, g.item_idx, g.item_count = (
             self._b_data, self._b_len, self._b_idx, self._b_count,
         )  # fmt: skip
+        g.tap, g.bell = -1, 0
+        self._outbox: Any = None  # the tap's copies, when tap_outbox is on
+        self._taken: Any = None
         self._g_key: Any = None
         out = ffi.new("rn_relay_lock **")
         if lib.rn_relay_lock_create(out) != 0:
@@ -141,6 +146,37 @@ class NativeDataPort:
             pass
         if serve:
             self._thread.start()
+
+    def tap_outbox(self, capacity: int = 4 << 20) -> bool:
+        """From now on the fast path gives the pinned member's copies to an outbox in memory
+        (read with :meth:`take_tapped`) instead of sending each to it: the tap only gets a
+        1-byte datagram, the bell, when the outbox was empty. Call before :meth:`attach`."""
+        ffi = self._ffi
+        self._outbox = ffi.new("unsigned char[]", capacity)
+        self._g.outbox, self._g.out_cap, self._g.out_used, self._g.bell = (
+            self._outbox, capacity, 0, 1
+        )  # fmt: skip
+        return True
+
+    def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
+        """What the outbox holds, as (``prefix`` + whole entries, entries) of at most
+        ``limit`` bytes each, in order; the bell rings again after it is empty."""
+        if self._outbox is None:
+            return []
+        ffi, lib = self._ffi, self._lib
+        if self._taken is None or len(self._taken[0]) != limit:
+            buf = ffi.new("unsigned char[]", limit)
+            self._taken = (buf, memoryview(ffi.buffer(buf)), ffi.new("int32_t *"))
+        buf, view, count = self._taken
+        start = len(prefix)
+        view[:start] = prefix
+        out = []
+        while True:
+            size = lib.rn_relay_outbox_take(self._g, self._clock, buf + start, limit - start,
+                                            count)  # fmt: skip
+            if size <= 0:
+                return out
+            out.append((bytes(view[: start + size]), count[0]))
 
     @contextlib.contextmanager
     def hold(self) -> Iterator[None]:
@@ -229,6 +265,26 @@ class NativeDataPort:
         if failed and self.group is not None:
             self.group.stats.drops["send_failed"] += failed
         return sent
+
+    def fanout_packed(self, body: bytes | memoryview, dests: Destinations,
+                      idx: np.ndarray | None) -> tuple[int, int]:  # fmt: skip
+        """Each datagram of a packed body ((u16 length, bytes) entries, a cluster batch after
+        its magic) to ``idx`` (None: all) in order, parsed and sent in C: (sends, datagrams);
+        ValueError (nothing sent) when the body is cut (called under :meth:`hold`)."""
+        count = dests.count if idx is None else len(idx)
+        ffi = self._ffi
+        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
+        tables = self._tables_for(dests)
+        entries = ffi.new("int32_t *")
+        sent = self._lib.rn_fanout_packed(self.fd, ffi.from_buffer(body), len(body), picks,
+                                          count, tables.ip_c, tables.port_c, tables.count,
+                                          entries)  # fmt: skip
+        if sent < 0:
+            raise ValueError("batch cut inside an entry")
+        failed = entries[0] * count - sent
+        if failed and self.group is not None:
+            self.group.stats.drops["send_failed"] += failed
+        return sent, entries[0]
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         if self._items:  # a reply goes out after the datagrams handled before it
@@ -353,6 +409,9 @@ class NativeDataPort:
             if g.send_failed:
                 stats.drops["send_failed"] += g.send_failed
             g.datagrams_in = g.bytes_in = g.datagrams_out = g.bytes_out = g.send_failed = 0
+        if g.out_dropped:
+            group.stats.drops["cluster_outbox_full"] += g.out_dropped
+            g.out_dropped = 0
         if g.members and tables is not None and tables.version == group.dests.version:
             np.copyto(group.last_seen, tables.last_seen)
             np.copyto(group.due, tables.due)
@@ -377,6 +436,7 @@ class NativeDataPort:
                 g.uuid_field, g.uuid_key, g.period, g.last_seen, g.due = tables.keep[:5]
                 g.picks, g.item_picks = tables.keep[5:]
             g.members = tables.count
+            g.tap = tables.tap if self._outbox is not None else -1
         g.throttled = group.throttled
         g.last_activity = group.last_activity
 
