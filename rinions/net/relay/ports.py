@@ -111,7 +111,6 @@ class PythonDataPort(asyncio.DatagramProtocol):
         """Nothing to hold: the group is only touched on the loop's thread."""
         return contextlib.nullcontext()
 
-
     def feed(self, batch: Iterable[tuple[bytes, tuple[str, int]]], now: float) -> None:
         """Handle ``(datagram, (source ip, source port))`` pairs as if they had arrived at
         ``now`` (the test seam shared with NativeDataPort)."""
