@@ -1,7 +1,7 @@
 """``rinions convert INPUT OUTPUT``: the motion chain of ``rinions run``, offline, into a file.
 
 The input is anything the file driver plays (BVH, positions file, JText recording); the chain
-is the one ``rinions run`` builds from the same options (``pipeline.make_solver``, the same
+is the one ``rinions run`` builds from the same options (``stage_setup.make_solver``, the same
 filters, limits, mirror rule and frame), fed by the file driver without pacing or looping.
 The output is chosen by its extension: ``.bvh`` an uploadable SL animation written by the
 recorder of ``--record`` (split at SL's upload limit), ``.jsonl`` one JSON object per frame

@@ -327,20 +327,15 @@ def test_the_tap_is_fed_by_the_throttled_path_too():
     assert np.isinf(group.last_seen[0])
 
 
-# -- the tap readers: C and Python alike ---------------------------------------------------
+# -- the tap reader ---------------------------------------------------------------------
 
 
-def test_the_c_tap_reader_returns_what_the_python_one_does():
+def test_the_tap_reader_returns_every_datagram_in_order_with_its_source_port():
     import socket
 
-    from rinions import _native
     from rinions.net.relay.cluster import python_drain
 
-    if not _native.available("fanout"):
-        pytest.skip("platform: the C relay engine is not built here")
-    from rinions.net.relay.relay_native import NativeTap
-
-    taps = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    taps = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(1)]
     senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
     try:
         for tap in taps:
@@ -357,10 +352,8 @@ def test_the_c_tap_reader_returns_what_the_python_one_does():
                 sender.sendto(data, tap.getsockname())
             sent.append((sender.getsockname()[1], data))
         time.sleep(0.05)
-        native = NativeTap(taps[0]).drain(4096)
-        python = python_drain(taps[1], 4096)
-        assert native == python == sent
-        assert NativeTap(taps[0]).drain(10) == [] == python_drain(taps[1], 10)
+        assert python_drain(taps[0], 4096) == sent
+        assert python_drain(taps[0], 10) == []
     finally:
         for sock in taps + senders:
             sock.close()

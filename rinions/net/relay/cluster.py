@@ -31,7 +31,6 @@ import time
 from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
-from rinions import _native
 from rinions.errors import RelayError
 from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
 from rinions.net.relay import cluster_rules as rules
@@ -45,7 +44,6 @@ from rinions.net.relay.cluster_link import (
     salt_of,
 )
 from rinions.net.relay.cluster_rules import Claim, Decision
-from rinions.net.relay.relay_native import NativeTap
 
 if TYPE_CHECKING:
     from rinions.net.relay.state import Group, Registrant
@@ -68,7 +66,7 @@ class Cluster:
     Create it with :meth:`connect` on the relay's event loop."""
 
     def __init__(
-        self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float, engine: str = "auto"
+        self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float
     ) -> None:
         self.nc = nc
         self.kv = kv
@@ -95,24 +93,17 @@ class Cluster:
         with contextlib.suppress(OSError):
             tap.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _TAP_BUFFER)
         self.tap_port = tap.getsockname()[1]
-        #: "c": the tap is read with recvmmsg (relay_native.NativeTap); "python": recvfrom
-        self.engine = _native.choose_engine(engine, "fanout")
-        if self.engine == "c":
-            self._read = NativeTap(tap).drain
-        else:
-            self._read = lambda limit: python_drain(tap, limit)
+        self._read = lambda limit: python_drain(tap, limit)  # bells, and what Python sent
         self.loop.add_reader(tap.fileno(), self._drain)
         self._spawn(self._publisher())
         self._spawn(self._heartbeats())
 
     @classmethod
     async def connect(
-        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER,
-        engine: str = "auto",
+        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER
     ) -> Cluster:
         """Connect to NATS at ``url`` (RelayError, one line, when it cannot be reached or
-        lacks JetStream), fetch the cluster salt and start serving. ``engine`` as the
-        relay's: "c" reads the tap in C."""
+        lacks JetStream), fetch the cluster salt and start serving."""
         nats = nats_client()
         node = node or default_node_name()
         holder: list[Cluster] = []
@@ -146,7 +137,7 @@ class Cluster:
             await nc.close()
             raise RelayError(f"--cluster {url}: no JetStream key-value store ({exc}): start "
                              "nats-server with -js") from None
-        cluster = cls(nc, kv, salt, node, dead_after, engine)
+        cluster = cls(nc, kv, salt, node, dead_after)
         holder.append(cluster)
         await nc.subscribe(rules.HEARTBEAT_SUBJECT, cb=cluster._on_heartbeat)
         log.info("cluster: node %s (%s) joined through %s", node, cluster.instance, url)

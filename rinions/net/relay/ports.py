@@ -19,7 +19,8 @@ import numpy as np
 
 from rinions.net.relay.cluster_rules import unpack_body
 from rinions.net.relay.config import ip_to_int
-from rinions.net.relay.state import Destinations, Group, RelayCore, Stats, Transport, int_to_ip
+from rinions.net.relay.core import RelayCore
+from rinions.net.relay.state import Destinations, Group, Stats, Transport, int_to_ip
 
 if TYPE_CHECKING:
     from collections.abc import Callable

@@ -34,44 +34,15 @@ from typing import Any
 import numpy as np
 
 from rinions import _native
-from rinions.formats import KEY_LENGTH, UUID_LENGTH
+from rinions.formats import KEY_LENGTH
 from rinions.net.relay.config import ip_to_int
+from rinions.net.relay.native_tables import Tables
 from rinions.net.relay.ports import count_internal_error
-from rinions.net.relay.state import Destinations, Group, int_to_ip, uuid_key
+from rinions.net.relay.state import Destinations, Group, int_to_ip
 
 log = logging.getLogger("rinions.relay")
 
 WAIT_MS = 50  #: a data-port thread checks for shutdown this often
-
-
-class _Tables:
-    """The C fast path's copy of one membership (``Destinations.version``)."""
-
-    def __init__(self, ffi: Any, dests: Destinations, batch: int) -> None:
-        members = dests.members
-        n = len(members)
-        self.version = dests.version
-        self.ip_be = np.array([m.ip for m in members], np.uint32).astype(">u4").view(np.uint32)
-        self.port_be = (
-            np.array([m.nat_port for m in members], np.uint16).astype(">u2").view(np.uint16)
-        )
-        fields = b"".join(m.uuid_field.ljust(UUID_LENGTH, b"\0") for m in members)
-        keys = b"".join(uuid_key(m.uuid_field).ljust(UUID_LENGTH, b"\0") for m in members)
-        self.period, self.last_seen, self.due = np.zeros(n), np.zeros(n), np.zeros(n)
-        self.ip_c = ffi.from_buffer("uint32_t[]", self.ip_be)
-        self.port_c = ffi.from_buffer("uint16_t[]", self.port_be)
-        self.keep = (
-            ffi.from_buffer(fields),
-            ffi.from_buffer(keys),
-            ffi.from_buffer("double[]", self.period),
-            ffi.from_buffer("double[]", self.last_seen),
-            ffi.from_buffer("double[]", self.due),
-            ffi.new("int32_t[]", max(n, 1)),
-            ffi.new("int32_t[]", max(n, 1) * batch),
-        )
-        self.count = n
-        #: the pinned member (the cluster's tap), whose copies C puts in the outbox; -1: none
-        self.tap = next((i for i, m in enumerate(members) if m.pinned), -1)
 
 
 class NativeDataPort:
@@ -105,7 +76,7 @@ class NativeDataPort:
         self._collect = False
         self._items = 0  # sends collected in the _b_* arrays (split fan-out)
         self._keep: list[Any] = []  # what those arrays point into
-        self._pending: _Tables | None = None  # the tables collected sends were decided for
+        self._pending: Tables | None = None  # the tables collected sends were decided for
         cap = self._batch
         self._b_data = ffi.new("void *[]", cap)
         self._b_len = ffi.new("size_t[]", cap)
@@ -117,8 +88,8 @@ class NativeDataPort:
         self._done = threading.Lock()  # released by the helper when the job is sent
         self._job: tuple[Any, ...] | None = None
         self._job_sent = 0
-        self._tables: _Tables | None = None  # for the group's current membership
-        self._g_tables: _Tables | None = None  # the ones g points into
+        self._tables: Tables | None = None  # for the group's current membership
+        self._g_tables: Tables | None = None  # the ones g points into
         g = self._g = ffi.new("rn_relay_group *")  # the C view of the group
         g.max_items = self._batch
         g.item_data, g.item_len, g.item_idx, g.item_count = (
@@ -440,15 +411,15 @@ class NativeDataPort:
         g.throttled = group.throttled
         g.last_activity = group.last_activity
 
-    def _tables_for(self, dests: Destinations) -> _Tables:
+    def _tables_for(self, dests: Destinations) -> Tables:
         tables = self._tables
         if tables is None or tables.version != dests.version:
-            tables = self._tables = _Tables(self._ffi, dests, self._batch)
+            tables = self._tables = Tables(self._ffi, dests, self._batch)
         return tables
 
     # -- split fan-out -----------------------------------------------------------------
 
-    def _collect_for(self, tables: _Tables) -> None:
+    def _collect_for(self, tables: Tables) -> None:
         """Collected sends all go to one destination table: send those decided for an older
         table (membership changed) or filling the arrays first."""
         if self._items and (tables is not self._pending or self._items >= self._batch):
@@ -528,37 +499,4 @@ class NativeDataPort:
             self._helper = None
 
 
-class NativeTap:
-    """Reads what waits on a socket with one ``recvmmsg`` per 64 datagrams (the cluster's tap,
-    :mod:`rinions.net.relay.cluster`); :func:`rinions.net.relay.cluster.python_drain` is the
-    same in Python."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        ffi, lib = _native.require("fanout")
-        self._lib = lib
-        self.fd = sock.fileno()
-        self._slot, self._batch = lib.RN_FANOUT_SLOT, lib.RN_FANOUT_BATCH
-        self._buf = ffi.new("unsigned char[]", self._slot * self._batch)
-        self._view = memoryview(ffi.buffer(self._buf))
-        self._lens = ffi.new("int32_t[]", self._batch)
-        self._ips = ffi.new("uint32_t[]", self._batch)
-        self._ports = ffi.new("uint16_t[]", self._batch)
-
-    def drain(self, limit: int) -> list[tuple[int, bytes]]:
-        """Up to about ``limit`` waiting datagrams as (source port, bytes), in order."""
-        out: list[tuple[int, bytes]] = []
-        lib, view, slot, lens, ports = self._lib, self._view, self._slot, self._lens, self._ports
-        while len(out) < limit:
-            n = lib.rn_recv_batch(self.fd, self._buf, slot, self._batch, lens, self._ips, ports)
-            if n <= 0:
-                break
-            for i in range(n):
-                size = lens[i]
-                if size >= 0:
-                    out.append((socket.ntohs(ports[i]), bytes(view[i * slot : i * slot + size])))
-            if n < self._batch:
-                break
-        return out
-
-
-__all__ = ["WAIT_MS", "NativeDataPort", "NativeTap"]
+__all__ = ["WAIT_MS", "NativeDataPort"]

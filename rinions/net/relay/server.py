@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 from rinions import _native
 from rinions.errors import RelayError
 from rinions.net.relay.config import RelayConfig
+from rinions.net.relay.core import RelayCore
 from rinions.net.relay.datalog import DataLog
 from rinions.net.relay.ports import (
     SOCKET_BUFFER,
@@ -28,7 +29,6 @@ from rinions.net.relay.ports import (
     data_socket,
 )
 from rinions.net.relay.relay_native import NativeDataPort
-from rinions.net.relay.state import RelayCore
 
 if TYPE_CHECKING:
     from rinions.net.relay.cluster import Cluster
