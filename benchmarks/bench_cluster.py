@@ -9,8 +9,8 @@ rinions.relay``) and a real ``nats-server -js``:
 
 Printed: member datagrams per second carried from A to B at the highest rate the timed
 receiver got (nearly) all of (504-byte TRANSFERs, a 21-member group's frame size), how many
-shared one NATS message, the delay p50/p99 (feeder send -> receiver) at half that rate for
-both set-ups and the difference (the added delay), and the bytes crossing NATS per member
+shared one NATS message, the delay p50/p99 (feeder send -> receiver) at half that rate and
+at a light 5000/s for both set-ups and the difference (the added delay), and the bytes crossing NATS per member
 datagram, counted by the NATS server itself (``/varz``): into it once, out of it once per
 remote *node*, with three members at node B (not once per remote member).
 
@@ -52,6 +52,7 @@ from rinions.net import codec as protocol  # noqa: E402
 LOSSLESS = 0.995  #: share of the datagrams the receiver must get for a rate to count
 DELAY_COUNT = 20000
 REPEATS = 3  #: delay runs per set-up
+LIGHT = 5000.0  #: a light load too: 8 full groups (21 members at 30 fps) crossing
 
 
 class Nats:
@@ -246,13 +247,16 @@ def main() -> int:
         half = best / 2
         drain(rx_alone)
         drain(rx_pair[0])
-        runs = []  # alternating, the median of each: the machine's other work varies
-        for _ in range(REPEATS):
-            runs.append((delay(rx_alone, data_alone, pkts_alone, half),
-                         delay(rx_pair[0], data_pair, pkts_pair, half)))  # fmt: skip
-        d_alone = tuple(np.median([r[0] for r in runs], axis=0))
-        d_pair = tuple(np.median([r[1] for r in runs], axis=0))
-        added = float(np.median([p[1] - a[1] for a, p in runs]))
+        delays = {}  # rate -> (alone p50/p99, pair p50/p99, added p99)
+        for rate in (half, LIGHT):
+            runs = []  # alternating, the median of each: the machine's other work varies
+            for _ in range(REPEATS):
+                runs.append((delay(rx_alone, data_alone, pkts_alone, rate),
+                             delay(rx_pair[0], data_pair, pkts_pair, rate)))  # fmt: skip
+            delays[rate] = (tuple(np.median([r[0] for r in runs], axis=0)),
+                            tuple(np.median([r[1] for r in runs], axis=0)),
+                            float(np.median([p[1] - a[1] for a, p in runs])))  # fmt: skip
+        d_alone, d_pair, added = delays[half]
         # bytes through NATS with three members at node b: still one copy per remote node
         rx_pair += [member(node_b, f"{i:036d}")[0] for i in (3, 4)]
         time.sleep(0.3)
@@ -273,6 +277,10 @@ def main() -> int:
         print(f"                            pair  p50 {d_pair[0]:7.1f} us  p99 {d_pair[1]:7.1f} us")
         print(f"added p99:                  {added:9.1f} us  (target < 1000; median of "
               f"{REPEATS} alternating runs)")  # fmt: skip
+        l_alone, l_pair, l_added = delays[LIGHT]
+        print(f"delay at {LIGHT:.0f}/s (8 full groups) alone p50 {l_alone[0]:7.1f} us  p99 "
+              f"{l_alone[1]:7.1f} us; pair p50 {l_pair[0]:7.1f} us  p99 {l_pair[1]:7.1f} us; "
+              f"added p99 {l_added:7.1f} us")  # fmt: skip
         print(f"CPU per datagram at {best:.0f}/s: alone {cpu_alone * 1e6:5.1f} us (the relay), "
               f"pair {cpu_pair * 1e6:5.1f} us (both nodes and nats-server): "
               f"{(cpu_pair - cpu_alone) * 1e6:.1f} us more, i.e. about "
