@@ -11,8 +11,9 @@ Printed: member datagrams per second carried from A to B at the highest rate the
 receiver got (nearly) all of (504-byte TRANSFERs, a 21-member group's frame size), how many
 shared one NATS message, the delay p50/p99 (feeder send -> receiver) at half that rate and
 at a light 5000/s for both set-ups and the difference (the added delay), and the bytes
-crossing NATS per member datagram, counted by the NATS server itself (``/varz``): into it once, out of it once per
-remote *node*, with three members at node B (not once per remote member).
+crossing NATS per member datagram, counted by the NATS server itself (``/varz``): into it
+once, out of it once per remote *node*, with three members at node B (not once per remote
+member).
 
 Usage: python benchmarks/bench_cluster.py [--quick] [--engine c|python]
 Needs nats-server (Debian package) and nats-py (``pip install 'rinions[cluster]'``).
