@@ -38,6 +38,14 @@ def relay():
         server.stop()
 
 
+def _is_pose(got, want) -> bool:
+    try:
+        _same_pose(got, want)
+    except AssertionError:
+        return False
+    return True
+
+
 def _same_pose(got, want) -> None:
     """``got`` (read from SHM) carries ``want``'s rotations, root position and flags."""
     sent = want.valid
@@ -61,12 +69,16 @@ def test_two_clients_see_each_other_and_another_group_sees_nothing(relay):
         with Streamer([a], [frame]):
             assert wait_for(lambda: b_shm.find_channel(a_cfg.uuid) is not None)
             assert wait_for(lambda: a_shm.find_channel(a_cfg.uuid) is not None)  # echo
-            time.sleep(0.2)
+            for shm in (a_shm, b_shm):  # the newest frame written, not only the channel taken
+                assert wait_for(
+                    lambda shm=shm: _is_pose(shm.read_channel(shm.find_channel(a_cfg.uuid)), frame)
+                )
+            assert wait_for(lambda: a.stats().rtt_ms is not None)
+            assert wait_for(lambda: a.stats().own_channel is not None)
+            assert wait_for(lambda: b.stats().frames_in_per_s > 0 and a.stats().frames_sent > 0)
         _same_pose(b_shm.read_channel(b_shm.find_channel(a_cfg.uuid)), frame)
         _same_pose(a_shm.read_channel(a_shm.find_channel(a_cfg.uuid)), frame)
         assert a_shm.index_uuids()[0] is None  # "net" mode: seen only through the echo
-        assert a.stats().rtt_ms is not None and a.stats().own_channel is not None
-        assert b.stats().frames_in_per_s > 0 and a.stats().frames_sent > 0
         assert c_shm.index_uuids()[1:] == [None] * 21
         assert c.stats().datagrams_received == 0
 
@@ -141,7 +153,13 @@ def test_relay_restart_on_the_same_port_resumes_both_clients(shm_prefix):
             stack.enter_context(Streamer([a, b], [pose(0.1), pose(0.2)]))
             assert wait_for(lambda: seen["a"] > 5 and seen["b"] > 5)
             server.stop()
-            time.sleep(0.5)
+            last: list[dict[str, int]] = []
+
+            def settled() -> bool:  # no frame in the last 0.1 s: the relay is gone
+                last.append(dict(seen))
+                return len(last) > 1 and last[-1] == last[-2]
+
+            assert wait_for(settled, interval=0.1)
             before = dict(seen)
             server = _relay(port)
             restarted = time.monotonic()
