@@ -25,18 +25,21 @@ class NatsServer:
     """``nats-server -js`` on a free loopback port, with its store in ``folder``; stop() and
     start() again keep the port (a NATS restart)."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, credentials: tuple[str, str] | None = None) -> None:
         found = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin")
         self.binary = need(found, "nats-server (Debian package nats-server)")
         self.folder = folder
         self.port = free_port()
         self.monitor_port = free_port()
         self.url = f"nats://127.0.0.1:{self.port}"
+        self.credentials = credentials  #: (user, password) the server asks for, if any
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> NatsServer:
         command = [self.binary, "-a", "127.0.0.1", "-p", str(self.port), "-js",
                    "-sd", str(self.folder), "-m", str(self.monitor_port)]  # fmt: skip
+        if self.credentials:
+            command += ["--user", self.credentials[0], "--pass", self.credentials[1]]
         log = open(self.folder / "nats.log", "ab")  # noqa: SIM115 (the server keeps it)
         self.proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
         log.close()

@@ -227,6 +227,25 @@ def test_cluster_errors_are_one_line(nats_server):
     assert run.stderr.strip().count("\n") == 0 and "--cluster" in run.stderr
 
 
+def test_a_nats_server_with_a_password_admits_only_nodes_that_give_it(tmp_path):
+    server = NatsServer(tmp_path, credentials=("relay", "s3cret-pw")).start()
+    try:
+        host = f"127.0.0.1:{server.port}"
+        for url in (f"nats://{host}", f"nats://relay:wrong@{host}"):
+            started = time.monotonic()
+            with pytest.raises(RelayError, match="NATS refused this node") as refused:
+                RelayThread(cluster=url).start(timeout=20)
+            assert time.monotonic() - started < 10  # at once, not retried for ever
+            assert "\n" not in str(refused.value) and "wrong" not in str(refused.value)
+        node = RelayThread(cluster=f"nats://relay:s3cret-pw@{host}").start(timeout=20)
+        try:
+            assert node.stats()["cluster"]["connected"]
+        finally:
+            node.stop()
+    finally:
+        server.stop()
+
+
 def test_without_nats_py_the_error_names_the_extra(monkeypatch):
     from rinions.net.relay.cluster import check_url
 

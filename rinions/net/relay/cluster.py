@@ -35,12 +35,14 @@ from rinions.errors import RelayError
 from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
 from rinions.net.relay import cluster_rules as rules
 from rinions.net.relay.cluster_link import (
+    admitted,
     bucket,
     check_url,
     default_node_name,
     nats_client,
     python_drain,
     reachable,
+    redacted,
     salt_of,
 )
 from rinions.net.relay.cluster_rules import Claim, Decision
@@ -119,8 +121,17 @@ class Cluster:
         async def on_error(exc: Exception) -> None:
             log.debug("cluster: NATS: %s", exc)
 
+        shown = redacted(url)
         try:
             await reachable(url)  # nats-py would retry a first connect for ever
+            await admitted(url)  # ... and one its credentials are refused for (no message)
+        except PermissionError as exc:
+            raise RelayError(f"--cluster {shown}: NATS refused this node ({exc}): give its user"
+                             " and password as nats://USER:PASSWORD@HOST:4222") from None
+        except Exception as exc:
+            raise RelayError(f"--cluster {shown}: cannot reach NATS ({exc or type(exc).__name__}):"
+                             " start nats-server -js there or fix the address") from None
+        try:
             nc = await nats.connect(
                 url, name=f"rinions relay {node}", no_echo=True, allow_reconnect=True,
                 max_reconnect_attempts=-1, reconnect_time_wait=0.5, connect_timeout=3,
@@ -128,19 +139,19 @@ class Cluster:
                 error_cb=on_error,
             )  # fmt: skip
         except Exception as exc:
-            raise RelayError(f"--cluster {url}: cannot reach NATS ({exc or type(exc).__name__}):"
+            raise RelayError(f"--cluster {shown}: cannot reach NATS ({exc or type(exc).__name__}):"
                              " start nats-server -js there or fix the address") from None
         try:
             kv = await bucket(nc)
             salt = await salt_of(kv, secrets.token_hex(16).encode())
         except Exception as exc:
             await nc.close()
-            raise RelayError(f"--cluster {url}: no JetStream key-value store ({exc}): start "
+            raise RelayError(f"--cluster {shown}: no JetStream key-value store ({exc}): start "
                              "nats-server with -js") from None
         cluster = cls(nc, kv, salt, node, dead_after)
         holder.append(cluster)
         await nc.subscribe(rules.HEARTBEAT_SUBJECT, cb=cluster._on_heartbeat)
-        log.info("cluster: node %s (%s) joined through %s", node, cluster.instance, url)
+        log.info("cluster: node %s (%s) joined through %s", node, cluster.instance, shown)
         return cluster
 
     # -- the Peers interface (called by the relay core) ----------------------------------

@@ -32,6 +32,36 @@ async def reachable(url: str, timeout: float = 3.0) -> None:
     writer.close()
 
 
+async def admitted(url: str, timeout: float = 3.0) -> None:
+    """PermissionError (the server's words) when the NATS server refuses the URL's
+    credentials; one connection without reconnects, closed again."""
+    nats = nats_client()
+
+    async def quiet(exc: Exception) -> None:  # nats-py prints a traceback by default
+        pass
+
+    try:
+        nc = await nats.connect(url, allow_reconnect=False, max_reconnect_attempts=0,
+                                connect_timeout=timeout, error_cb=quiet)  # fmt: skip
+    except Exception as exc:
+        if "authori" in str(exc).lower() or "auth" in type(exc).__name__.lower():
+            raise PermissionError(str(exc).removeprefix("nats: ").strip("'")) from None
+        raise
+    await nc.close()
+
+
+def redacted(url: str) -> str:
+    """The URL without its password, for messages and logs."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname or ""
+    netloc = f"{parts.username}:***@{host}" + (f":{parts.port}" if parts.port else "")
+    return urlunsplit(parts._replace(netloc=netloc))
+
+
 async def bucket(nc: Any) -> Any:
     """The claims bucket, created when missing (memory storage: claims are soft state that
     the nodes write again after a NATS restart)."""
@@ -75,7 +105,8 @@ def check_url(url: str) -> None:
     except ValueError:
         parts, port = None, None
     if parts is None or parts.scheme not in ("nats", "tls") or not parts.hostname:
-        raise ConfigError(f"--cluster {url!r}: give the NATS server as nats://HOST:4222")
+        shown = url if parts is None else redacted(url)
+        raise ConfigError(f"--cluster {shown!r}: give the NATS server as nats://HOST:4222")
     del port
     nats_client()
 
@@ -84,5 +115,5 @@ def default_node_name() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-__all__ = ["bucket", "check_url", "default_node_name", "nats_client", "python_drain",
-           "reachable", "salt_of"]  # fmt: skip
+__all__ = ["admitted", "bucket", "check_url", "default_node_name", "nats_client",
+           "python_drain", "reachable", "redacted", "salt_of"]  # fmt: skip
