@@ -101,7 +101,7 @@ def test_one_euro_first_step_is_the_factor_worked_out_by_hand() -> None:
     # Classic form: speed from the derivative (30 m/s per axis) low-passed at d_cutoff = 1 Hz:
     # |dx| = sqrt(3) * 30 * 0.17317 = 8.998 m/s -> cutoff 0.5 + 45 * (8.998 - 0.15) = 398.7 Hz.
     speed = np.sqrt(3) * _alpha(1.0, dt) * (1.0 / dt)
-    classic = _first_step(OneEuro(speed_window=0))
+    classic = _first_step(OneEuro(0.5, 45.0, speed_window=0, deadband=0.15))
     np.testing.assert_allclose(classic, _alpha(0.5 + 45.0 * (speed - 0.15), dt), atol=1e-12)
     np.testing.assert_allclose(classic, 0.98816529, atol=1e-8)
     # Default form: least-squares slope of two samples, sqrt(3) / dt = 51.96 m/s, so the
@@ -241,12 +241,14 @@ def _random_track(seed: int, frames: int, step: float, drop: float, repeat: bool
     deadband=st.floats(0.0, 0.5),
     drop=st.floats(0.0, 0.3),
     repeat=st.booleans(),
+    settle=st.integers(0, 12),
 )
 def test_one_euro_c_twin_matches_python(
-    seed, frames, window, min_cutoff, beta, deadband, drop, repeat
+    seed, frames, window, min_cutoff, beta, deadband, drop, repeat, settle
 ) -> None:
     data, valid, times = _random_track(seed, frames, 0.01, drop, repeat)
-    kw = dict(min_cutoff=min_cutoff, beta=beta, speed_window=window, deadband=deadband)
+    kw = dict(min_cutoff=min_cutoff, beta=beta, speed_window=window, deadband=deadband,
+              settle=settle)  # fmt: skip
     python = OneEuro(**kw)
     twin, batch = NativeOneEuro.like(python), NativeOneEuro.like(python)
     a, b, c = data.copy(), data.copy(), data.copy()
@@ -300,3 +302,26 @@ def test_the_solver_passes_its_engine_down_to_the_filters() -> None:
         c = Solver("nite2", engine="c", filters=chain)
         names = [type(f).__name__ for f in c.position_filters]
         assert names == ["NativeBoneLengthCheck", "NativeOneEuro", "VibrationCanceller"]
+
+
+def test_one_euro_settles_on_the_running_mean_once_a_joint_stops() -> None:
+    """After a jump, the output at rest is the plain mean of the raw samples since the stop
+    (not the noisy sample the filter followed while moving): the residue of the motion is
+    gone as soon as the mean is, and it only gets smoother while the joint rests."""
+    rng = np.random.default_rng(3)
+    raw = np.zeros((60, 34, 3))
+    raw[20:, :, 0] = 0.4  # a 40 cm jump, then held
+    raw += rng.normal(0.0, 0.015, raw.shape)
+    out = _run(OneEuro(), raw)
+    k0 = 29  # the jump has (almost) left the 9-sample speed window
+    starts = [m for m in range(20, k0 + 1) if np.allclose(out[k0], raw[m : k0 + 1].mean(axis=0))]
+    assert starts, "not a mean of samples since the jump"
+    m = starts[0]
+    assert m >= 20 and k0 - m < 9
+    for k in range(k0, m + 10):  # while the rest is shorter than min_cutoff's 0.32 s
+        np.testing.assert_allclose(out[k], raw[m : k + 1].mean(axis=0), atol=1e-12)
+    plain = _run(OneEuro(settle=0), raw)
+    def error(x: np.ndarray) -> float:  # metres from the held position, frames 30-44
+        return float(np.linalg.norm(x[30:45] - [0.4, 0.0, 0.0], axis=-1).mean())
+
+    assert error(out) < 0.7 * error(plain)

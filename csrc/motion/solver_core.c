@@ -658,7 +658,9 @@ static double euro_alpha(double cutoff, double dt) {
 
 void rn_one_euro(int frames, double *positions, const uint8_t *valid, const double *times,
                  double *x, double *t, double *ring, double *ring_t, int32_t *head,
-                 int window, double min_cutoff, double beta, double deadband) {
+                 double *moving, double *stop, int window, double min_cutoff, double beta,
+                 double deadband, int settle) {
+    double tau_rest = 1.0 / (2.0 * PI * min_cutoff);
     for (int f = 0; f < frames; f++) {
         double now = times[f];
         double *pos = positions + (size_t)f * NJ * 3;
@@ -673,8 +675,11 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
                 for (int k = 0; k < window; k++) ring_t[k * NJ + j] = NAN;
                 for (int i = 0; i < 3; i++) ring[(h * NJ + j) * 3 + i] = p[i];
                 t[j] = NAN;
+                moving[j] = 0.0;
+                stop[j] = NAN;
                 continue;
             }
+            int start = !running && !same;
             for (int i = 0; i < 3; i++) ring[(h * NJ + j) * 3 + i] = p[i];
             ring_t[h * NJ + j] = (ok[j] && !same) ? now : NAN;
             /* least-squares slope over the samples held */
@@ -704,10 +709,32 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
             }
             if (same)
                 for (int i = 0; i < 3; i++) p[i] = xj[i];
+            double s = speed - deadband;
+            int mv = s > 0;
             if (running) {
-                double s = speed - deadband;
-                double a = euro_alpha(min_cutoff + beta * (s > 0 ? s : 0.0), dt);
+                double a = euro_alpha(min_cutoff + beta * (mv ? s : 0.0), dt);
+                if (settle && !mv && moving[j] > 0) { /* just stopped: the newest mean */
+                    int count = 0;
+                    double mean[3] = {0.0, 0.0, 0.0};
+                    for (int k = 0; k < settle; k++) {
+                        int slot = (h + k) % window;
+                        if (isnan(ring_t[slot * NJ + j])) continue;
+                        count++;
+                        for (int i = 0; i < 3; i++) mean[i] += ring[(slot * NJ + j) * 3 + i];
+                    }
+                    for (int i = 0; i < 3; i++) p[i] = mean[i] / (count > 1 ? count : 1);
+                    a = 1.0;
+                    stop[j] = now - (count - 1) * dt;
+                } else if (settle && !mv && isfinite(stop[j])) { /* at rest: running mean */
+                    double tau = fmin(tau_rest, now - stop[j]);
+                    a = dt / (dt + tau);
+                }
+                if (settle && mv) stop[j] = NAN;
                 for (int i = 0; i < 3; i++) p[i] = xj[i] + a * (p[i] - xj[i]);
+            }
+            if (settle) {
+                if (start) stop[j] = now; /* seen afresh: the mean starts with this sample */
+                moving[j] = mv ? 1.0 : 0.0;
             }
             if (ok[j]) {
                 for (int i = 0; i < 3; i++) xj[i] = p[i];

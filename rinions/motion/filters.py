@@ -35,6 +35,13 @@ from rinions.motion import quat
 
 MAX_WINDOW = 15  #: the original clamps windows to 1..15 (its ring holds 20)
 
+#: One Euro defaults (the least-squares form, settling), tuned on 1.5 cm of sensor noise:
+#: benchmarks/bench_fidelity.py prints what they give (held poses, jitter cut, lag).
+DEFAULT_MIN_CUTOFF = 0.5  #: Hz, the cutoff at rest
+DEFAULT_BETA = 90.0  #: Hz per m/s of speed above the dead band
+DEFAULT_DEADBAND = 0.25  #: m/s of speed that counts as rest
+DEFAULT_SETTLE = 6  #: raw samples averaged when a joint stops (0: no settling)
+
 
 def average_weights(kind: str, window: int) -> np.ndarray:
     """Weights w_0 (current frame) .. w_{N-1} of the original's moving averages (spec 3.5)."""
@@ -89,28 +96,40 @@ class OneEuro:
 
     Classic form (``speed_window=0``): speed from the low-passed derivative (d_cutoff).
     Default: speed from a least-squares slope over the last ``speed_window`` raw samples,
-    which is steadier under sensor noise for less delay, minus a small dead band
-    (``deadband`` m/s, about the speed sensor noise alone fakes), so a still joint keeps
-    the low cutoff while a moving one gets ``min_cutoff + beta * speed``.
+    which is steadier under sensor noise for less delay, minus a dead band (``deadband``
+    m/s, about the most that 1.5 cm of sensor noise fakes), so a still joint keeps the low
+    cutoff while a moving one gets ``min_cutoff + beta * speed``.
+
+    Settling (``settle`` > 0, the least-squares form): when a joint stops, its output starts
+    afresh from the mean of its newest ``settle`` raw samples and then is the running mean
+    of the samples since (an exponential average whose time constant grows with the time at
+    rest, up to the one of ``min_cutoff``). A filter that only lowered its cutoff would hold
+    the noisy sample it was following when the motion ended and forget it at 0.5 Hz; on a
+    short bone (neck to head, 7.6 cm) that residue is a large angle.
     """
 
     kind = "position"
 
     def __init__(
         self,
-        min_cutoff: float = 0.5,
-        beta: float = 45.0,
+        min_cutoff: float = DEFAULT_MIN_CUTOFF,
+        beta: float = DEFAULT_BETA,
         d_cutoff: float = 1.0,
         *,
         speed_window: int = 9,
-        deadband: float = 0.15,
+        deadband: float = DEFAULT_DEADBAND,
+        settle: int = DEFAULT_SETTLE,
     ) -> None:
         if min_cutoff <= 0 or d_cutoff <= 0 or beta < 0 or deadband < 0:
             raise ConfigError("One Euro cutoffs must be > 0, beta and deadband >= 0")
         if speed_window == 1 or speed_window < 0:
             raise ConfigError("One Euro speed_window must be 0 (classic) or >= 2")
+        if settle < 0:
+            raise ConfigError("One Euro settle must be >= 0 samples")
         self.min_cutoff, self.beta, self.d_cutoff = min_cutoff, beta, d_cutoff
         self.speed_window, self.deadband = int(speed_window), deadband
+        #: samples averaged at a stop: at most the speed window; the classic form does not settle
+        self.settle = min(int(settle), self.speed_window)
         self.reset()
 
     def reset(self) -> None:
@@ -120,6 +139,8 @@ class OneEuro:
         n = max(self.speed_window, 1)
         self._raw = np.zeros((n, JOINT_COUNT, 3))
         self._raw_t = np.full((n, JOINT_COUNT), np.nan)
+        self._moving = np.zeros(JOINT_COUNT)  #: 1.0 where the joint moved in its last frame
+        self._stop = np.full(JOINT_COUNT, np.nan)  #: start of the running mean (NaN: none)
 
     def apply_batch(self, positions: np.ndarray, valid: np.ndarray, times: np.ndarray) -> None:
         """Filter (F, 34, 3) positions in place, frame after frame."""
@@ -166,11 +187,33 @@ class OneEuro:
             self._dx[start] = 0.0
         speed = np.maximum(speed - self.deadband, 0.0)[:, None]
         a = self._alpha(self.min_cutoff + self.beta * speed, dt)
+        if self.settle:
+            a = self._settle(positions, valid, running, start, speed[:, 0] > 0, a, dt, t)
         x_hat = self._x + a * (positions - self._x)
         positions[running] = x_hat[running]
         self._x[valid] = positions[valid]
         self._t[valid] = t
         self._t[~valid] = np.nan  # a joint that comes back starts afresh
+
+    def _settle(self, positions, valid, running, start, moving, a, dt, t) -> np.ndarray:
+        """The gains of settling joints; a joint that just stopped takes its newest mean."""
+        stopped = running & ~moving & (self._moving > 0)
+        resting = running & ~moving & ~stopped & np.isfinite(self._stop)
+        tau = np.minimum(1.0 / (2.0 * np.pi * self.min_cutoff), t - self._stop)
+        a = np.where(resting[:, None], dt / (dt + np.where(resting, tau, 1.0)[:, None]), a)
+        if stopped.any():
+            have = np.isfinite(self._raw_t[: self.settle])
+            count = have.sum(axis=0)
+            mean = np.einsum("hj,hjc->jc", have, self._raw[: self.settle])
+            mean /= np.maximum(count, 1)[:, None]
+            positions[stopped] = mean[stopped]
+            a = np.where(stopped[:, None], 1.0, a)  # the mean itself
+            self._stop[stopped] = t - (count[stopped] - 1) * dt[stopped, 0]
+        self._stop[running & moving] = np.nan
+        self._stop[start] = t  # a joint seen afresh: the mean starts with this sample
+        self._stop[~valid] = np.nan
+        self._moving[...] = valid & moving
+        return a
 
 
 class VibrationCanceller:
@@ -388,8 +431,8 @@ def build_filters(
     smoothing: str = "oneeuro",
     window: int = 3,
     *,
-    min_cutoff: float = 0.5,
-    beta: float = 45.0,
+    min_cutoff: float = DEFAULT_MIN_CUTOFF,
+    beta: float = DEFAULT_BETA,
     vibration: bool = False,
     bone_lengths: bool = True,
     rotation_smoothing: str = "none",
