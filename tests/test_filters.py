@@ -321,6 +321,7 @@ def test_one_euro_settles_on_the_running_mean_once_a_joint_stops() -> None:
     for k in range(k0, m + 10):  # while the rest is shorter than min_cutoff's 0.32 s
         np.testing.assert_allclose(out[k], raw[m : k + 1].mean(axis=0), atol=1e-12)
     plain = _run(OneEuro(settle=0), raw)
+
     def error(x: np.ndarray) -> float:  # metres from the held position, frames 30-44
         return float(np.linalg.norm(x[30:45] - [0.4, 0.0, 0.0], axis=-1).mean())
 

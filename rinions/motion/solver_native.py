@@ -299,11 +299,11 @@ class NativeOneEuro(OneEuro):
         super().reset()
         self._head = np.zeros(1, dtype=np.int32)  # newest slot of the C ring in _raw
         ffi = self._ffi
-        self._c_state = [
-            ffi.from_buffer("double[]", a) for a in (self._x, self._t, self._raw, self._raw_t)
-        ] + [ffi.from_buffer("int32_t[]", self._head)] + [
-            ffi.from_buffer("double[]", a) for a in (self._moving, self._stop)
-        ]
+        self._c_state = (
+            [ffi.from_buffer("double[]", a) for a in (self._x, self._t, self._raw, self._raw_t)]
+            + [ffi.from_buffer("int32_t[]", self._head)]
+            + [ffi.from_buffer("double[]", a) for a in (self._moving, self._stop)]
+        )
 
     def _call(self, frames: int, positions, valid, times) -> None:
         self._lib.rn_one_euro(
