@@ -34,17 +34,14 @@ def _steps(dirs: np.ndarray) -> np.ndarray:
 
 
 @needs_c
-@pytest.mark.parametrize(
-    ("name", "settled"),
-    [("nite2", 2.5), ("kinect_v1", 2.5), ("generic", 3.5)],  # generic: its short bones
-)
-def test_held_noisy_poses_settle_without_flips(name: str, settled: float) -> None:
+@pytest.mark.parametrize("name", ["nite2", "kinect_v1", "generic"])
+def test_held_noisy_poses_settle_without_flips(name: str) -> None:
+    """Issue 12's targets: no bone steps over 20 degrees between settled frames (10-29) of
+    any of 300 held poses, and the settled error is below 2.5 degrees on average."""
     err, dirs = _held(Solver(name, engine="c"), 300)
     steps = _steps(dirs)
-    # Issue 12 asks for no step over 20 degrees at all; a few poses at the edge of their
-    # boxes, where noise takes the direction out of reach, still clamp (see the bench).
-    assert np.mean(steps > 20.0) <= 0.04, np.sort(steps)[-12:]
-    assert err[:, 10:30].mean() < settled, err[:, 10:30].mean()
+    assert steps.max() <= 20.0, np.sort(steps)[-5:]
+    assert err[:, 10:30].mean() < 2.5, err[:, 10:30].mean()
 
 
 @needs_c

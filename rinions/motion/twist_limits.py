@@ -13,7 +13,7 @@ given, as a pure swing or with its first angle in range.
 Temporal coherence: when the joint's previous frame is known (the frame before in a batch,
 ``memory`` for the first), the candidates are taken in order of their distance from the turn
 that would keep the previous twist, so of several answers the one closest to the previous
-frame wins. The first inside is taken; with none inside, the first within rounding of the
+frame wins. The first inside is taken; with none inside, the first within ``TOL`` of the
 least violation. ``locked`` joints measure their twist (a chest whose collars are measured):
 they are not turned, and as a child they count only as given.
 
@@ -30,7 +30,11 @@ from rinions.motion.plan import HINGES, PRIMARY_CHILD
 from rinions.motion.skeleton import SL_SKELETON
 
 STEPS = 36  #: grid turns: +-5, +-10 ... +-175 and 180 degrees
-TOL = 1e-9  #: radians of violation within which two candidates are equally good
+#: Radians of violation within which two candidates are equally good, so the one closest to
+#: the previous frame's twist wins: near gimbal lock (a hip flexed about 90 degrees at the
+#: edge of its box) sensor noise reorders candidates whose violations differ by less, and
+#: taking the least each frame flipped the shin by up to 74 degrees in a held pose.
+TOL = 0.25
 #: Radians of violation that still count as inside: the search stops there and the box
 #: clamp after it removes the rest (a hinge axis is not quite square to its rest bone).
 INSIDE = 1e-2
