@@ -7,6 +7,9 @@ Run: ``python benchmarks/bench_fidelity.py [--quick]``. Prints:
   against the plain box clamp;
 * 1.5 cm noise, each pose held 30 frames, full default chain: the largest frame-to-frame
   bone step, how many poses step over 20 degrees, the error in the settled frames 10-29;
+  and what the filter costs: the jitter cut on a still pose, the lag added on 1 Hz waving
+  (the figures tests/test_accuracy.py asserts: >= 5x, <= 1 frame), and the error the
+  filter's lag leaves on the walking clip without noise;
 * single-frame dropouts of each SDK joint (by confidence, or a doubled bone that the bone-length
   check drops) on held poses and moving clips: the largest bone change in that frame;
 * solve_batch speed with the default chain, twist-first against the plain clamp, one run.
@@ -19,6 +22,7 @@ import time
 
 import numpy as np
 
+from rinions.formats import JOINT
 from rinions.motion import fidelity
 from rinions.motion import ground_truth as gt
 from rinions.motion.filters import build_filters
@@ -58,6 +62,39 @@ def held_noise(n: int) -> None:
         step = np.degrees(np.arccos(np.clip(cos, -1, 1))).max(axis=(1, 2))
         m, p, _ = fidelity.summary(err[:, 10:30])
         print(f"{name:10s} | {step.max():14.2f} {int(np.sum(step > 20)):10d} {m:12.3f} {p:6.3f}")
+
+
+def jitter_and_lag(seconds: float) -> None:
+    """The filter's side of the held-noise figures: the waving test of tests/test_accuracy.py."""
+    print(f"\n== 1.5 cm noise, default chain: jitter cut on a still pose ({seconds:.0f} s) and the"
+          " lag added on 1 Hz waving (forearm), frames ==")  # fmt: skip
+    print(f"{'input':10s} | {'jitter raw':>10s} {'filtered':>8s} {'cut':>6s} | {'lag':>5s} |"
+          f" {'walking, noise-free: error mean':>31s} {'max':>5s}")  # fmt: skip
+    t = np.arange(0.0, seconds, 1 / 30)
+    walk, walk_root = gt.procedural_motion("walking", t)
+    still, still_root = gt.procedural_motion("idle", np.zeros_like(t))
+    wave, wave_root = gt.procedural_motion("waving", t)
+    truth = fidelity.SL_SKELETON.forward_kinematics(wave, wave_root)[0]
+    elbow, wrist = JOINT["mElbowLeft"], JOINT["mWristLeft"]
+
+    def forearm(pos: np.ndarray) -> np.ndarray:
+        d = pos[:, wrist] - pos[:, elbow]
+        return (d / np.linalg.norm(d, axis=-1, keepdims=True))[30:, 1]  # SL y: the swing
+
+    for name in SETS:
+        bones = gt.compared_bones(Solver(name).joint_set.measured_mask())
+        jitter, delay = {}, {}
+        for label, filters in (("raw", ()), ("filtered", None)):
+            s = Solver(name, filters=filters)
+            rng = np.random.default_rng(5)
+            solved = gt.bone_errors(s, still, still_root, noise=0.015, rng=rng)[2]
+            jitter[label] = gt.direction_jitter(solved, bones)
+            waved = gt.bone_errors(s, wave, wave_root, noise=0.015, rng=rng)[2]
+            delay[label] = gt.delay_frames(forearm(truth), forearm(waved))
+        cut, lag = jitter["raw"] / jitter["filtered"], delay["filtered"] - delay["raw"]
+        walked = gt.bone_errors(Solver(name), walk, walk_root)[0][60:]  # the filter's lag
+        print(f"{name:10s} | {jitter['raw']:10.2f} {jitter['filtered']:8.2f} {cut:5.1f}x |"
+              f" {lag:5.2f} | {walked.mean():31.2f} {walked.max():5.1f}")  # fmt: skip
 
 
 def dropouts(n: int) -> None:
@@ -108,6 +145,7 @@ def main() -> None:
     n = 100 if args.quick else 300
     noise_free(n)
     held_noise(n)
+    jitter_and_lag(6.0)
     dropouts(30 if args.quick else 60)
     speed(1000 if args.quick else 3000)
 
