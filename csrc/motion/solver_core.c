@@ -455,6 +455,7 @@ static double box_violation(const double *q, const int32_t *order, const double 
             v += fmax(lo[n] - t, 0.0) + fmax(t - hi[n], 0.0);
         }
         if (s == 0 || v < best) best = v;
+        if (best == 0.0) break; /* inside under the first solution: nothing is below 0 */
     }
     return best;
 }
