@@ -106,7 +106,7 @@ def test_one_euro_first_step_is_the_factor_worked_out_by_hand() -> None:
     np.testing.assert_allclose(classic, 0.98816529, atol=1e-8)
     # Default form: least-squares slope of two samples, sqrt(3) / dt = 51.96 m/s, so the
     # cutoff is 0.5 + 2 * (51.96 - 0.15) = 104.1 Hz.
-    default = _first_step(OneEuro(min_cutoff=0.5, beta=2.0, deadband=0.15))
+    default = _first_step(OneEuro(min_cutoff=0.5, beta=2.0, deadband=0.15, settle=0, onset=1))
     np.testing.assert_allclose(default, _alpha(0.5 + 2.0 * (np.sqrt(3) / dt - 0.15), dt))
     np.testing.assert_allclose(default, 0.95615474, atol=1e-8)
 
@@ -242,13 +242,14 @@ def _random_track(seed: int, frames: int, step: float, drop: float, repeat: bool
     drop=st.floats(0.0, 0.3),
     repeat=st.booleans(),
     settle=st.integers(0, 12),
+    onset=st.integers(1, 4),
 )
 def test_one_euro_c_twin_matches_python(
-    seed, frames, window, min_cutoff, beta, deadband, drop, repeat, settle
+    seed, frames, window, min_cutoff, beta, deadband, drop, repeat, settle, onset
 ) -> None:
     data, valid, times = _random_track(seed, frames, 0.01, drop, repeat)
     kw = dict(min_cutoff=min_cutoff, beta=beta, speed_window=window, deadband=deadband,
-              settle=settle)  # fmt: skip
+              settle=settle, onset=onset)  # fmt: skip
     python = OneEuro(**kw)
     twin, batch = NativeOneEuro.like(python), NativeOneEuro.like(python)
     a, b, c = data.copy(), data.copy(), data.copy()
@@ -314,15 +315,32 @@ def test_one_euro_settles_on_the_running_mean_once_a_joint_stops() -> None:
     raw += rng.normal(0.0, 0.015, raw.shape)
     out = _run(OneEuro(), raw)
     k0 = 29  # the jump has (almost) left the 9-sample speed window
-    starts = [m for m in range(20, k0 + 1) if np.allclose(out[k0], raw[m : k0 + 1].mean(axis=0))]
-    assert starts, "not a mean of samples since the jump"
-    m = starts[0]
-    assert m >= 20 and k0 - m < 9
-    for k in range(k0, m + 10):  # while the rest is shorter than min_cutoff's 0.32 s
-        np.testing.assert_allclose(out[k], raw[m : k + 1].mean(axis=0), atol=1e-12)
+    for j in range(34):  # each joint stops when its own speed estimate says so
+        starts = [m for m in range(20, k0 + 1)
+                  if np.allclose(out[k0, j], raw[m : k0 + 1, j].mean(axis=0), atol=1e-12)]  # fmt: skip
+        assert starts, f"joint {j}: not a mean of samples since the jump"
+        m = starts[0]
+        assert k0 - m < 9
+        for k in range(k0, m + 10):  # while the rest is shorter than min_cutoff's 0.32 s
+            np.testing.assert_allclose(out[k, j], raw[m : k + 1, j].mean(axis=0), atol=1e-12)
     plain = _run(OneEuro(settle=0), raw)
 
     def error(x: np.ndarray) -> float:  # metres from the held position, frames 30-44
         return float(np.linalg.norm(x[30:45] - [0.4, 0.0, 0.0], axis=-1).mean())
 
     assert error(out) < 0.7 * error(plain)
+
+
+def test_one_euro_a_resting_joint_needs_onset_frames_to_move() -> None:
+    """One fast frame (what noise fakes) leaves a resting joint at rest; two move it."""
+    raw = np.zeros((30, 34, 3))
+    raw[20, :, 0] = 0.15  # one sample 15 cm off: a speed of 0.3 m/s for one frame
+    out = _run(OneEuro(settle=0), raw.copy())
+    eager = _run(OneEuro(settle=0, onset=1), raw.copy())
+    rest = _run(OneEuro(settle=0, min_cutoff=0.5, beta=0.0), raw.copy())
+    np.testing.assert_allclose(out[20], rest[20], atol=1e-12)  # the cutoff stayed at rest
+    assert eager[20, 0, 0] > 2 * out[20, 0, 0]
+    ramp = np.zeros((30, 34, 3))
+    ramp[:, :, 0] = (np.arange(30) / 30)[:, None]  # 1 m/s from the start
+    moved = _run(OneEuro(settle=0), ramp)
+    assert abs(moved[-1, 0, 0] - ramp[-1, 0, 0]) < 1 / 30

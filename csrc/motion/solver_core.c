@@ -659,8 +659,8 @@ static double euro_alpha(double cutoff, double dt) {
 
 void rn_one_euro(int frames, double *positions, const uint8_t *valid, const double *times,
                  double *x, double *t, double *ring, double *ring_t, int32_t *head,
-                 double *moving, double *stop, int window, double min_cutoff, double beta,
-                 double deadband, int settle) {
+                 double *moving, double *stop, double *fast, int window, double min_cutoff,
+                 double beta, double deadband, int settle, int onset) {
     double tau_rest = 1.0 / (2.0 * PI * min_cutoff);
     for (int f = 0; f < frames; f++) {
         double now = times[f];
@@ -678,6 +678,7 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
                 t[j] = NAN;
                 moving[j] = 0.0;
                 stop[j] = NAN;
+                fast[j] = 0.0;
                 continue;
             }
             int start = !running && !same;
@@ -712,6 +713,8 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
                 for (int i = 0; i < 3; i++) p[i] = xj[i];
             double s = speed - deadband;
             int mv = s > 0;
+            fast[j] = mv ? fast[j] + 1.0 : 0.0; /* a resting joint moves after onset frames */
+            if (mv && !(fast[j] >= onset || moving[j] > 0)) mv = 0;
             if (running) {
                 double a = euro_alpha(min_cutoff + beta * (mv ? s : 0.0), dt);
                 if (settle && !mv && moving[j] > 0) { /* just stopped: the newest mean */
@@ -733,10 +736,8 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
                 if (settle && mv) stop[j] = NAN;
                 for (int i = 0; i < 3; i++) p[i] = xj[i] + a * (p[i] - xj[i]);
             }
-            if (settle) {
-                if (start) stop[j] = now; /* seen afresh: the mean starts with this sample */
-                moving[j] = mv ? 1.0 : 0.0;
-            }
+            if (settle && start) stop[j] = now; /* seen afresh: the mean starts with it */
+            moving[j] = mv ? 1.0 : 0.0;
             if (ok[j]) {
                 for (int i = 0; i < 3; i++) xj[i] = p[i];
                 t[j] = now;

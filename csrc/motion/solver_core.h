@@ -57,8 +57,8 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
  * ring_t (window, 34) their times (NaN: empty), head (1) newest ring slot. */
 void rn_one_euro(int frames, double *positions, const uint8_t *valid, const double *times,
                  double *x, double *t, double *ring, double *ring_t, int32_t *head,
-                 double *moving, double *stop, int window, double min_cutoff, double beta,
-                 double deadband, int settle);
+                 double *moving, double *stop, double *fast, int window, double min_cutoff,
+                 double beta, double deadband, int settle, int onset);
 
 /* Per-frame input step (rinions.motion.frame_steps.FrameSteps.frame_input): SDK positions
  * (n, 3) -> SL frame (row vector times to_sl (3, 3)) scattered to the 34 joints

@@ -39,8 +39,9 @@ MAX_WINDOW = 15  #: the original clamps windows to 1..15 (its ring holds 20)
 #: benchmarks/bench_fidelity.py prints what they give (held poses, jitter cut, lag).
 DEFAULT_MIN_CUTOFF = 0.5  #: Hz, the cutoff at rest
 DEFAULT_BETA = 90.0  #: Hz per m/s of speed above the dead band
-DEFAULT_DEADBAND = 0.25  #: m/s of speed that counts as rest
+DEFAULT_DEADBAND = 0.2  #: m/s of speed that counts as rest
 DEFAULT_SETTLE = 6  #: raw samples averaged when a joint stops (0: no settling)
+DEFAULT_ONSET = 2  #: frames in a row above the dead band before a resting joint moves
 
 
 def average_weights(kind: str, window: int) -> np.ndarray:
@@ -98,7 +99,9 @@ class OneEuro:
     Default: speed from a least-squares slope over the last ``speed_window`` raw samples,
     which is steadier under sensor noise for less delay, minus a dead band (``deadband``
     m/s, about the most that 1.5 cm of sensor noise fakes), so a still joint keeps the low
-    cutoff while a moving one gets ``min_cutoff + beta * speed``.
+    cutoff while a moving one gets ``min_cutoff + beta * speed``. A resting joint only
+    starts to move after ``onset`` frames in a row above the dead band: one frame of it is
+    what noise fakes most often, and a short bone then steps by a large angle.
 
     Settling (``settle`` > 0, the least-squares form): when a joint stops, its output starts
     afresh from the mean of its newest ``settle`` raw samples and then is the running mean
@@ -119,17 +122,19 @@ class OneEuro:
         speed_window: int = 9,
         deadband: float = DEFAULT_DEADBAND,
         settle: int = DEFAULT_SETTLE,
+        onset: int = DEFAULT_ONSET,
     ) -> None:
         if min_cutoff <= 0 or d_cutoff <= 0 or beta < 0 or deadband < 0:
             raise ConfigError("One Euro cutoffs must be > 0, beta and deadband >= 0")
         if speed_window == 1 or speed_window < 0:
             raise ConfigError("One Euro speed_window must be 0 (classic) or >= 2")
-        if settle < 0:
-            raise ConfigError("One Euro settle must be >= 0 samples")
+        if settle < 0 or onset < 1:
+            raise ConfigError("One Euro settle must be >= 0 samples, onset >= 1 frame")
         self.min_cutoff, self.beta, self.d_cutoff = min_cutoff, beta, d_cutoff
         self.speed_window, self.deadband = int(speed_window), deadband
         #: samples averaged at a stop: at most the speed window; the classic form does not settle
         self.settle = min(int(settle), self.speed_window)
+        self.onset = int(onset)  #: frames of speed above the dead band that start a motion
         self.reset()
 
     def reset(self) -> None:
@@ -140,6 +145,7 @@ class OneEuro:
         self._raw = np.zeros((n, JOINT_COUNT, 3))
         self._raw_t = np.full((n, JOINT_COUNT), np.nan)
         self._moving = np.zeros(JOINT_COUNT)  #: 1.0 where the joint moved in its last frame
+        self._fast = np.zeros(JOINT_COUNT)  #: frames in a row above the dead band
         self._stop = np.full(JOINT_COUNT, np.nan)  #: start of the running mean (NaN: none)
 
     def apply_batch(self, positions: np.ndarray, valid: np.ndarray, times: np.ndarray) -> None:
@@ -185,10 +191,16 @@ class OneEuro:
             speed = np.linalg.norm(dx_hat, axis=-1)
             self._dx[running] = dx_hat[running]
             self._dx[start] = 0.0
-        speed = np.maximum(speed - self.deadband, 0.0)[:, None]
+        speed = np.maximum(speed - self.deadband, 0.0)
+        if self.speed_window:  # a resting joint starts to move after ``onset`` fast frames
+            self._fast[...] = np.where(valid & (speed > 0), self._fast + 1, 0.0)
+            speed = np.where((self._fast >= self.onset) | (self._moving > 0), speed, 0.0)
+        speed = speed[:, None]
         a = self._alpha(self.min_cutoff + self.beta * speed, dt)
         if self.settle:
             a = self._settle(positions, valid, running, start, speed[:, 0] > 0, a, dt, t)
+        if self.speed_window:
+            self._moving[...] = valid & (speed[:, 0] > 0)
         x_hat = self._x + a * (positions - self._x)
         positions[running] = x_hat[running]
         self._x[valid] = positions[valid]
@@ -212,7 +224,6 @@ class OneEuro:
         self._stop[running & moving] = np.nan
         self._stop[start] = t  # a joint seen afresh: the mean starts with this sample
         self._stop[~valid] = np.nan
-        self._moving[...] = valid & moving
         return a
 
 

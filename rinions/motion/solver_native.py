@@ -293,7 +293,7 @@ class NativeOneEuro(OneEuro):
     def like(cls, other: OneEuro) -> NativeOneEuro:
         """The C twin of a Python ``OneEuro`` (its settings, a fresh state)."""
         return cls(other.min_cutoff, other.beta, other.d_cutoff, speed_window=other.speed_window,
-                   deadband=other.deadband, settle=other.settle)  # fmt: skip
+                   deadband=other.deadband, settle=other.settle, onset=other.onset)  # fmt: skip
 
     def reset(self) -> None:
         super().reset()
@@ -302,13 +302,13 @@ class NativeOneEuro(OneEuro):
         self._c_state = (
             [ffi.from_buffer("double[]", a) for a in (self._x, self._t, self._raw, self._raw_t)]
             + [ffi.from_buffer("int32_t[]", self._head)]
-            + [ffi.from_buffer("double[]", a) for a in (self._moving, self._stop)]
+            + [ffi.from_buffer("double[]", a) for a in (self._moving, self._stop, self._fast)]
         )
 
     def _call(self, frames: int, positions, valid, times) -> None:
         self._lib.rn_one_euro(
             frames, positions, valid, times, *self._c_state,
-            self.speed_window, self.min_cutoff, self.beta, self.deadband, self.settle,
+            self.speed_window, self.min_cutoff, self.beta, self.deadband, self.settle, self.onset,
         )  # fmt: skip
 
     def apply(self, positions: np.ndarray, valid: np.ndarray, t: float) -> None:
