@@ -316,8 +316,8 @@ def test_one_euro_settles_on_the_running_mean_once_a_joint_stops() -> None:
     out = _run(OneEuro(), raw)
     k0 = 29  # the jump has (almost) left the 9-sample speed window
     for j in range(34):  # each joint stops when its own speed estimate says so
-        starts = [m for m in range(20, k0 + 1)
-                  if np.allclose(out[k0, j], raw[m : k0 + 1, j].mean(axis=0), atol=1e-12)]  # fmt: skip
+        means = {m: raw[m : k0 + 1, j].mean(axis=0) for m in range(20, k0 + 1)}
+        starts = [m for m, mean in means.items() if np.allclose(out[k0, j], mean, atol=1e-12)]
         assert starts, f"joint {j}: not a mean of samples since the jump"
         m = starts[0]
         assert k0 - m < 9
