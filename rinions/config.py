@@ -105,9 +105,10 @@ class RunConfig:
                           metavar="NAME")
     window: int = _option(3, values.ranged(int, 1, 15), "moving-average window, frames (1-15)",
                           metavar="N")
-    min_cutoff: float = _option(1.2, values.ranged(float, 1e-3, 100.0),
+    # min_cutoff and beta: rinions.motion.filters.DEFAULT_MIN_CUTOFF / DEFAULT_BETA (tested)
+    min_cutoff: float = _option(0.5, values.ranged(float, 1e-3, 100.0),
                                 "One Euro minimum cut-off frequency, Hz", metavar="HZ")
-    beta: float = _option(6.0, values.ranged(float, 0.0, 1000.0), "One Euro speed coefficient",
+    beta: float = _option(90.0, values.ranged(float, 0.0, 1000.0), "One Euro speed coefficient",
                           metavar="B")
     rotation_smoothing: str = _option("none", values.choice(("none", "ema", "sma", "wma")),
                                       "quaternion smoothing over 'window' frames: none, "

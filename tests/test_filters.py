@@ -344,3 +344,12 @@ def test_one_euro_a_resting_joint_needs_onset_frames_to_move() -> None:
     ramp[:, :, 0] = (np.arange(30) / 30)[:, None]  # 1 m/s from the start
     moved = _run(OneEuro(settle=0), ramp)
     assert abs(moved[-1, 0, 0] - ramp[-1, 0, 0]) < 1 / 30
+
+
+def test_the_command_line_defaults_are_the_library_defaults() -> None:
+    """``rinions run`` and ``rinions convert`` build the chain the fidelity figures measure."""
+    from rinions import config
+    from rinions.motion import filters
+
+    cfg = config.RunConfig()
+    assert (cfg.min_cutoff, cfg.beta) == (filters.DEFAULT_MIN_CUTOFF, filters.DEFAULT_BETA)
