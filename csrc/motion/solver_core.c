@@ -452,7 +452,8 @@ static double box_violation(const double *q, const int32_t *order, const double 
         double v = 0.0;
         for (int n = 0; n < 3; n++) {
             double t = turned_angle(e[s][n], 0.5 * (lo[n] + hi[n]));
-            v += fmax(lo[n] - t, 0.0) + fmax(t - hi[n], 0.0);
+            double below = lo[n] - t, above = t - hi[n];
+            v += (below > 0.0 ? below : 0.0) + (above > 0.0 ? above : 0.0);
         }
         if (s == 0 || v < best) best = v;
         if (best == 0.0) break; /* inside under the first solution: nothing is below 0 */
@@ -514,23 +515,6 @@ static void hinge_turns(const double *qc, const double *a, const double *ac, con
 
 #define TWIST_MAX_CANDIDATES 128
 
-static double twist_score(const double *rot, int j, int c, const double *phi_q,
-                          const double *cand, const int32_t *orders, const double *lo_j,
-                          const double *hi_j, const double *lo_c, const double *hi_c,
-                          const double *axis_c, int free, double bound) {
-    double score = box_violation(cand, orders + 3 * j, lo_j, hi_j);
-    /* Above the bound (the least so far plus tol) the candidate can be neither inside nor
-     * chosen, whatever its child adds: its own part stands for its score. */
-    if (score > bound) return score;
-    if (c >= 0) {
-        double inv[4], qc[4];
-        qconj(phi_q, inv);
-        qmul(inv, rot + c * 4, qc);
-        score += child_violation(qc, orders + 3 * c, lo_c, hi_c, axis_c, free, NAN);
-    }
-    return score;
-}
-
 static int finite4(const double *q) {
     return isfinite(q[0]) && isfinite(q[1]) && isfinite(q[2]) && isfinite(q[3]);
 }
@@ -542,6 +526,11 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                      int n_grid, const double *grid, double tol, double inside_tol,
                      double *memory, const uint8_t *locked, double keep_tol) {
     double turned[NJ * 4]; /* the frame before as turned, before its clamp */
+    double grid_half[2 * TWIST_MAX_CANDIDATES]; /* sin and cos of half of each grid turn */
+    for (int g = 0; g < n_grid && g < TWIST_MAX_CANDIDATES; g++) {
+        grid_half[2 * g] = sin(0.5 * grid[g]);
+        grid_half[2 * g + 1] = cos(0.5 * grid[g]);
+    }
     for (int f = 0; f < frames; f++) {
         double *rot = rotations + (size_t)f * NJ * 4;
         const double *before = f > 0 ? turned : memory; /* the frame before, or NULL */
@@ -595,6 +584,7 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
             euler_turns(q, orders + 3 * j, lo_j, hi_j, a, phi + m);
             m += 2;
             phi[m++] = -twist_angle(q, a);
+            int m_fixed = m;
             for (int g = 0; g < n_grid && m < TWIST_MAX_CANDIDATES; g++) phi[m++] = grid[g];
             for (int k = 0; k < m; k++) rank[k] = k;
             if (prev) { /* stable insertion sort by distance from the kept twist */
@@ -607,25 +597,67 @@ void rn_twist_limits(int frames, double *rotations, const uint8_t *enabled,
                     rank[i + 1] = r;
                 }
             }
-            double least = INFINITY;
-            int inside = -1;
+            /* The reference's pick, evaluating as little as it needs: the first inside in
+             * rank order (only a candidate whose own part is inside can be), else the least
+             * score (a candidate whose own part is not below the least so far cannot lower
+             * it), then the first in rank order within tol of it. A score is the joint's own
+             * violation plus its child's, so the own part bounds it from below. */
+            double own[TWIST_MAX_CANDIDATES], turn_q[TWIST_MAX_CANDIDATES][4];
+            uint8_t full[TWIST_MAX_CANDIDATES];
+            const double *axis_c = c >= 0 ? axes + 3 * c : a;
+            int pick = -1;
+#define TWIST_FULL(r)                                                                      \
+    do {                                                                                   \
+        score[r] = own[r];                                                                 \
+        if (c >= 0) {                                                                      \
+            double inv_[4], qc_[4];                                                        \
+            qconj(turn_q[r], inv_);                                                        \
+            qmul(inv_, rot + c * 4, qc_);                                                  \
+            score[r] += child_violation(qc_, orders + 3 * c, lo_c, hi_c, axis_c, free, NAN); \
+        }                                                                                  \
+        full[r] = 1;                                                                       \
+    } while (0)
             for (int k = 0; k < m; k++) {
-                double t[4], cand[4];
+                double cand[4];
                 int r = rank[k];
-                tf_axis_angle(a, phi[r], t);
-                qmul(q, t, cand);
-                score[r] = twist_score(rot, j, c, t, cand, orders, lo_j, hi_j, lo_c, hi_c,
-                                       c >= 0 ? axes + 3 * c : a, free,
-                                       fmax(least + tol, inside_tol));
-                if (score[r] < least) least = score[r];
-                if (score[r] <= inside_tol) { inside = r; break; } /* the first inside wins */
+                if (r >= m_fixed) {
+                    const double *sc = grid_half + 2 * (r - m_fixed); /* sin, cos of phi / 2 */
+                    double n = sqrt(dot3(a, a));
+                    if (n <= EPS) qset(turn_q[r], Q_IDENTITY);
+                    else {
+                        double f = sc[0] / n;
+                        turn_q[r][0] = a[0] * f; turn_q[r][1] = a[1] * f;
+                        turn_q[r][2] = a[2] * f; turn_q[r][3] = sc[1];
+                    }
+                } else {
+                    tf_axis_angle(a, phi[r], turn_q[r]);
+                }
+                qmul(q, turn_q[r], cand);
+                own[r] = box_violation(cand, orders + 3 * j, lo_j, hi_j);
+                full[r] = 0;
+                if (!(own[r] <= inside_tol)) continue;
+                TWIST_FULL(r);
+                if (score[r] <= inside_tol) { pick = r; break; } /* the first inside wins */
             }
-            int pick = inside;
             if (pick < 0) {
-                int k = 0;
-                while (k < m - 1 && !(score[rank[k]] <= least + tol)) k++;
-                pick = rank[k];
+                double least = INFINITY;
+                for (int r = 0; r < m; r++)
+                    if (full[r] && score[r] < least) least = score[r];
+                for (int k = 0; k < m; k++) {
+                    int r = rank[k];
+                    if (full[r] || !(own[r] < least)) continue;
+                    TWIST_FULL(r);
+                    if (score[r] < least) least = score[r];
+                }
+                for (int k = 0; k < m && pick < 0; k++) {
+                    int r = rank[k];
+                    if (!(own[r] <= least + tol)) continue;
+                    if (!full[r]) TWIST_FULL(r);
+                    if (score[r] <= least + tol) pick = r;
+                }
+                if (pick < 0) pick = rank[m - 1];
             }
+#undef TWIST_FULL
             double t[4], cand[4], back[4];
             tf_axis_angle(a, phi[pick], t);
             qmul(q, t, cand);
