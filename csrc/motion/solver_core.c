@@ -716,28 +716,29 @@ void rn_one_euro(int frames, double *positions, const uint8_t *valid, const doub
             int start = !running && !same;
             for (int i = 0; i < 3; i++) ring[(h * NJ + j) * 3 + i] = p[i];
             ring_t[h * NJ + j] = (ok[j] && !same) ? now : NAN;
-            /* least-squares slope over the samples held */
+            /* least-squares slope over the samples held, in one pass: times taken from the
+             * newest (a fraction of a second) and positions from the newest sample, so the
+             * sums do not cancel */
             int n = 0;
-            double tm = 0.0, xm[3] = {0.0, 0.0, 0.0};
+            double sd = 0.0, sdd = 0.0, sx[3] = {0.0, 0.0, 0.0}, sdx[3] = {0.0, 0.0, 0.0};
             for (int k = 0; k < window; k++) {
                 double tk = ring_t[k * NJ + j];
                 if (isnan(tk)) continue;
+                double d = tk - now;
+                const double *rk = ring + (k * NJ + j) * 3;
                 n++;
-                tm += tk;
-                for (int i = 0; i < 3; i++) xm[i] += ring[(k * NJ + j) * 3 + i];
+                sd += d;
+                sdd += d * d;
+                for (int i = 0; i < 3; i++) {
+                    double xk = rk[i] - p[i];
+                    sx[i] += xk;
+                    sdx[i] += d * xk;
+                }
             }
             double speed = 0.0;
             if (n >= 2) {
-                tm /= n;
-                for (int i = 0; i < 3; i++) xm[i] /= n;
-                double cov[3] = {0.0, 0.0, 0.0}, var = 0.0;
-                for (int k = 0; k < window; k++) {
-                    double tk = ring_t[k * NJ + j];
-                    if (isnan(tk)) continue;
-                    double d = tk - tm;
-                    var += d * d;
-                    for (int i = 0; i < 3; i++) cov[i] += d * (ring[(k * NJ + j) * 3 + i] - xm[i]);
-                }
+                double var = sdd - sd * sd / n, cov[3];
+                for (int i = 0; i < 3; i++) cov[i] = sdx[i] - sd * sx[i] / n;
                 if (!(var > 0)) var = 1.0;
                 speed = sqrt(cov[0] * cov[0] + cov[1] * cov[1] + cov[2] * cov[2]) / var;
             }
