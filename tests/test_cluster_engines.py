@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import threading
 
 import numpy as np
 import pytest
@@ -198,3 +199,43 @@ def test_a_packed_batch_is_parsed_and_sent_alike_or_refused_alike(kind, members,
     finally:
         port.close()
         port.join()
+
+
+def test_takes_racing_a_feeding_thread_lose_nothing_uncounted_and_keep_the_order(kind, members):
+    """A small outbox, filled by one thread while another takes small batches: every copy
+    arrives in order, or is counted as dropped for want of room."""
+    if kind[0] != "c":
+        pytest.skip("platform: the Python engine has no outbox")
+    sent = [_transfer(0, i, members) for i in range(3000)]
+    entry = 2 + len(sent[0])
+    rig = TapRig(kind, capacity=5 * entry)
+    try:
+        rig.feed([d for k in range(2) for d in _enrol(k, members)], 0.0)
+        rig.tapped()
+        sport = members[0].getsockname()[1]
+        limit = len(rules.BATCH_MAGIC) + 2 * entry  # two entries a batch at most
+
+        def feeder() -> None:
+            for i in range(0, len(sent), 3):
+                rig.port.feed([(d, (HOST, sport)) for d in sent[i : i + 3]], 1.0 + i * 1e-4)
+
+        thread = threading.Thread(target=feeder)
+        thread.start()
+        got: list[bytes] = []
+        while thread.is_alive():
+            for payload, count in rig.port.take_tapped(limit, rules.BATCH_MAGIC):
+                assert len(payload) <= limit and count <= 2
+                got += [bytes(d) for d in rules.unpack(payload)]
+        thread.join()
+        for payload, _ in rig.port.take_tapped(limit, rules.BATCH_MAGIC):
+            got += [bytes(d) for d in rules.unpack(payload)]
+        with rig.port.hold():
+            pass
+        dropped = rig.group.stats.drops.get("cluster_outbox_full", 0)
+        assert len(got) + dropped == len(sent) and len(got) > len(sent) // 10
+        index = {d: i for i, d in enumerate(sent)}
+        order = [index[d] for d in got]
+        assert order == sorted(order)  # a subsequence of what was sent, in order
+        _received(members)
+    finally:
+        rig.close()

@@ -60,7 +60,14 @@ static void rp_to_tap(intptr_t fd, rn_relay_group *g, const unsigned char *d, in
 {
     unsigned char bell = 0;
     int32_t tap = g->tap;
-    if (g->outbox == NULL || g->out_used + 2 + (size_t)len > g->out_cap) {
+    if (g->outbox == NULL)
+        return;
+    if (g->out_used + 2 + (size_t)len > g->out_cap && g->out_head > 0) { /* room at the front */
+        memmove(g->outbox, g->outbox + g->out_head, g->out_used - g->out_head);
+        g->out_used -= g->out_head;
+        g->out_head = 0;
+    }
+    if (g->out_used + 2 + (size_t)len > g->out_cap) {
         g->out_dropped++;
         return;
     }
@@ -96,30 +103,33 @@ static int rp_without_tap(rn_relay_group *g, const int32_t **idx, int *n)
 long rn_relay_outbox_take(rn_relay_group *g, rn_relay_lock *lock, unsigned char *dst,
                           size_t cap, int32_t *count)
 {
-    size_t at = 0;
+    size_t head, at;
     int32_t k = 0;
     rn_relay_lock_acquire(lock);
+    head = at = g->out_head;
     while (at + 2 <= g->out_used) {
         size_t entry = 2 + (((size_t)g->outbox[at] << 8) | g->outbox[at + 1]);
-        if (at + entry > cap)
+        if (at + entry - head > cap) {
+            if (at == head) { /* one entry over cap (not with the relay's slots): let it go */
+                at += entry;
+                head = at;
+                g->out_dropped++;
+                continue;
+            }
             break;
+        }
         at += entry;
         k++;
     }
-    if (at == 0 && g->out_used > 0 && g->out_used >= 2) { /* one entry over cap: let it go */
-        size_t entry = 2 + (((size_t)g->outbox[0] << 8) | g->outbox[1]);
-        memmove(g->outbox, g->outbox + entry, g->out_used - entry);
-        g->out_used -= entry;
-        g->out_dropped++;
-    }
-    memcpy(dst, g->outbox, at);
-    memmove(g->outbox, g->outbox + at, g->out_used - at);
-    g->out_used -= at;
-    if (g->out_used == 0)
+    memcpy(dst, g->outbox + head, at - head);
+    g->out_head = at;
+    if (g->out_head >= g->out_used) { /* empty: start at the front, ring on the next copy */
+        g->out_head = g->out_used = 0;
         g->bell = 1;
+    }
     rn_relay_lock_release(lock);
     *count = k;
-    return (long)at;
+    return (long)(at - head);
 }
 
 int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf, size_t slot,

@@ -55,8 +55,9 @@ typedef struct rn_relay_group {
     int tap;
     int bell;
     unsigned char *outbox;
-    size_t out_cap, out_used;
+    size_t out_cap, out_used; /* entries are out_head..out_used-1 */
     int64_t out_dropped;
+    size_t out_head;
 } rn_relay_group;
 
 /* The group's lock: the data-port thread holds it while the fast path touches the group's

@@ -124,9 +124,8 @@ class NativeDataPort:
         1-byte datagram, the bell, when the outbox was empty. Call before :meth:`attach`."""
         ffi = self._ffi
         self._outbox = ffi.new("unsigned char[]", capacity)
-        self._g.outbox, self._g.out_cap, self._g.out_used, self._g.bell = (
-            self._outbox, capacity, 0, 1
-        )  # fmt: skip
+        g = self._g
+        g.outbox, g.out_cap, g.out_used, g.out_head, g.bell = self._outbox, capacity, 0, 0, 1
         return True
 
     def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
