@@ -50,6 +50,12 @@ def test_the_verify_key_is_part_of_the_groups_identity(keys):
     assert len(w.core.groups) == 3
 
 
+def _flipped(data: bytes) -> bytes:
+    """``data`` with the lowest bit of its last byte changed (setting the byte to 0 left a
+    signature whose last byte was 0 valid: one run in 256 failed)."""
+    return data[:-1] + bytes([data[-1] ^ 1])
+
+
 def test_control_messages_without_a_fresh_signature_are_dropped(keys):
     w, g = _auth_world(keys)
     k = g.key
@@ -63,7 +69,7 @@ def test_control_messages_without_a_fresh_signature_are_dropped(keys):
         (p.alive(k, UA, 5001, 1), A, 5001),  # would throttle A to 1 fps
         (captured, A, 6001),  # A's real LOGOUT from another port of A's host
         (captured, M, 5001),  # ... and from another address
-        (keys.sign(p.regist(k, UB))[:-1] + b"\0", M, 6000),  # a bit of the signature changed
+        (_flipped(keys.sign(p.regist(k, UB))), M, 6000),  # a bit of the signature changed
     ]
     for data, ip, port in forged:
         g.handle(data, ip, port, w.now + 1)
@@ -195,7 +201,7 @@ def _forgeries(a: Member, keys: GroupKeys) -> list[bytes]:
     plain = [a.transfer(9), p.alive(k, u, port, 1), p.delete(k, u, port), p.logout(k, u, port),
              p.regist(k, u)]  # fmt: skip
     tampered = [d[:-AUTH_CONTROL_TRAILER] + bytes(AUTH_CONTROL_TRAILER) for d in a.sent]
-    tampered += [keys.sign(p.logout(k, u, port))[:-1] + b"\0"]
+    tampered += [_flipped(keys.sign(p.logout(k, u, port)))]
     return captured + plain + tampered
 
 
