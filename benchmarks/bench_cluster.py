@@ -43,6 +43,7 @@ from bench_relay import (  # noqa: E402
     feed,
     fine_timer_slack,
     free_port,
+    login,
     measure_delay,
     packets,
 )
@@ -91,18 +92,9 @@ def member(relay: Relay, uuid: str, group: str = "BENCH") -> tuple[socket.socket
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     sock.bind((HOST, 0))
-    sock.settimeout(0.5)
-    for _ in range(60):  # the relay may still be starting
-        sock.sendto(protocol.login(group), (HOST, relay.login_port))
-        try:
-            login = protocol.decode_header(sock.recv(2048))
-            break
-        except socket.timeout:
-            continue
-    else:
-        raise SystemExit("relay did not answer LOGIN")
-    data = (HOST, login.port)
-    sock.sendto(protocol.regist(login.key, uuid), data)
+    joined = login(sock, relay, group)
+    key, data = joined.key, (HOST, joined.port)
+    sock.sendto(protocol.regist(key, uuid), data)
     while True:
         reply = protocol.decode_header(sock.recv(2048))
         if reply.command == Command.REGIST:
@@ -110,8 +102,8 @@ def member(relay: Relay, uuid: str, group: str = "BENCH") -> tuple[socket.socket
     assert reply.reply == Reply.OK, reply
     # as an original client: an ALIVE proves the member receives (a relay sends a new member
     # nothing before one) and asks for no rate limit
-    sock.sendto(protocol.alive(login.key, uuid, reply.port, 0), data)
-    return sock, login.key, (data, reply.port)
+    sock.sendto(protocol.alive(key, uuid, reply.port, 0), data)
+    return sock, key, (data, reply.port)
 
 
 def counting_receiver(sock: socket.socket, conn) -> None:  # pragma: no cover (child)

@@ -182,18 +182,21 @@ class Relay:
         self.proc.wait(10)
 
 
-def join_group(relay: Relay, receivers: list[socket.socket]) -> tuple[bytes, int]:
-    s = receivers[0]
-    s.settimeout(0.5)
-    for _ in range(40):  # the relay may still be starting on a busy machine
-        s.sendto(protocol.login("BENCH"), (HOST, relay.login_port))
+def login(sock: socket.socket, relay: Relay, group: str = "BENCH", tries: int = 60):
+    """The relay's LOGIN reply to ``sock`` (the relay may still be starting on a busy
+    machine: asked again every 0.5 s)."""
+    sock.settimeout(0.5)
+    for _ in range(tries):
+        sock.sendto(protocol.login(group), (HOST, relay.login_port))
         try:
-            h = protocol.decode_header(s.recv(2048))
-            break
+            return protocol.decode_header(sock.recv(2048))
         except socket.timeout:
             continue
-    else:
-        raise SystemExit("relay did not answer LOGIN")
+    raise SystemExit("relay did not answer LOGIN")
+
+
+def join_group(relay: Relay, receivers: list[socket.socket]) -> tuple[bytes, int]:
+    h = login(receivers[0], relay)
     time.sleep(0.1)
     for i, r in enumerate(receivers):
         r.settimeout(2)

@@ -237,6 +237,12 @@ def test_a_nats_server_with_a_password_admits_only_nodes_that_give_it(tmp_path):
                 RelayThread(cluster=url).start(timeout=20)
             assert time.monotonic() - started < 10  # at once, not retried for ever
             assert "\n" not in str(refused.value) and "wrong" not in str(refused.value)
+        run = subprocess.run([sys.executable, "-m", "rinions.relay", "-p", "0", "--cluster",
+                              f"nats://relay:wrong@{host}"],
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert run.returncode == 1, run.stderr
+        assert run.stderr.strip().count("\n") == 0 and "NATS refused this node" in run.stderr
+        assert "wrong" not in run.stderr and "Traceback" not in run.stderr
         node = RelayThread(cluster=f"nats://relay:s3cret-pw@{host}").start(timeout=20)
         try:
             assert node.stats()["cluster"]["connected"]

@@ -280,11 +280,8 @@ class Cluster:
                 group = self._groups.get(port)
                 if group is None:
                     continue
-                batches = packed.get(port, [])  # the fast path's, then the relay logic's
-                if port in outbox:
-                    loose = outbox[port]
-                    batches += [(p, 0) for p in rules.pack(loose)]
-                    batches[-1] = (batches[-1][0], batches[-1][1] + len(loose))
+                # the fast path's, then the relay logic's
+                batches = packed.get(port, []) + list(rules.pack_counted(outbox.get(port, ())))
                 await self._publish(rules.group_subject(group.ident), batches)
 
     async def _publish(self, subject: str, batches: list[tuple[bytes, int]]) -> None:

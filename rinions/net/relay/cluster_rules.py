@@ -73,6 +73,13 @@ def relay_key(salt: bytes, name: bytes) -> bytes:
 def pack(datagrams: Iterable[bytes | memoryview], limit: int = MAX_BATCH_BYTES) -> Iterator[bytes]:
     """NATS payloads carrying ``datagrams`` in order: ``RN1`` then (u16 length, bytes) each,
     every payload at most ``limit`` bytes (one datagram over it travels alone)."""
+    return (payload for payload, _ in pack_counted(datagrams, limit))
+
+
+def pack_counted(
+    datagrams: Iterable[bytes | memoryview], limit: int = MAX_BATCH_BYTES
+) -> Iterator[tuple[bytes, int]]:
+    """:func:`pack`'s payloads with the number of datagrams each carries."""
     parts: list[bytes | memoryview] = [BATCH_MAGIC]
     size = len(BATCH_MAGIC)
     for datagram in datagrams:
@@ -80,12 +87,12 @@ def pack(datagrams: Iterable[bytes | memoryview], limit: int = MAX_BATCH_BYTES) 
         if n > 0xFFFF:
             raise ValueError(f"a datagram of {n} bytes does not fit a batch entry")
         if size + 2 + n > limit and len(parts) > 1:
-            yield b"".join(parts)
+            yield b"".join(parts), (len(parts) - 1) // 2
             parts, size = [BATCH_MAGIC], len(BATCH_MAGIC)
         parts += (_LEN.pack(n), datagram)
         size += 2 + n
     if len(parts) > 1:
-        yield b"".join(parts)
+        yield b"".join(parts), (len(parts) - 1) // 2
 
 
 def body_of(payload: bytes) -> memoryview:
