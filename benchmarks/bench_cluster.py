@@ -7,23 +7,28 @@ rinions.relay``) and a real ``nats-server -js``:
 * **pair**: two nodes (``--cluster``) sharing the group; the sender is a member at node A,
   the receivers at node B, so every datagram crosses NATS.
 
-Printed: member datagrams per second carried from A to B at the highest rate the timed
-receiver got (nearly) all of (504-byte TRANSFERs, a 21-member group's frame size), how many
-shared one NATS message, the delay p50/p99 (feeder send -> receiver) at half that rate and
-at a light 5000/s for both set-ups and the difference (the added delay), and the bytes
-crossing NATS per member datagram, counted by the NATS server itself (``/varz``): into it
-once, out of it once per remote *node*, with three members at node B (not once per remote
-member).
+Printed: member datagrams per second carried from A to B at the highest rate the receiver
+got (nearly) all of with no backlog left (the last datagram in within ``MAX_LAG`` of the
+feed's end: deep buffers would otherwise pass off a queue growing for seconds as carried),
+504-byte TRANSFERs, a 21-member group's frame size; how many shared one NATS message; the
+delay p50/p99 (feeder send -> receiver) at half that rate and at a light 5000/s for both
+set-ups and the difference (the added delay); and the bytes crossing NATS per member
+datagram, counted by the NATS server itself (``/varz``): into it once, out of it once per
+remote *node*, with three members at node B (not once per remote member).
+
+The load comes from :mod:`batched_load` (``sendmmsg``/``recvmmsg``): a Python ``sendto`` per
+datagram would take half the machine at these rates.
 
 Usage: python benchmarks/bench_cluster.py [--quick] [--engine c|python]
-Needs nats-server (Debian package) and nats-py (``pip install 'rinions[cluster]'``).
+       [--cluster-engine c|python|auto]
+Needs nats-server (Debian package), nats-py (``pip install 'rinions[cluster]'``) and, for
+the C data link, the NATS C client (Debian: libnats3.4).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import shutil
 import socket
@@ -37,21 +42,14 @@ from urllib.request import urlopen
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_relay import (  # noqa: E402
-    HOST,
-    Relay,
-    feed,
-    fine_timer_slack,
-    free_port,
-    login,
-    measure_delay,
-    packets,
-)
+from batched_load import carried, measure_interleaved  # noqa: E402
+from bench_relay import HOST, Relay, fine_timer_slack, free_port, login, packets  # noqa: E402
 
 from rinions.formats import Command, Reply  # noqa: E402
 from rinions.net import codec as protocol  # noqa: E402
 
 LOSSLESS = 0.995  #: share of the datagrams the receiver must get for a rate to count
+MAX_LAG = 0.05  #: s after the feed's end by which the last datagram must be in
 DELAY_COUNT = 20000
 REPEATS = 3  #: delay runs per set-up
 LIGHT = 5000.0  #: a light load too: 8 full groups (21 members at 30 fps) crossing
@@ -60,7 +58,7 @@ LIGHT = 5000.0  #: a light load too: 8 full groups (21 members at 30 fps) crossi
 class Nats:
     """``nats-server -js`` on free ports; ``varz()`` reads its counters."""
 
-    def __init__(self, folder: str) -> None:
+    def __init__(self, folder: str, procs: int = 0) -> None:
         binary = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin")
         if binary is None:
             raise SystemExit("nats-server is not installed (Debian: apt install nats-server)")
@@ -69,7 +67,8 @@ class Nats:
         command = [binary, "-a", HOST, "-p", str(self.port), "-js", "-sd", folder, "-m",
                    str(self.monitor)]  # fmt: skip
         quiet = subprocess.DEVNULL
-        self.proc = subprocess.Popen(command, stdout=quiet, stderr=quiet)
+        env = dict(os.environ, **({"GOMAXPROCS": str(procs)} if procs else {}))
+        self.proc = subprocess.Popen(command, stdout=quiet, stderr=quiet, env=env)
         for _ in range(100):
             try:
                 self.varz()
@@ -87,11 +86,14 @@ class Nats:
         self.proc.wait(10)
 
 
-def member(relay: Relay, uuid: str, group: str = "BENCH") -> tuple[socket.socket, bytes, tuple]:
-    """A socket registered at ``relay``: (socket, relay key, data address, NAT port)."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    sock.bind((HOST, 0))
+def member(relay: Relay, uuid: str, group: str = "BENCH",
+           sock: socket.socket | None = None) -> tuple[socket.socket, bytes, tuple]:  # fmt: skip
+    """A socket (new, or ``sock``) registered at ``relay``: (socket, relay key, data address,
+    NAT port)."""
+    if sock is None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        sock.bind((HOST, 0))
     joined = login(sock, relay, group)
     key, data = joined.key, (HOST, joined.port)
     sock.sendto(protocol.regist(key, uuid), data)
@@ -106,35 +108,6 @@ def member(relay: Relay, uuid: str, group: str = "BENCH") -> tuple[socket.socket
     return sock, key, (data, reply.port)
 
 
-def counting_receiver(sock: socket.socket, conn) -> None:  # pragma: no cover (child)
-    """Child process: datagrams received until 1 s of silence."""
-    sock.settimeout(1.0)
-    got = 0
-    try:
-        while True:
-            sock.recv(2048)
-            got += 1
-    except OSError:
-        pass
-    conn.send(got)
-
-
-def carried(receiver: socket.socket, dest, pkts, rate: float, count: int) -> tuple[float, int]:
-    """Feed ``count`` datagrams at ``rate``; returns (achieved rate, received)."""
-    parent, child = mp.Pipe()
-    proc = mp.Process(target=counting_receiver, args=(receiver, child))
-    proc.start()
-    time.sleep(0.3)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        achieved = feed(tx, dest, pkts, rate, count)
-    got = parent.recv()
-    proc.join(5)
-    return achieved, got
-
-
-def delay(receiver: socket.socket, dest, pkts, rate: float) -> tuple[float, float]:
-    p50, p99, _ = measure_delay(receiver, dest, pkts, rate, DELAY_COUNT)
-    return p50, p99
 
 
 def cpu_seconds(pid: int) -> float:
@@ -189,46 +162,56 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter steps")
     parser.add_argument("--engine", default="c", choices=("c", "python"))
+    parser.add_argument("--cluster-engine", default="auto", choices=("auto", "c", "python"),
+                        help="what carries datagrams between the nodes")
+    parser.add_argument("--nats-procs", type=int, default=1, metavar="N",
+                        help="GOMAXPROCS of nats-server (0: Go's default, one per core); "
+                        "default 1: it shares the 2 cores with both nodes and the load")
     args = parser.parse_args()
     fine_timer_slack()
     seconds = 1.0 if args.quick else 2.0
     folder = tempfile.mkdtemp(prefix="bench-cluster-")
-    nats = Nats(folder)
+    nats = Nats(folder, args.nats_procs)
     alone = Relay(args.engine)
-    node_a = Relay(args.engine, ["--cluster", nats.url, "--node-name", "a"])
-    node_b = Relay(args.engine, ["--cluster", nats.url, "--node-name", "b"])
+    link = ["--cluster-engine", args.cluster_engine]
+    node_a = Relay(args.engine, ["--cluster", nats.url, "--node-name", "a", *link])
+    node_b = Relay(args.engine, ["--cluster", nats.url, "--node-name", "b", *link])
     try:
-        # alone: sender and receiver at one relay
-        tx_alone, key_alone, (data_alone, nat_alone) = member(alone, f"{1:036d}")
-        rx_alone, _, _ = member(alone, f"{2:036d}")
         # pair: the sender at node a, the timed member at node b (two more join later)
         tx_pair, key_pair, (data_pair, nat_pair) = member(node_a, f"{1:036d}")
         rx_pair = [member(node_b, f"{2:036d}")[0]]
+        # alone: a sender, and the same receiving socket, at one relay (the delay runs feed
+        # both set-ups in alternating turns to that one receiver)
+        tx_alone, key_alone, (data_alone, nat_alone) = member(alone, f"{1:036d}")
+        rx_alone = member(alone, f"{2:036d}", sock=rx_pair[0])[0]
         time.sleep(0.5)  # node b's subscription to the group's subject
         pkts_alone = packets(key_alone, f"{1:036d}".encode(), nat_alone)
         pkts_pair = packets(key_pair, f"{1:036d}".encode(), nat_pair)
 
         best = 0.0
         rows = []
-        for rate in (10e3, 25e3, 50e3, 75e3, 100e3, 125e3, 150e3, 200e3):
+        for rate in (10e3, 25e3, 50e3, 75e3, 100e3, 115e3, 130e3, 150e3, 175e3, 200e3):
             count = int(rate * seconds)
             pair_pids = [node_a.proc.pid, node_b.proc.pid, nats.proc.pid]
             for _ in range(2):  # once more on loss: a step can meet a burst of other work
                 before, cpu0 = nats.varz(), cpu_of(pair_pids)
-                achieved, got = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
+                achieved, got, lag = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
                 after, cpu1 = nats.varz(), cpu_of(pair_pids)
-                if got / count >= LOSSLESS:
+                kept_up = got / count >= LOSSLESS and lag <= MAX_LAG
+                if kept_up:
                     break
+                drain(rx_pair[0])
             drain(tx_pair)
             ins = after["in_bytes"] - before["in_bytes"]
             outs = after["out_bytes"] - before["out_bytes"]
             msgs = after["in_msgs"] - before["in_msgs"]
             rows.append((achieved, got / count, ins / count, outs / count, count / max(msgs, 1)))
             print(f"  pair  {achieved:9.0f}/s offered: {got / count:6.1%} carried to node b, "
+                  f"last {lag * 1e3:6.1f} ms after the feed, "
                   f"NATS in {ins / count:5.0f} B, out {outs / count:5.0f} B per datagram, "
                   f"{count / max(msgs, 1):5.1f} datagrams per NATS message",
                   flush=True)  # fmt: skip
-            if got / count < LOSSLESS:
+            if not kept_up:
                 break
             best, cpu_parts = achieved, (cpu1 - cpu0) / count
             cpu_pair = float(cpu_parts.sum())
@@ -241,11 +224,12 @@ def main() -> int:
         drain(rx_alone)
         drain(rx_pair[0])
         delays = {}  # rate -> (alone p50/p99, pair p50/p99, added p99)
+        turns = [(data_alone, pkts_alone), (data_pair, pkts_pair)]
         for rate in (half, LIGHT):
-            runs = []  # alternating, the median of each: the machine's other work varies
+            runs = []  # each alternating 0.2 s turns, the median of the runs
             for _ in range(REPEATS):
-                runs.append((delay(rx_alone, data_alone, pkts_alone, rate),
-                             delay(rx_pair[0], data_pair, pkts_pair, rate)))  # fmt: skip
+                runs.append(measure_interleaved(rx_pair[0], turns, rate, DELAY_COUNT))
+                drain(rx_pair[0])
             delays[rate] = (tuple(np.median([r[0] for r in runs], axis=0)),
                             tuple(np.median([r[1] for r in runs], axis=0)),
                             float(np.median([p[1] - a[1] for a, p in runs])))  # fmt: skip
@@ -262,14 +246,16 @@ def main() -> int:
         stats_a = node_a.stats()["cluster"]
         floor = nats_floor(nats.url)
         print()
-        print(f"engine {args.engine}, 504-byte TRANSFERs, loopback, 2 cores shared by every "
-              "process of the run")  # fmt: skip
+        procs = args.nats_procs or "Go's default"
+        print(f"engine {args.engine}, data between nodes by {stats_a.get('data', 'python')} "
+              "(c: the NATS C client), 504-byte TRANSFERs, loopback, 2 cores shared by every "
+              f"process of the run, nats-server with GOMAXPROCS={procs}")  # fmt: skip
         print(f"carried node a -> node b:   {best:9.0f} datagrams/s  (target >= 100000)")
         print(f"delay at {half:.0f}/s        alone p50 {d_alone[0]:7.1f} us  p99 "
               f"{d_alone[1]:7.1f} us")  # fmt: skip
         print(f"                            pair  p50 {d_pair[0]:7.1f} us  p99 {d_pair[1]:7.1f} us")
         print(f"added p99:                  {added:9.1f} us  (target < 1000; median of "
-              f"{REPEATS} alternating runs)")  # fmt: skip
+              f"{REPEATS} runs of alternating 0.2 s turns)")  # fmt: skip
         l_alone, l_pair, l_added = delays[LIGHT]
         print(f"delay at {LIGHT:.0f}/s (8 full groups) alone p50 {l_alone[0]:7.1f} us  p99 "
               f"{l_alone[1]:7.1f} us; pair p50 {l_pair[0]:7.1f} us  p99 {l_pair[1]:7.1f} us; "

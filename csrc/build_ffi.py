@@ -47,7 +47,7 @@ if sys.platform == "win32":
 else:
     _compile_args += ["-std=c99", "-O2", "-Wall", "-Wextra"]
     if sys.platform.startswith("linux"):
-        _libraries += ["rt", "pthread"]  # shm_open, pthread_mutex_* on older glibc
+        _libraries += ["rt", "pthread", "dl"]  # shm_open, pthread_mutex_*, dlopen on older glibc
         _macros.append(("_GNU_SOURCE", None))
 
 ffibuilder.set_source(

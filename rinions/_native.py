@@ -38,6 +38,7 @@ FEATURES: dict[str, str] = {
     "playout": "rn_playout_push",
     "relay": "rn_relay_serve",
     "fanout": "rn_fanout_send",
+    "nats": "rn_nats_load",
 }
 
 

@@ -153,6 +153,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--cluster", metavar="nats://HOST:4222",
                         help="be one relay node of those joined through this NATS server")
+    parser.add_argument("--cluster-engine", choices=ENGINES, default="auto",
+                        help="what carries datagrams between nodes: c (the NATS C client, "
+                        "libnats, with --engine c), python (nats-py) or auto (c when "
+                        "both are there; default)")
+    parser.add_argument("--cluster-batch-us", type=int, default=0, metavar="US",
+                        help="with the NATS C client: let a group's datagrams for the other "
+                        "nodes wait up to this long for more, so that fewer, bigger NATS "
+                        "messages carry them (adds at most that delay; default 0)")
     parser.add_argument("--node-name", metavar="NAME",
                         help="this node's name in the cluster (default host name and pid)")
 
@@ -217,7 +225,8 @@ async def _serve_until_signalled(args: argparse.Namespace, config: RelayConfig) 
     server = await serve(config.bind, config.login_port, config=config,
                          engine=engine_from_args(args), spin_us=args.spin_us,
                          split_min=args.split_min, cluster=args.cluster,
-                         node_name=args.node_name)  # fmt: skip
+                         node_name=args.node_name, cluster_engine=args.cluster_engine,
+                         cluster_batch_us=args.cluster_batch_us)  # fmt: skip
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -272,6 +281,9 @@ def _check_options(args: argparse.Namespace) -> None:
         raise ConfigError(f"--spin-us {args.spin_us}: give 0 (no busy poll) or more")
     if args.split_min < 0:
         raise ConfigError(f"--split-min {args.split_min}: give 0 (never split) or more")
+    if not 0 <= args.cluster_batch_us <= 100_000:
+        raise ConfigError(f"--cluster-batch-us {args.cluster_batch_us}: give 0 (no waiting) "
+                          "to 100000 microseconds")  # fmt: skip
     if args.cluster is not None:
         from rinions.net.relay.cluster import check_url
 

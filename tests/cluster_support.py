@@ -9,10 +9,12 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from tool_support import need
 
-from rinions.formats import HEADER_SIZE, Command
+from rinions.formats import HEADER_SIZE, Command, Reply
+from rinions.net import codec as protocol
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -72,14 +74,14 @@ class RelayNode:
     """``rinions relay --cluster URL`` as a real process (killed for real by :meth:`kill`)."""
 
     def __init__(self, url: str, name: str, data_ports: tuple[int, int], folder: Path,
-                 engine: str = "auto") -> None:  # fmt: skip
+                 engine: str = "auto", cluster_engine: str = "auto") -> None:  # fmt: skip
         self.name = name
         self.port = free_port(socket.SOCK_DGRAM)
         self.log_path = folder / f"relay-{name}.log"
         command = [sys.executable, "-m", "rinions.relay", "--bind", "127.0.0.1", "-p",
                    str(self.port), "--min-port", str(data_ports[0]), "--max-port",
                    str(data_ports[1]), "--cluster", url, "--node-name", name, "--engine",
-                   engine, "-d"]  # fmt: skip
+                   engine, "--cluster-engine", cluster_engine, "-d"]  # fmt: skip
         log = open(self.log_path, "ab")  # noqa: SIM115 (the relay keeps it)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -119,3 +121,59 @@ class RelayNode:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(10)
+
+
+def require_nats_c() -> None:
+    """Skip a test of the NATS C client's data link where libnats is missing (.ci/run
+    installs it; in CI the conftest fails the skip)."""
+    from conftest import require_c
+
+    require_c("relay")
+    require_c("nats")
+    from rinions.net.relay import cluster_link_native
+
+    if not cluster_link_native.available():
+        need(None, "the NATS C client (Debian: libnats3.4)")
+
+
+class Member:
+    """A raw client socket: LOGIN and REGIST at one node, then datagrams by hand."""
+
+    def __init__(self, node: Any, group: str = "NODES") -> None:
+        """``node``: a RelayThread, a RelayNode, or a relay's (host, login port)."""
+        address = node if isinstance(node, tuple) else ("127.0.0.1", node.login_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(2.0)
+        self.port = self.sock.getsockname()[1]
+        self.sock.sendto(protocol.login(group), address)
+        reply = protocol.decode_header(self.sock.recv(2048))
+        assert reply.reply == Reply.OK
+        self.key = reply.key[:16]
+        self.data = ("127.0.0.1", reply.port)
+
+    def regist(self, uuid: str) -> int:
+        self.uuid = uuid
+        self.sock.sendto(protocol.regist(self.key, uuid), self.data)
+        reply = self.receive(Command.REGIST).reply
+        if reply == Reply.OK:  # as an original client: an ALIVE proves it receives
+            self.send(protocol.alive(self.key, uuid, self.port, 0))
+        return reply
+
+    def receive(self, command: int, timeout: float = 2.0) -> protocol.Header:
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            self.sock.settimeout(left)
+            try:
+                header = protocol.decode_header(self.sock.recv(2048))
+            except (TimeoutError, socket.timeout):
+                break
+            if header.command == command:
+                return header
+        raise TimeoutError(f"no {command!r}")
+
+    def send(self, datagram: bytes) -> None:
+        self.sock.sendto(datagram, self.data)
+
+    def close(self) -> None:
+        self.sock.close()

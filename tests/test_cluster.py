@@ -14,8 +14,8 @@ from contextlib import ExitStack
 
 import pytest
 from client_support import Streamer, make_uuid, pose, quick_config, running_client, wait_for
-from cluster_support import NatsServer, RelayNode
-from conftest import unique_prefix
+from cluster_support import NatsServer, RelayNode, require_nats_c
+from conftest import require_c, unique_prefix
 
 pytest.importorskip("nats", reason="nats-py: pip install 'rinions[cluster]'")
 
@@ -53,8 +53,17 @@ def nats_server(tmp_path):
         server.stop()
 
 
-def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_path):
-    nodes = [RelayNode(nats_server.url, name, (_BASE + 10 * i, _BASE + 10 * i + 9), tmp_path)
+@pytest.mark.parametrize(("engine", "data"), [("c", "c"), ("c", "python"), ("python", "python")],
+                         ids=["c-nats-c", "c-nats-py", "python"])  # fmt: skip
+def test_three_nodes_four_clients_node_loss_and_nats_restart(nats_server, tmp_path, engine, data):
+    """``engine``: the relays'; ``data``: what carries the datagrams between nodes (the NATS
+    C client, or nats-py)."""
+    if engine == "c":
+        require_c("relay")
+    if data == "c":
+        require_nats_c()
+    nodes = [RelayNode(nats_server.url, name, (_BASE + 10 * i, _BASE + 10 * i + 9), tmp_path,
+                       engine=engine, cluster_engine=data)
              for i, name in enumerate("abc")]  # fmt: skip
     try:
         for node in nodes:

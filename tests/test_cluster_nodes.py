@@ -13,7 +13,7 @@ import time
 
 import pytest
 from client_support import make_uuid, transfer, wait_for
-from cluster_support import NatsServer
+from cluster_support import Member, NatsServer, require_nats_c
 
 from rinions.errors import ConfigError, RelayError
 from rinions.formats import Command, Reply
@@ -36,67 +36,31 @@ def nats_server(tmp_path_factory):
         server.stop()
 
 
-@pytest.fixture(params=["python", "c"])
+@pytest.fixture(params=[("python", "python"), ("c", "python"), ("c", "c")],
+                ids=["python", "c-nats-py", "c-nats-c"])  # fmt: skip
 def nodes(request, nats_server):
-    """Two relay nodes (a, b) with short expiry, on the engine of the test."""
-    if request.param == "c":
+    """Two relay nodes (a, b) with short expiry, on the test's engines: the relay's, and
+    what carries the datagrams between nodes (nats-py, or the NATS C client)."""
+    engine, data = request.param
+    if engine == "c":
         from rinions import _native
 
         if not _native.available("relay"):
             pytest.skip("platform: the C relay engine is not built here")
+    if data == "c":
+        require_nats_c()
     made = []
     for i in range(2):
         low = _BASE + 10 * i
         config = RelayConfig(min_data_port=low, max_data_port=low + 9, registrant_timeout=1.5,
                              housekeeping_interval=0.2)  # fmt: skip
-        made.append(RelayThread(config=config, engine=request.param, cluster=nats_server.url,
-                                node_name=f"n{i}").start())  # fmt: skip
+        made.append(RelayThread(config=config, engine=engine, cluster=nats_server.url,
+                                node_name=f"n{i}", cluster_engine=data).start())  # fmt: skip
     try:
         yield made
     finally:
         for node in made:
             node.stop()
-
-
-class Member:
-    """A raw client socket: LOGIN and REGIST at one node, then datagrams by hand."""
-
-    def __init__(self, node: RelayThread, group: str = "NODES") -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(2.0)
-        self.port = self.sock.getsockname()[1]
-        self.sock.sendto(protocol.login(group), ("127.0.0.1", node.login_port))
-        reply = protocol.decode_header(self.sock.recv(2048))
-        assert reply.reply == Reply.OK
-        self.key = reply.key[:16]
-        self.data = ("127.0.0.1", reply.port)
-
-    def regist(self, uuid: str) -> int:
-        self.uuid = uuid
-        self.sock.sendto(protocol.regist(self.key, uuid), self.data)
-        reply = self.receive(Command.REGIST).reply
-        if reply == Reply.OK:  # as an original client: an ALIVE proves it receives
-            self.send(protocol.alive(self.key, uuid, self.port, 0))
-        return reply
-
-    def receive(self, command: int, timeout: float = 2.0) -> protocol.Header:
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            self.sock.settimeout(left)
-            try:
-                header = protocol.decode_header(self.sock.recv(2048))
-            except (TimeoutError, socket.timeout):
-                break
-            if header.command == command:
-                return header
-        raise TimeoutError(f"no {command!r}")
-
-    def send(self, datagram: bytes) -> None:
-        self.sock.sendto(datagram, self.data)
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 def test_one_key_dupli_across_nodes_and_release_on_logout(nodes):

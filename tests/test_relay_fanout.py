@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tool_support import need
 
 from rinions import _native
 
@@ -82,7 +83,7 @@ def test_recv_batch_reports_sources_and_truncation():
     rx.close()
 
 
-@pytest.mark.parametrize("source", ["fanout.c", "relay_path.c", "net_rx.c"])
+@pytest.mark.parametrize("source", ["fanout.c", "relay_path.c", "net_rx.c", "nats_link.c"])
 @pytest.mark.parametrize(
     ("compiler", "flags"),
     [
@@ -100,5 +101,20 @@ def test_network_c_cores_compile_cleanly_everywhere(compiler, flags, source, tmp
     cmd = [tool, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", *flags, "-I", str(CSRC),
            "-I", str(CSRC / "net"), "-c", str(CSRC / "net" / source),
            "-o", str(tmp_path / "out.o")]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+
+
+def test_the_nats_link_declares_the_nats_c_client_as_its_own_header_does(tmp_path):
+    """csrc/net/nats_link.c loads libnats at run time with declarations of its own: compiled
+    against the client's nats.h (RN_NATS_HEADER), every function pointer must take the
+    client's function without a cast and every status value must match."""
+    header = Path("/usr/include/nats/nats.h")
+    if not header.exists():  # .ci/run installs libnats-dev
+        need(None, "the NATS C client's header (Debian: libnats-dev)")
+    tool = shutil.which("cc") or shutil.which("gcc")
+    cmd = [tool, "-std=c11", "-O2", "-Wall", "-Wextra", "-Werror", "-D_GNU_SOURCE",
+           "-DRN_NATS_HEADER", "-I", str(CSRC), "-I", str(CSRC / "net"), "-c",
+           str(CSRC / "net" / "nats_link.c"), "-o", str(tmp_path / "out.o")]  # fmt: skip
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

@@ -326,15 +326,17 @@ long rn_fanout_packed(intptr_t fd, const unsigned char *body, size_t len, int32_
     return sent;
 }
 
-static int rn_wait_readable(intptr_t fd, int timeout_ms)
+/* Wait up to timeout_us for fd to be readable: >0 readable, 0 not, <0 error. Microseconds
+ * on Linux and Windows; elsewhere rounded up to milliseconds. */
+static int rn_wait_readable(intptr_t fd, long timeout_us)
 {
 #ifdef _WIN32
     fd_set set;
     struct timeval tv;
     FD_ZERO(&set);
     FD_SET((rn_socket)fd, &set);
-    tv.tv_sec = timeout_ms / 1000;
-    tv.tv_usec = (timeout_ms % 1000) * 1000;
+    tv.tv_sec = timeout_us / 1000000;
+    tv.tv_usec = timeout_us % 1000000;
     return select(0, &set, NULL, NULL, &tv);
 #else
     struct pollfd p;
@@ -343,7 +345,14 @@ static int rn_wait_readable(intptr_t fd, int timeout_ms)
     p.events = POLLIN;
     p.revents = 0;
     do {
-        r = poll(&p, 1, timeout_ms);
+#ifdef __linux__
+        struct timespec ts;
+        ts.tv_sec = timeout_us / 1000000;
+        ts.tv_nsec = (timeout_us % 1000000) * 1000;
+        r = ppoll(&p, 1, &ts, NULL);
+#else
+        r = poll(&p, 1, (int)((timeout_us + 999) / 1000));
+#endif
     } while (r < 0 && errno == EINTR);
     return r;
 #endif
@@ -357,6 +366,13 @@ static double rn_now_us(void)
 int rn_recv_wait(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t *lens,
                  uint32_t *ip_be, uint16_t *port_be, int spin_us, int timeout_ms)
 {
+    return rn_recv_wait_us(fd, buf, slot, max, lens, ip_be, port_be, spin_us,
+                           (long)timeout_ms * 1000);
+}
+
+int rn_recv_wait_us(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t *lens,
+                    uint32_t *ip_be, uint16_t *port_be, int spin_us, long timeout_us)
+{
     int r = rn_recv_batch(fd, buf, slot, max, lens, ip_be, port_be);
     if (r != 0)
         return r;
@@ -368,7 +384,7 @@ int rn_recv_wait(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t 
                 return r;
         } while (rn_now_us() < until);
     }
-    r = rn_wait_readable(fd, timeout_ms);
+    r = rn_wait_readable(fd, timeout_us);
     if (r <= 0)
         return r < 0 ? -RN_LAST_ERROR() : 0;
     return rn_recv_batch(fd, buf, slot, max, lens, ip_be, port_be);
@@ -391,7 +407,7 @@ long rn_forward_loop(intptr_t fd, const uint32_t *ip_be, const uint16_t *port_be
         if (r < 0)
             break;
         if (r == 0) {
-            if (rn_wait_readable(fd, idle_ms) <= 0)
+            if (rn_wait_readable(fd, (long)idle_ms * 1000) <= 0)
                 break;
             continue;
         }

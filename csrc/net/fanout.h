@@ -51,6 +51,11 @@ int rn_recv_batch(intptr_t fd, unsigned char *buf, size_t slot, int max,
 int rn_recv_wait(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t *lens,
                  uint32_t *ip_be, uint16_t *port_be, int spin_us, int timeout_ms);
 
+/* rn_recv_wait with the wait in microseconds (rounded up to milliseconds where the
+ * platform only waits that finely). */
+int rn_recv_wait_us(intptr_t fd, unsigned char *buf, size_t slot, int max, int32_t *lens,
+                    uint32_t *ip_be, uint16_t *port_be, int spin_us, long timeout_us);
+
 /* Benchmark ceiling: receive and send every datagram to the n destinations, for up to
  * `limit` received datagrams or until `idle_ms` pass without one. Returns the number of
  * datagrams received; *sent gets the number sent. */

@@ -55,13 +55,69 @@ static int rp_sender(const rn_relay_group *g, const unsigned char *d, uint32_t i
     return -1;
 }
 
-/* The tap's copy of d: into the outbox (counted as a forward), and the bell rung once. */
+void rn_relay_tap_flush(rn_relay_group *g)
+{
+    if (g->publish == NULL || g->out_count == 0)
+        return;
+    g->publish(g->publish_ctx, g->outbox, g->out_used, g->out_count);
+    g->out_used = g->out_head;
+    g->out_count = 0;
+    g->flushed_at = rn_relay_now();
+}
+
+/* End of a receive batch (lock held): publish the copies now, or leave them for the window;
+ * returns when they are due (0: nothing waits). */
+static double rp_tap_due(rn_relay_group *g, double now)
+{
+    double due;
+    if (g->publish == NULL || g->out_count == 0)
+        return 0;
+    due = g->flushed_at + g->flush_window;
+    if (now >= due) {
+        rn_relay_tap_flush(g);
+        return 0;
+    }
+    return due;
+}
+
+/* Direct outbox: d after the copies waiting (published first when it would not fit);
+ * 0 when it does not fit even then (counted). */
+static int rp_to_direct(rn_relay_group *g, const unsigned char *d, int32_t len)
+{
+    if (g->out_used + 2 + (size_t)len > g->out_cap)
+        rn_relay_tap_flush(g);
+    if (g->out_used + 2 + (size_t)len > g->out_cap) {
+        g->out_dropped++;
+        return 0;
+    }
+    g->outbox[g->out_used] = (unsigned char)(len >> 8);
+    g->outbox[g->out_used + 1] = (unsigned char)(len & 0xFF);
+    memcpy(g->outbox + g->out_used + 2, d, (size_t)len);
+    g->out_used += 2 + (size_t)len;
+    g->out_count++;
+    return 1;
+}
+
+int rn_relay_tap_put(rn_relay_group *g, const unsigned char *d, int32_t len)
+{
+    return g->outbox != NULL && g->publish != NULL ? rp_to_direct(g, d, len) : 0;
+}
+
+/* The tap's copy of d: into the outbox (counted as a forward), and the bell rung once; or
+ * into the direct outbox. */
 static void rp_to_tap(intptr_t fd, rn_relay_group *g, const unsigned char *d, int32_t len)
 {
     unsigned char bell = 0;
     int32_t tap = g->tap;
     if (g->outbox == NULL)
         return;
+    if (g->publish != NULL) {
+        if (rp_to_direct(g, d, len)) {
+            g->datagrams_out++;
+            g->bytes_out += len;
+        }
+        return;
+    }
     if (g->out_used + 2 + (size_t)len > g->out_cap && g->out_head > 0) { /* room at the front */
         memmove(g->outbox, g->outbox + g->out_head, g->out_used - g->out_head);
         g->out_used -= g->out_head;
@@ -260,18 +316,24 @@ int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned
                    double *now)
 {
     double deadline = rn_relay_now() + timeout_ms / 1000.0;
+    double due = 0; /* when copies for the other nodes are to be published (0: none wait) */
     for (;;) {
-        double left = deadline - rn_relay_now();
+        double t = rn_relay_now(), until = due > 0 ? due : deadline;
         int r, i;
-        if (left <= 0)
+        if (due <= 0 && t >= deadline)
             return RN_RELAY_IDLE;
-        r = rn_recv_wait(fd, buf, slot, max, lens, ip_be, port_be, spin_us,
-                         (int)(left * 1000.0) + 1);
-        if (r == -EINTR || r == 0)
+        r = rn_recv_wait_us(fd, buf, slot, max, lens, ip_be, port_be, spin_us,
+                            until > t ? (long)((until - t) * 1e6) + 1 : 0);
+        if (r == -EINTR)
             continue;
         if (r < 0)
             return r;
         rn_relay_lock_acquire(lock);
+        if (r == 0) { /* the window passed, or the timeout */
+            due = rp_tap_due(g, rn_relay_now());
+            rn_relay_lock_release(lock);
+            continue;
+        }
         *count = r;
         *now = rn_relay_now();
         if (g->members == 0 || (split_min > 0 && (long)r * g->members >= split_min)) {
@@ -284,6 +346,7 @@ int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned
             *next = i;
             return RN_RELAY_PYTHON;
         }
+        due = rp_tap_due(g, *now); /* one NATS message per receive batch, or per window */
         rn_relay_lock_release(lock);
     }
 }

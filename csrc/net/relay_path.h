@@ -58,6 +58,18 @@ typedef struct rn_relay_group {
     size_t out_cap, out_used; /* entries are out_head..out_used-1 */
     int64_t out_dropped;
     size_t out_head;
+    /* direct outbox (csrc/net/nats_link.c): when publish is set there is no bell; the
+     * outbox's first out_head bytes hold a batch's magic, the copies follow, and the batch
+     * (out_count copies) is handed to publish(publish_ctx, ...) by rn_relay_tap_flush at the
+     * end of each receive batch, or first when the next copy would not fit */
+    void (*publish)(void *ctx, const unsigned char *batch, size_t len, int32_t count);
+    void *publish_ctx;
+    int32_t out_count;
+    /* rn_relay_serve publishes a receive batch's copies at once unless the last batch went
+     * less than flush_window seconds ago: then they wait, with the next ones, until that
+     * much time has passed (fewer, bigger NATS messages under load; at most flush_window
+     * of added delay). flushed_at: when rn_relay_tap_flush last published. */
+    double flush_window, flushed_at;
 } rn_relay_group;
 
 /* The group's lock: the data-port thread holds it while the fast path touches the group's
@@ -100,5 +112,13 @@ int rn_relay_transfers(intptr_t fd, rn_relay_group *g, const unsigned char *buf,
  * outbox is empty. */
 long rn_relay_outbox_take(rn_relay_group *g, rn_relay_lock *lock, unsigned char *dst,
                           size_t cap, int32_t *count);
+
+/* Direct outbox: hand the copies packed since the last flush to g->publish (nothing when
+ * there are none); the caller holds the lock. */
+void rn_relay_tap_flush(rn_relay_group *g);
+
+/* The tap's copy of a datagram the relay logic forwards (the caller holds the lock and
+ * counts it): 1, or 0 when it was not taken (no direct outbox, or no room: counted). */
+int rn_relay_tap_put(rn_relay_group *g, const unsigned char *d, int32_t len);
 
 #endif

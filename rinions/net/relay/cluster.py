@@ -13,6 +13,13 @@ in :mod:`rinions.net.relay.cluster_rules`; this is the I/O, on the relay's event
   bucket; LOGOUT and expiry delete the claim. Heartbeats tell which nodes are alive: a dead
   node's claims may be taken over :data:`~rinions.net.relay.cluster_rules.DEAD_AFTER`
   seconds after its last heartbeat.
+* **Data in C** (``engine="c"``, :mod:`.cluster_link_native`): with the C engine and the NATS
+  C client, a group's copies are published by its data-port thread and other nodes' batches
+  sent to its members by the client's delivery thread; nothing of it runs here but the
+  batches the relay logic must decide (rate limits, members not yet proven, authenticated
+  groups), which C hands to the tap as one datagram each. nats-py keeps the claims and the
+  heartbeats. While NATS is away the C client drops (and counts) the copies, reconnects by
+  itself and subscribes again.
 * **NATS lost**: local members keep being served (nothing local waits for NATS); datagrams
   for other nodes are dropped and counted, a REGIST is decided locally, and when NATS is
   back the node re-creates the bucket if it is gone and claims its members again (a UUID
@@ -31,7 +38,7 @@ import time
 from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
-from rinions.errors import RelayError
+from rinions.errors import NativeUnavailable, RelayError
 from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
 from rinions.net.relay import cluster_rules as rules
 from rinions.net.relay.cluster_link import (
@@ -45,6 +52,7 @@ from rinions.net.relay.cluster_link import (
     redacted,
     salt_of,
 )
+from rinions.net.relay.cluster_link_native import NativeLink, data_engine
 from rinions.net.relay.cluster_rules import Claim, Decision
 
 if TYPE_CHECKING:
@@ -59,7 +67,7 @@ _TAP_BUFFER = 8 * 1024 * 1024
 _COUNTERS = (
     "datagrams_out", "messages_out", "bytes_out", "datagrams_in", "messages_in", "bytes_in",
     "bad_batches", "dropped_offline", "claims", "refused", "taken_over", "unconfirmed",
-    "conflicts", "reconnects", "swept",
+    "conflicts", "reconnects", "swept", "handed_over",
 )  # fmt: skip
 
 
@@ -68,9 +76,15 @@ class Cluster:
     Create it with :meth:`connect` on the relay's event loop."""
 
     def __init__(
-        self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float
+        self, nc: Any, kv: Any, salt: bytes, node: str, dead_after: float, link: Any = None,
+        batch_window: float = 0.0,
     ) -> None:
         self.nc = nc
+        #: the NATS C client's connection carrying the data (None: nats-py does)
+        self.link = link
+        #: s a group's copies may wait for more before they are published (C link only)
+        self.batch_window = batch_window
+        self._routes: dict[int, Any] = {}  #: by data port: NativeRoute
         self.kv = kv
         self.node = node
         self.instance = secrets.token_hex(8)
@@ -102,10 +116,13 @@ class Cluster:
 
     @classmethod
     async def connect(
-        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER
+        cls, url: str, node: str | None = None, *, dead_after: float = rules.DEAD_AFTER,
+        engine: str = "python", batch_window: float = 0.0,
     ) -> Cluster:
         """Connect to NATS at ``url`` (RelayError, one line, when it cannot be reached or
-        lacks JetStream), fetch the cluster salt and start serving."""
+        lacks JetStream), fetch the cluster salt and start serving; ``engine`` "c" (from
+        :func:`data_engine`) carries the datagrams by the NATS C client, which then lets a
+        group's copies wait up to ``batch_window`` s for more (fewer, bigger messages)."""
         nats = nats_client()
         node = node or default_node_name()
         holder: list[Cluster] = []
@@ -148,7 +165,17 @@ class Cluster:
             await nc.close()
             raise RelayError(f"--cluster {shown}: no JetStream key-value store ({exc}): start "
                              "nats-server with -js") from None
-        cluster = cls(nc, kv, salt, node, dead_after)
+        link = None
+        if engine == "c":
+            name = f"rinions relay {node} data"
+            try:
+                link = await asyncio.get_running_loop().run_in_executor(None, NativeLink, url,
+                                                                        name)  # fmt: skip
+            except (OSError, NativeUnavailable) as exc:
+                await nc.close()
+                raise RelayError(f"--cluster {shown}: the NATS C client cannot connect ({exc}):"
+                                 " give --cluster-engine python to use nats-py") from None
+        cluster = cls(nc, kv, salt, node, dead_after, link, batch_window)
         holder.append(cluster)
         await nc.subscribe(rules.HEARTBEAT_SUBJECT, cb=cluster._on_heartbeat)
         log.info("cluster: node %s (%s) joined through %s", node, cluster.instance, shown)
@@ -161,13 +188,27 @@ class Cluster:
 
     def opened(self, group: Group) -> None:
         group.pin(_LOOPBACK, self.tap_port, TAP_LABEL)
-        group.transport.tap_outbox()  # C engine: copies in memory, a 1-byte bell to the tap
         subject = rules.group_subject(group.ident)
         self._groups[group.port] = group
         self._by_subject[subject] = group
+        transport = group.transport
+        magic, limit = rules.BATCH_MAGIC, rules.MAX_BATCH_BYTES
+        if self.link is not None and transport.tap_direct(magic, limit, self.batch_window):
+            try:  # both directions in C
+                self._routes[group.port] = self.link.route(transport, subject, rules.BATCH_MAGIC,
+                                                           self.tap_port)  # fmt: skip
+                return
+            except OSError as exc:  # the group still serves its members here
+                log.warning("cluster: group %s not linked: %s", subject, exc)
+                return
+        transport.tap_outbox()  # C engine: copies in memory, a 1-byte bell to the tap
         self._spawn(self._subscribe(subject))
 
     def closed(self, group: Group) -> None:
+        route = self._routes.pop(group.port, None) if self._groups.get(group.port) is group \
+            else None  # fmt: skip
+        if route is not None:
+            route.close(self.counts)
         if self._groups.get(group.port) is group:
             del self._groups[group.port]
         subject = rules.group_subject(group.ident)
@@ -194,6 +235,9 @@ class Cluster:
         self._tap.close()
         for task in list(self._tasks):
             task.cancel()
+        routes, self._routes = self._routes, {}
+        for route in routes.values():
+            route.close(self.counts)
         task = self.loop.create_task(self._close_nats())
         task.add_done_callback(lambda _: self._closed.set())
 
@@ -207,17 +251,26 @@ class Cluster:
                 await asyncio.wait_for(asyncio.gather(*deletes), rules.CLAIM_TIMEOUT)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self.nc.close(), 2.0)
+        if self.link is not None:
+            await self.loop.run_in_executor(None, self.link.close)
 
     async def wait_closed(self) -> None:
         await self._closed.wait()
 
     def snapshot(self) -> dict[str, object]:
         now = time.monotonic()
+        self._take_routes()
         return {
             "node": self.node, "instance": self.instance, "connected": self.nc.is_connected,
             "nodes": self.liveness.nodes(now), "claims": len(self._claims),
-            "groups": len(self._groups), **self.counts,
+            "groups": len(self._groups), "data": "c" if self.link is not None else "python",
+            **self.counts,
         }  # fmt: skip
+
+    def _take_routes(self) -> None:
+        """The C routes' counts into :attr:`counts`."""
+        for route in list(self._routes.values()):
+            route.take(self.counts)
 
     def _spawn(self, coro: Coroutine[Any, Any, Any]) -> None:
         task = self.loop.create_task(coro)
@@ -244,6 +297,9 @@ class Cluster:
             return
         rung = set()
         for port, data in arrived:
+            if port in self._routes:  # a batch C handed to the relay logic
+                self._deliver(self._groups.get(port), data)
+                continue
             if len(data) == 1:
                 rung.add(port)
                 continue
@@ -317,13 +373,18 @@ class Cluster:
         counts = self.counts
         counts["messages_in"] += 1
         counts["bytes_in"] += len(msg.data)
-        now = time.monotonic()
+        self._deliver(group, msg.data)
+
+    def _deliver(self, group: Group | None, payload: bytes) -> None:
+        """A batch from another node to this node's members, by the relay logic."""
+        if group is None:
+            return
         try:
             with group.transport.hold():
-                counts["datagrams_in"] += group.deliver_batch(msg.data, now)
+                self.counts["datagrams_in"] += group.deliver_batch(payload, time.monotonic())
         except ValueError as exc:
-            counts["bad_batches"] += 1
-            log.debug("cluster: dropped a batch on %s: %s", msg.subject, exc)
+            self.counts["bad_batches"] += 1
+            log.debug("cluster: dropped a batch for %s: %s", group.ident, exc)
 
     # -- liveness ---------------------------------------------------------------------
 
@@ -475,4 +536,4 @@ class Cluster:
                 self._claims[key] = (mine, revision)
 
 
-__all__ = ["TAP_LABEL", "Cluster", "check_url", "default_node_name", "python_drain"]
+__all__ = ["TAP_LABEL", "Cluster", "check_url", "data_engine", "default_node_name", "python_drain"]

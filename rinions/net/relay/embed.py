@@ -9,6 +9,7 @@ import threading
 from dataclasses import replace
 from typing import Any
 
+from rinions import _native
 from rinions.errors import RinionsError
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.server import DEFAULT_SPIN_US, RelayServer, legacy_engine
@@ -42,6 +43,8 @@ async def serve(
     split_min: int | None = None,
     cluster: str | None = None,
     node_name: str | None = None,
+    cluster_engine: str = "auto",
+    cluster_batch_us: int = 0,
 ) -> RelayServer:
     """Start a relay on the running loop; ``host``/``login_port`` override ``config``.
 
@@ -53,13 +56,19 @@ async def serve(
     threads (0: never; default ``SPLIT_MIN_SENDS``).
     ``cluster``: a NATS URL; this relay is then one node of those joined there
     (:mod:`rinions.net.relay.cluster`), named ``node_name`` (default host name and pid).
+    ``cluster_engine``: what carries the datagrams between nodes: ``"c"`` (the NATS C
+    client, with the C engine), ``"python"`` (nats-py), ``"auto"`` (C when both are there).
+    ``cluster_batch_us``: with the C client, how long a group's copies for the other nodes
+    may wait for more (0: each receive batch goes at once).
     """
     cfg = replace(config or RelayConfig(), bind=host, login_port=login_port)
     engine, peers = legacy_engine(engine, native), None
     if cluster:
-        from rinions.net.relay.cluster import Cluster
+        from rinions.net.relay.cluster import Cluster, data_engine
 
-        peers = await Cluster.connect(cluster, node_name)
+        link = data_engine(cluster_engine, _native.choose_engine(engine, "relay"))
+        peers = await Cluster.connect(cluster, node_name, engine=link,
+                                      batch_window=cluster_batch_us / 1e6)  # fmt: skip
     try:
         server = RelayServer(cfg, engine=engine, spin_us=spin_us, split_min=split_min,
                              cluster=peers)  # fmt: skip
@@ -95,13 +104,16 @@ class RelayThread:
         split_min: int | None = None,
         cluster: str | None = None,
         node_name: str | None = None,
+        cluster_engine: str = "auto",
+        cluster_batch_us: int = 0,
     ) -> None:
         self.host = host
         self.requested_port = login_port
         self.config = config
         self.engine = legacy_engine(engine, native)
         self._options = {"spin_us": spin_us, "split_min": split_min, "cluster": cluster,
-                         "node_name": node_name}  # fmt: skip
+                         "node_name": node_name, "cluster_engine": cluster_engine,
+                         "cluster_batch_us": cluster_batch_us}  # fmt: skip
         self.server: RelayServer | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None

@@ -60,6 +60,10 @@ class DataPort(Transport, Protocol):
     def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
         """The collected copies as (``prefix`` + packed entries, count), each <= ``limit``."""
 
+    def tap_direct(self, magic: bytes, capacity: int, window: float = 0.0) -> bool:
+        """Hand the pinned member's copies, packed after ``magic``, to a publisher in C
+        (True), or not (False: the Python engine)."""
+
     def join(self, timeout: float = 2.0) -> None:
         """Wait until the port has let go of its socket (after :meth:`close`)."""
 
@@ -173,6 +177,9 @@ class PythonDataPort(asyncio.DatagramProtocol):
 
     def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
         return []
+
+    def tap_direct(self, magic: bytes, capacity: int, window: float = 0.0) -> bool:
+        return False
 
     def sendto(self, data: bytes, ip: int, port: int) -> None:
         self._send(data, (int_to_ip(ip), port))

@@ -97,6 +97,8 @@ class NativeDataPort:
         )  # fmt: skip
         g.tap, g.bell = -1, 0
         self._outbox: Any = None  # the tap's copies, when tap_outbox is on
+        self._direct = False  # tap_direct: the outbox is published by C
+        self._others: tuple[int, np.ndarray] = (-1, np.zeros(0, np.int32))
         self._taken: Any = None
         self._g_key: Any = None
         out = ffi.new("rn_relay_lock **")
@@ -128,10 +130,29 @@ class NativeDataPort:
         g.outbox, g.out_cap, g.out_used, g.out_head, g.bell = self._outbox, capacity, 0, 0, 1
         return True
 
+    def tap_direct(self, magic: bytes, capacity: int, window: float = 0.0) -> bool:
+        """The pinned member's copies packed after ``magic`` in an outbox of ``capacity``
+        bytes and handed to a publisher in C (:mod:`.cluster_link_native`), one batch per
+        receive batch, or per ``window`` seconds when they come quicker: no bell, no Python.
+        Call before :meth:`attach`."""
+        ffi = self._ffi
+        self._outbox = ffi.new("unsigned char[]", capacity)
+        ffi.memmove(self._outbox, magic, len(magic))
+        g = self._g
+        g.outbox, g.out_cap, g.bell = self._outbox, capacity, 0
+        g.out_used = g.out_head = len(magic)
+        g.flush_window, g.flushed_at = window, 0.0
+        self._direct = True
+        return True
+
+    def cluster_handles(self) -> tuple[Any, Any, int]:
+        """(the C group, its lock, the data socket) for the NATS link's route."""
+        return self._g, self._clock, self.fd
+
     def take_tapped(self, limit: int, prefix: bytes = b"") -> list[tuple[bytes, int]]:
         """What the outbox holds, as (``prefix`` + whole entries, entries) of at most
         ``limit`` bytes each, in order; the bell rings again after it is empty."""
-        if self._outbox is None:
+        if self._outbox is None or self._direct:  # (a direct outbox is published by C)
             return []
         ffi, lib = self._ffi, self._lib
         if self._taken is None or len(self._taken[0]) != limit:
@@ -159,6 +180,8 @@ class NativeDataPort:
         finally:
             try:
                 self._push()
+                if self._direct:  # what the relay logic forwarded meanwhile
+                    self._lib.rn_relay_tap_flush(self._g)
             finally:
                 self._lib.rn_relay_lock_release(self._clock)
 
@@ -192,8 +215,14 @@ class NativeDataPort:
         if count == 0:
             return 0
         ffi = self._ffi
-        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
         tables = self._tables_for(dests)
+        tapped = 0
+        if self._direct and tables.tap >= 0:  # the tap's copy goes into the direct outbox
+            idx, tapped = self._without_tap(idx, tables, data)
+            count = len(idx)
+            if count == 0:
+                return tapped
+        picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
         if self._collect:  # sent with the rest of the batch (counted as sent; see _flush)
             self._collect_for(tables)
             j = self._items
@@ -208,7 +237,24 @@ class NativeDataPort:
         )
         if sent < count and self.group is not None:
             self.group.stats.drops["send_failed"] += count - max(sent, 0)
-        return max(sent, 0)
+        return max(sent, 0) + tapped
+
+    def _without_tap(self, idx: np.ndarray | None, tables: Tables,
+                     data: bytes | memoryview) -> tuple[np.ndarray, int]:  # fmt: skip
+        """``idx`` (None: all) without the tap, whose copy went into the direct outbox:
+        (the others, 1 when the copy was taken)."""
+        tap = tables.tap
+        if idx is None:
+            if self._others[0] != tables.version:
+                keep = np.arange(tables.count, dtype=np.int32)
+                self._others = (tables.version, keep[keep != tap])
+            others = self._others[1]
+        elif (idx == tap).any():
+            others = idx[idx != tap]
+        else:
+            return idx, 0
+        cdata = self._ffi.from_buffer(data)
+        return others, int(self._lib.rn_relay_tap_put(self._g, cdata, len(data)))
 
     def fanout_many(
         self, datagrams: Sequence[bytes | memoryview], dests: Destinations, idx: np.ndarray | None
@@ -344,6 +390,8 @@ class NativeDataPort:
                     self._flush()
                 except Exception:
                     count_internal_error(group.stats)
+            if self._direct:  # this receive batch's copies for the other nodes
+                self._lib.rn_relay_tap_flush(self._g)
             self._pull()  # the counters into the group's Stats
 
     def _fast_path(self, start: int, n: int, now: float) -> int:
@@ -370,7 +418,7 @@ class NativeDataPort:
         group, g, tables = self.group, self._g, self._tables
         if group is None:
             return
-        if g.datagrams_in or g.send_failed:
+        if g.datagrams_in or g.datagrams_out or g.send_failed:  # (deliveries from NATS too)
             stats = group.stats
             stats.datagrams_in += g.datagrams_in
             stats.bytes_in += g.bytes_in
