@@ -3,8 +3,10 @@
 On this 2-core machine one Python ``sendto`` per datagram costs about 10 us and one
 ``recv`` about 5 us: at 100k datagrams/s the harness alone would take 1.5 cores from the
 relays it measures. Here the feeder wakes every ``TICK`` seconds and sends every datagram
-then due in one ``sendmmsg`` (the C core's ``rn_fanout_batch``), each stamped as it leaves,
-and the receivers read with ``recvmmsg`` (``rn_recv_wait``): 3-5 us per datagram in all.
+then due at once, stamped as it leaves: on Linux as UDP segmentation offload (one
+``sendmsg`` with ``UDP_SEGMENT`` for up to 64 datagrams of one size, which the kernel cuts
+into the same datagrams before the relay's socket gets them), else in one ``sendmmsg`` (the
+C core's ``rn_fanout_batch``); the receivers read with ``recvmmsg`` (``rn_recv_wait``).
 Arrivals at the relay come in bursts of at most ``TICK`` of traffic, as from many clients
 whose frames fall into the same instant.
 """
@@ -21,6 +23,26 @@ from rinions import _native
 
 TICK = 100e-6  #: s between the feeder's wake-ups
 _CAP = 256  #: datagrams per sendmmsg call
+_SEGMENTS = 64  #: datagrams per UDP_SEGMENT send (the kernel's limit)
+_UDP_SEGMENT = 103  #: linux/udp.h
+
+
+def _segmenter(sock: socket.socket, dest: tuple[str, int]):
+    """A function sending datagrams of one size in one UDP_SEGMENT send, or None where the
+    kernel has none (then sendmmsg is used)."""
+    if not hasattr(socket, "SOL_UDP"):
+        return None
+    import struct
+
+    def send(datagrams: list[bytes]) -> None:
+        size = struct.pack("H", len(datagrams[0]))
+        sock.sendmsg([b"".join(datagrams)], [(socket.SOL_UDP, _UDP_SEGMENT, size)], 0, dest)
+
+    try:
+        send([b"\0"] * 2)  # probe (the relay drops it: shorter than a header)
+    except OSError:
+        return None
+    return send
 
 
 def _ipv4(host: str) -> int:
@@ -28,9 +50,10 @@ def _ipv4(host: str) -> int:
 
 
 def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: float,
-         count: int, stamps: np.ndarray | None = None) -> float:  # fmt: skip
-    """Send ``count`` of ``pkts`` (cycling) paced at ``rate``/s; the achieved rate. When
-    ``stamps`` is given, stamps[i] gets datagram i's send time (perf_counter_ns)."""
+         count: int, stamps: np.ndarray | None = None, tick: float = TICK) -> float:  # fmt: skip
+    """Send ``count`` of ``pkts`` (cycling) paced at ``rate``/s, waking every ``tick`` s;
+    the achieved rate. When ``stamps`` is given, stamps[i] gets datagram i's send time
+    (perf_counter_ns)."""
     ffi, lib = _native.require("fanout")
     keep = [ffi.from_buffer(p) for p in pkts]
     data, lens = ffi.new("void *[]", _CAP), ffi.new("size_t[]", _CAP)
@@ -42,12 +65,25 @@ def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: fl
         idx[j], counts[j] = ffi.NULL, 1
     fd, n_pkts, interval = sock.fileno(), len(pkts), 1.0 / rate
     clock, now_ns = time.perf_counter, time.perf_counter_ns
+    segmented = _segmenter(sock, dest)
     t0, i = clock(), 0
     while i < count:
         due = min(count, int((clock() - t0) / interval) + 1)
         if due <= i:
-            time.sleep(TICK)
+            time.sleep(tick)
             continue
+        while segmented is not None and i < due:
+            chunk = [pkts[(i + j) % n_pkts] for j in range(min(_SEGMENTS, due - i))]
+            chunk = chunk[: next((j for j, p in enumerate(chunk) if len(p) != len(chunk[0])),
+                                 len(chunk))]  # fmt: skip
+            if stamps is not None:
+                stamps[i : i + len(chunk)] = now_ns()
+            try:
+                segmented(chunk)
+            except BlockingIOError:  # the send buffer is full: wait for room
+                time.sleep(TICK)
+                continue
+            i += len(chunk)
         while i < due:
             k = min(_CAP, due - i)
             for j in range(k):
@@ -89,15 +125,16 @@ def _receive(sock: socket.socket, count: int, conn, timed: bool) -> None:  # pra
 
 
 def carried(receiver: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: float,
-            count: int) -> tuple[float, int, float]:  # fmt: skip
+            count: int, tick: float = 2.5 * TICK) -> tuple[float, int, float]:  # fmt: skip
     """Feed ``count`` datagrams at ``rate``: (achieved rate, received, lag in s from the
-    feed's end to the last arrival: a rate the relays keep up with leaves no backlog)."""
+    feed's end to the last arrival: a rate the relays keep up with leaves no backlog). The
+    feeder wakes less often than for delays (``tick``): it costs the relays less CPU."""
     parent, child = mp.Pipe()
     proc = mp.Process(target=_receive, args=(receiver, count, child, False))
     proc.start()
     time.sleep(0.3)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        achieved = feed(tx, dest, pkts, rate, count)
+        achieved = feed(tx, dest, pkts, rate, count, tick=tick)
         ended = time.perf_counter_ns()
     got, last = parent.recv()
     proc.join(5)

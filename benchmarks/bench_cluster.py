@@ -10,9 +10,11 @@ rinions.relay``) and a real ``nats-server -js``:
 Printed: member datagrams per second carried from A to B at the highest rate the receiver
 got (nearly) all of with no backlog left (the last datagram in within ``MAX_LAG`` of the
 feed's end: deep buffers would otherwise pass off a queue growing for seconds as carried),
-504-byte TRANSFERs, a 21-member group's frame size; how many shared one NATS message; the
-delay p50/p99 (feeder send -> receiver) at half that rate and at a light 5000/s for both
-set-ups and the difference (the added delay); and the bytes crossing NATS per member
+504-byte TRANSFERs, a 21-member group's frame size, and the same for one relay alone; how
+many shared one NATS message; the delay p50/p99 (feeder send -> receiver) at half the
+pair's rate, at half one relay's and at a light 5000/s for both set-ups and the difference
+(the added delay); the CPU per datagram of the nodes, NATS and the load generator; and the
+bytes crossing NATS per member
 datagram, counted by the NATS server itself (``/varz``): into it once, out of it once per
 remote *node*, with three members at node B (not once per remote member).
 
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import socket
 import subprocess
@@ -158,6 +161,48 @@ def drain(sock: socket.socket) -> None:
     sock.settimeout(0.5)
 
 
+def load_cpu() -> float:
+    """CPU seconds of this process (the feeder) and its ended children (the receivers)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+Step = tuple[float, float, np.ndarray, float]  #: rate asked, achieved, CPU of pids, of the load
+
+
+def ramp(name: str, rx: socket.socket, tx: socket.socket, dest, pkts, pids: list[int],
+         rates, seconds: float, nats: Nats) -> list[Step]:  # fmt: skip
+    """Offer each rate in turn until the receiver no longer gets (nearly) all of it, or gets
+    it late. The steps kept up with: (rate asked, rate achieved, CPU per datagram of each of
+    ``pids``, of the load). Each step is tried twice: a step can meet a burst of other work."""
+    kept = []
+    for rate in rates:
+        count = int(rate * seconds)
+        for _ in range(2):
+            before, cpu0, load0 = nats.varz(), cpu_of(pids), load_cpu()
+            achieved, got, lag = carried(rx, dest, pkts, rate, count)
+            after, cpu1, load1 = nats.varz(), cpu_of(pids), load_cpu()
+            kept_up = got / count >= LOSSLESS and lag <= MAX_LAG
+            if kept_up:
+                break
+            drain(rx)
+        drain(tx)  # (a relay echoes a member's datagrams to it)
+        line = (f"  {name:5s} {achieved:9.0f}/s offered: {got / count:6.1%} received, last "
+                f"{lag * 1e3:6.1f} ms after the feed")  # fmt: skip
+        if name == "pair":
+            ins = after["in_bytes"] - before["in_bytes"]
+            outs = after["out_bytes"] - before["out_bytes"]
+            msgs = after["in_msgs"] - before["in_msgs"]
+            line += (f", NATS in {ins / count:5.0f} B, out {outs / count:5.0f} B per datagram, "
+                     f"{count / max(msgs, 1):5.1f} datagrams per NATS message")  # fmt: skip
+        print(line, flush=True)
+        if not kept_up:
+            break
+        kept.append((rate, achieved, (cpu1 - cpu0) / count, (load1 - load0) / count))
+    return kept
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter steps")
@@ -188,44 +233,31 @@ def main() -> int:
         pkts_alone = packets(key_alone, f"{1:036d}".encode(), nat_alone)
         pkts_pair = packets(key_pair, f"{1:036d}".encode(), nat_pair)
 
-        best = 0.0
-        rows = []
-        for rate in (10e3, 25e3, 50e3, 75e3, 100e3, 115e3, 130e3, 150e3, 175e3, 200e3):
-            count = int(rate * seconds)
-            pair_pids = [node_a.proc.pid, node_b.proc.pid, nats.proc.pid]
-            for _ in range(2):  # once more on loss: a step can meet a burst of other work
-                before, cpu0 = nats.varz(), cpu_of(pair_pids)
-                achieved, got, lag = carried(rx_pair[0], data_pair, pkts_pair, rate, count)
-                after, cpu1 = nats.varz(), cpu_of(pair_pids)
-                kept_up = got / count >= LOSSLESS and lag <= MAX_LAG
-                if kept_up:
-                    break
-                drain(rx_pair[0])
-            drain(tx_pair)
-            ins = after["in_bytes"] - before["in_bytes"]
-            outs = after["out_bytes"] - before["out_bytes"]
-            msgs = after["in_msgs"] - before["in_msgs"]
-            rows.append((achieved, got / count, ins / count, outs / count, count / max(msgs, 1)))
-            print(f"  pair  {achieved:9.0f}/s offered: {got / count:6.1%} carried to node b, "
-                  f"last {lag * 1e3:6.1f} ms after the feed, "
-                  f"NATS in {ins / count:5.0f} B, out {outs / count:5.0f} B per datagram, "
-                  f"{count / max(msgs, 1):5.1f} datagrams per NATS message",
-                  flush=True)  # fmt: skip
-            if not kept_up:
-                break
-            best, cpu_parts = achieved, (cpu1 - cpu0) / count
-            cpu_pair = float(cpu_parts.sum())
-            cpu0 = cpu_seconds(alone.proc.pid)  # the same step through one relay
-            carried(rx_alone, data_alone, pkts_alone, rate, count)
-            cpu_alone = (cpu_seconds(alone.proc.pid) - cpu0) / count
-        if best == 0.0:
+        rates = (10e3, 25e3, 50e3, 75e3, 100e3, 115e3, 130e3, 150e3, 175e3, 200e3)
+        pair_pids = [node_a.proc.pid, node_b.proc.pid, nats.proc.pid]
+        pair = ramp("pair", rx_pair[0], tx_pair, data_pair, pkts_pair, pair_pids, rates, seconds,
+                    nats)  # fmt: skip
+        if not pair:
             raise SystemExit("node b got too little even at the lowest rate")
+        lone = ramp("alone", rx_alone, tx_alone, data_alone, pkts_alone, [alone.proc.pid], rates,
+                    seconds, nats)  # fmt: skip
+        asked, best, cpu_parts, load_cpu_pair = pair[-1]
+        cpu_pair = float(cpu_parts.sum())
+        best_alone = lone[-1][1] if lone else 0.0
+        # CPU per datagram of one relay at the pair's best rate, or at its own when lower
+        same = [row for row in lone if row[0] == asked] or lone[-1:]
+        cpu_alone_at = same[0][1] if same else float("nan")
+        cpu_alone = float(same[0][2].sum()) if same else float("nan")
         half = best / 2
         drain(rx_alone)
         drain(rx_pair[0])
         delays = {}  # rate -> (alone p50/p99, pair p50/p99, added p99)
         turns = [(data_alone, pkts_alone), (data_pair, pkts_pair)]
-        for rate in (half, LIGHT):
+        # half the pair's rate (the issue's), half one relay's (both well within what they
+        # carry), and a light load
+        rows = {half: f"half the pair's {best:.0f}/s", best_alone / 2: f"half one relay's "
+                f"{best_alone:.0f}/s", LIGHT: "8 full groups"}  # fmt: skip
+        for rate in rows:
             runs = []  # each alternating 0.2 s turns, the median of the runs
             for _ in range(REPEATS):
                 runs.append(measure_interleaved(rx_pair[0], turns, rate, DELAY_COUNT))
@@ -233,7 +265,6 @@ def main() -> int:
             delays[rate] = (tuple(np.median([r[0] for r in runs], axis=0)),
                             tuple(np.median([r[1] for r in runs], axis=0)),
                             float(np.median([p[1] - a[1] for a, p in runs])))  # fmt: skip
-        d_alone, d_pair, added = delays[half]
         # bytes through NATS with three members at node b: still one copy per remote node
         rx_pair += [member(node_b, f"{i:036d}")[0] for i in (3, 4)]
         time.sleep(0.3)
@@ -250,22 +281,23 @@ def main() -> int:
         print(f"engine {args.engine}, data between nodes by {stats_a.get('data', 'python')} "
               "(c: the NATS C client), 504-byte TRANSFERs, loopback, 2 cores shared by every "
               f"process of the run, nats-server with GOMAXPROCS={procs}")  # fmt: skip
-        print(f"carried node a -> node b:   {best:9.0f} datagrams/s  (target >= 100000)")
-        print(f"delay at {half:.0f}/s        alone p50 {d_alone[0]:7.1f} us  p99 "
-              f"{d_alone[1]:7.1f} us")  # fmt: skip
-        print(f"                            pair  p50 {d_pair[0]:7.1f} us  p99 {d_pair[1]:7.1f} us")
-        print(f"added p99:                  {added:9.1f} us  (target < 1000; median of "
-              f"{REPEATS} runs of alternating 0.2 s turns)")  # fmt: skip
-        l_alone, l_pair, l_added = delays[LIGHT]
-        print(f"delay at {LIGHT:.0f}/s (8 full groups) alone p50 {l_alone[0]:7.1f} us  p99 "
-              f"{l_alone[1]:7.1f} us; pair p50 {l_pair[0]:7.1f} us  p99 {l_pair[1]:7.1f} us; "
-              f"added p99 {l_added:7.1f} us")  # fmt: skip
-        print(f"CPU per datagram at {best:.0f}/s: alone {cpu_alone * 1e6:5.1f} us (the relay), "
-              f"pair {cpu_pair * 1e6:5.1f} us (both nodes and nats-server): "
-              f"{(cpu_pair - cpu_alone) * 1e6:.1f} us more, i.e. about "
-              f"{2 / max(cpu_pair, 1e-9):.0f} datagrams/s on 2 idle cores")  # fmt: skip
+        print(f"carried node a -> node b:   {best:9.0f} datagrams/s  (target >= 100000); one "
+              f"relay alone: {best_alone:.0f}/s")  # fmt: skip
+        print(f"delay (us, feeder send -> receiver; added = pair p99 - alone p99, median of "
+              f"{REPEATS} runs of alternating 0.2 s turns; target < 1000 at half the pair's "
+              "rate):")  # fmt: skip
+        for rate, label in rows.items():
+            (a50, a99), (p50, p99), added = delays[rate]
+            print(f"  {rate:7.0f}/s ({label}): alone p50 {a50:7.1f} p99 {a99:7.1f}; pair p50 "
+                  f"{p50:7.1f} p99 {p99:7.1f}; added p99 {added:7.1f}")  # fmt: skip
+        print(f"CPU per datagram: pair {cpu_pair * 1e6:5.1f} us at {best:.0f}/s (both nodes and "
+              f"nats-server), i.e. about {2 / max(cpu_pair, 1e-9):.0f} datagrams/s on 2 idle "
+              f"cores; one relay {cpu_alone * 1e6:5.1f} us at {cpu_alone_at:.0f}/s (one "
+              "thread serves a group)")  # fmt: skip
         print("  of which node a {:.1f} us, node b {:.1f} us, nats-server {:.1f} us".format(
               *(cpu_parts * 1e6)))  # fmt: skip
+        print(f"  and the load (feeder, receiver) {load_cpu_pair * 1e6:.1f} us: at {best:.0f}/s "
+              f"{(cpu_pair + load_cpu_pair) * best:.2f} of the 2 cores in all")  # fmt: skip
         print(f"one nats-py hop (floor):    p50 {floor[0]:7.1f} us  p99 {floor[1]:7.1f} us "
               "(publish -> callback, no relay)")  # fmt: skip
         print(f"NATS bytes per datagram:    in {in_b:.0f}, out {out_b:.0f} (504-byte datagram; "

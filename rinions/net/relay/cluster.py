@@ -9,8 +9,8 @@ in :mod:`rinions.net.relay.cluster_rules`; this is the I/O, on the relay's event
   unchanged, and goes into the group's NATS subject once, batched.
 * **In**: batches from the other nodes go to this node's members only
   (:meth:`Group.deliver`, their rate requests applied).
-* **Claims**: a REGIST is answered once its UUID is claimed in the JetStream key-value
-  bucket; LOGOUT and expiry delete the claim. Heartbeats tell which nodes are alive: a dead
+* **Claims** (:mod:`.cluster_claims`): a REGIST is answered once its UUID is claimed in the
+  JetStream key-value bucket; LOGOUT and expiry delete the claim. Heartbeats tell which nodes are alive: a dead
   node's claims may be taken over :data:`~rinions.net.relay.cluster_rules.DEAD_AFTER`
   seconds after its last heartbeat.
 * **Data in C** (``engine="c"``, :mod:`.cluster_link_native`): with the C engine and the NATS
@@ -39,8 +39,8 @@ from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
 from rinions.errors import NativeUnavailable, RelayError
-from rinions.formats import HDR_OFF_UUID, UUID_LENGTH, Reply
 from rinions.net.relay import cluster_rules as rules
+from rinions.net.relay.cluster_claims import ClusterClaims
 from rinions.net.relay.cluster_link import (
     admitted,
     bucket,
@@ -53,7 +53,7 @@ from rinions.net.relay.cluster_link import (
     salt_of,
 )
 from rinions.net.relay.cluster_link_native import NativeLink, data_engine
-from rinions.net.relay.cluster_rules import Claim, Decision
+from rinions.net.relay.cluster_rules import Claim
 
 if TYPE_CHECKING:
     from rinions.net.relay.state import Group, Registrant
@@ -71,7 +71,7 @@ _COUNTERS = (
 )  # fmt: skip
 
 
-class Cluster:
+class Cluster(ClusterClaims):
     """This node's link to the others; the relay core's :class:`~.cluster_peers.Peers`.
     Create it with :meth:`connect` on the relay's event loop."""
 
@@ -429,111 +429,5 @@ class Cluster:
     async def _on_heartbeat(self, msg: Any) -> None:
         with contextlib.suppress(ValueError, KeyError, TypeError):
             self.liveness.heard(str(json.loads(msg.data)["instance"]), time.monotonic())
-
-    # -- claims -----------------------------------------------------------------------
-
-    async def _claim(self, group: Group, data: bytes, ip: int, sport: int) -> None:
-        uuid_field = data[HDR_OFF_UUID : HDR_OFF_UUID + UUID_LENGTH]
-        key = rules.claim_key(group.name, uuid_field)
-        mine = Claim(self.node, self.instance, ip, sport)
-        revision: int | None = 0  # 0: decided locally (NATS unreachable)
-        if self.nc.is_connected:
-            try:
-                revision = await asyncio.wait_for(self._take(key, mine), rules.CLAIM_TIMEOUT)
-            except Exception as exc:
-                log.warning("cluster: claim of %s undecided (%s): granted locally", key, exc)
-                revision = 0
-        if revision == 0:
-            self.counts["unconfirmed"] += 1
-        if self._groups.get(group.port) is not group:  # closed meanwhile
-            if revision:
-                await self._delete(key, revision)
-            return
-        with group.transport.hold():
-            if revision is None:
-                group.answer(data, ip, sport, Reply.REGIST_DUPLI)
-                code = Reply.REGIST_DUPLI
-            else:
-                code = group.admit(data, ip, sport, time.monotonic())
-        if revision is None:
-            self.counts["refused"] += 1
-        elif code == Reply.OK:
-            self.counts["claims"] += 1
-            self._claims[key] = (mine, revision)
-        elif code == Reply.NG and revision:  # the group filled up meanwhile
-            await self._delete(key, revision)
-
-    async def _take(self, key: str, mine: Claim) -> int | None:
-        """Claim ``key`` in the bucket: its revision, or None when a live node holds it."""
-        errors = nats_client().js.errors
-        value = mine.encode()
-        try:
-            return int(await self.kv.create(key, value))
-        except errors.KeyWrongLastSequenceError:
-            pass
-        try:
-            entry = await self.kv.get(key)
-        except errors.KeyNotFoundError:  # released meanwhile
-            return int(await self.kv.create(key, value))
-        existing = Claim.decode(entry.value or b"")
-        now = time.monotonic()
-        alive = existing is not None and self.liveness.alive(existing.instance, now)
-        decision = rules.decide(existing, mine, alive)
-        if decision is Decision.TAKEN:
-            return None
-        try:
-            revision = int(await self.kv.update(key, value, last=entry.revision))
-        except errors.KeyWrongLastSequenceError:
-            return None  # another node was quicker
-        if decision is Decision.TAKE:
-            self.counts["taken_over"] += 1
-            log.info("cluster: took over %s from dead node %s", key,
-                     existing.node if existing else "?")  # fmt: skip
-        return revision
-
-    async def _release(self, key: str) -> None:
-        held = self._claims.pop(key, None)
-        if held is not None and held[1]:
-            await self._delete(key, held[1])
-
-    async def _delete(self, key: str, revision: int) -> None:
-        """Delete our claim unless someone took it over since (then it is theirs)."""
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.kv.delete(key, last=revision), rules.CLAIM_TIMEOUT)
-
-    # -- NATS back --------------------------------------------------------------------
-
-    def _reconnected(self) -> None:
-        self.counts["reconnects"] += 1
-        self.liveness.restart(time.monotonic())
-        log.info("cluster: NATS connection back; claiming %d members again", len(self._claims))
-        self._spawn(self._reassert())
-
-    async def _reassert(self) -> None:
-        """After a NATS restart the bucket may be gone (memory storage): create it and the
-        salt again, then claim every member of ours once more."""
-        while True:  # JetStream may need a moment after the server came back
-            try:
-                self.kv = await bucket(self.nc)
-                salt = await salt_of(self.kv, self._salt)
-                break
-            except Exception as exc:
-                log.debug("cluster: bucket not back yet (%s)", exc)
-                await asyncio.sleep(rules.HEARTBEAT_INTERVAL)
-        if salt != self._salt:
-            log.error("cluster: the bucket holds another salt: relay keys differ between nodes"
-                      " until the groups close")  # fmt: skip
-        for key, (mine, _) in list(self._claims.items()):
-            try:
-                revision = await self._take(key, mine)
-            except Exception as exc:
-                log.warning("cluster: claiming %s again failed: %s", key, exc)
-                continue
-            if revision is None:
-                self.counts["conflicts"] += 1
-                log.warning("cluster: %s was claimed by another node while NATS was away", key)
-            elif key in self._claims:
-                self._claims[key] = (mine, revision)
-
 
 __all__ = ["TAP_LABEL", "Cluster", "check_url", "data_engine", "default_node_name", "python_drain"]
