@@ -141,27 +141,6 @@ def carried(receiver: socket.socket, dest: tuple[str, int], pkts: list[bytes], r
     return achieved, got, max(0, last - ended) / 1e9
 
 
-def measure_delay(receiver: socket.socket, dest: tuple[str, int], pkts: list[bytes],
-                  rate: float, count: int) -> tuple[float, float, int]:  # fmt: skip
-    """p50/p99 (us) from the feeder's send to the receiver's arrival, and how many arrived
-    (``count`` <= 65536: sequence numbers are not reused)."""
-    count = min(count, 65536)
-    stamps = np.zeros(count, np.int64)
-    parent, child = mp.Pipe()
-    proc = mp.Process(target=_receive, args=(receiver, count, child, True))
-    proc.start()
-    time.sleep(0.3)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        feed(tx, dest, pkts[:count], rate, count, stamps)
-    arrivals = parent.recv()[:count]
-    proc.join(5)
-    ok = arrivals > 0
-    if not ok.any():
-        return float("nan"), float("nan"), 0
-    p50, p99 = np.percentile((arrivals[ok] - stamps[ok]) / 1000.0, [50, 99])
-    return float(p50), float(p99), int(ok.sum())
-
-
 Turn = tuple[tuple[str, int], list[bytes]]  #: (destination, datagrams)
 
 

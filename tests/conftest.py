@@ -55,6 +55,18 @@ def spec_data() -> Path:
     return SPEC_DATA
 
 
+@pytest.fixture
+def nats_server(tmp_path):
+    """A real nats-server (with JetStream) for one test (tests/cluster_support.py)."""
+    from cluster_support import NatsServer
+
+    server = NatsServer(tmp_path).start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
 def require_c(feature: str) -> None:
     """Skip a C-engine test where the core is not built; in CI (CI=true) fail instead."""
     from rinions import _native

@@ -14,7 +14,7 @@ from contextlib import ExitStack
 
 import pytest
 from client_support import Streamer, make_uuid, pose, quick_config, running_client, wait_for
-from cluster_support import NatsServer, RelayNode, require_nats_c
+from cluster_support import RelayNode, require_nats_c
 from conftest import require_c, unique_prefix
 
 pytest.importorskip("nats", reason="nats-py: pip install 'rinions[cluster]'")
@@ -42,15 +42,6 @@ class Seen:
 
     def fresh(self, uuid: str, within: float = 0.5) -> bool:
         return time.monotonic() - self.last.get(uuid, -1e9) < within
-
-
-@pytest.fixture
-def nats_server(tmp_path):
-    server = NatsServer(tmp_path).start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 @pytest.mark.parametrize(("engine", "data"), [("c", "c"), ("c", "python"), ("python", "python")],

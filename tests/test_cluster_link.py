@@ -21,7 +21,7 @@ import time
 
 import pytest
 from client_support import make_uuid, transfer, wait_for
-from cluster_support import Member, NatsServer, RelayNode, require_nats_c
+from cluster_support import Member, RelayNode, require_nats_c
 from conftest import require_c
 
 from rinions.formats import HEADER_SIZE, Command, Reply
@@ -33,15 +33,6 @@ from rinions.relay import RelayThread
 pytest.importorskip("nats", reason="nats-py: pip install 'rinions[cluster]'")
 
 _BASE = 36000 + (os.getpid() % 100) * 40  # data ports of this test process
-
-
-@pytest.fixture
-def nats_server(tmp_path):
-    server = NatsServer(tmp_path).start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 def start_nodes(url: str, data: str, batch_us: int = 0, offset: int = 0) -> list[RelayThread]:
