@@ -291,7 +291,9 @@ def test_a_group_closing_while_batches_arrive_leaves_the_node_serving(nats_serve
         flooder = threading.Thread(target=flood, daemon=True)
         flooder.start()
         try:
-            for _ in range(15):
+            for cycle in range(20):
+                if cycle == 3:
+                    settled = rss_kib(node_b.proc.pid)
                 member = Member(node_b.address, "CHURN")
                 uuid = make_uuid()
                 assert member.regist(uuid) == Reply.OK
@@ -303,6 +305,8 @@ def test_a_group_closing_while_batches_arrive_leaves_the_node_serving(nats_serve
             last = Member(node_b.address, "CHURN")
             assert last.regist(make_uuid()) == Reply.OK
             assert len(received(last, 20, timeout=3.0)) == 20
+            grown = rss_kib(node_b.proc.pid) - settled  # thousands of NATS messages later
+            assert grown < 2 * 1024, f"node b grew by {grown} KiB over 17 groups"
         finally:
             stop = True
             flooder.join(2)
@@ -310,6 +314,13 @@ def test_a_group_closing_while_batches_arrive_leaves_the_node_serving(nats_serve
     finally:
         node_a.stop()
         node_b.kill()
+
+
+def rss_kib(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):  # noqa: SIM115
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
 
 
 def test_without_the_nats_c_client_the_error_names_what_to_install(nats_server, tmp_path):
