@@ -10,9 +10,9 @@ in :mod:`rinions.net.relay.cluster_rules`; this is the I/O, on the relay's event
 * **In**: batches from the other nodes go to this node's members only
   (:meth:`Group.deliver`, their rate requests applied).
 * **Claims** (:mod:`.cluster_claims`): a REGIST is answered once its UUID is claimed in the
-  JetStream key-value bucket; LOGOUT and expiry delete the claim. Heartbeats tell which nodes are alive: a dead
-  node's claims may be taken over :data:`~rinions.net.relay.cluster_rules.DEAD_AFTER`
-  seconds after its last heartbeat.
+  JetStream key-value bucket; LOGOUT and expiry delete the claim. Heartbeats tell which
+  nodes are alive: a dead node's claims may be taken over
+  :data:`~rinions.net.relay.cluster_rules.DEAD_AFTER` seconds after its last heartbeat.
 * **Data in C** (``engine="c"``, :mod:`.cluster_link_native`): with the C engine and the NATS
   C client, a group's copies are published by its data-port thread and other nodes' batches
   sent to its members by the client's delivery thread; nothing of it runs here but the
