@@ -155,9 +155,10 @@ def test_rate_limits_and_unproven_members_are_decided_by_the_relay_logic(nats_se
         time.sleep(0.5)
         sent = random_transfers(sender, 200, random.Random(3))
         started = time.monotonic()
-        for data_ in sent:  # 2 s at 100/s
-            sender.send(data_)
-            time.sleep(0.01)
+        for i in range(0, len(sent), 10):  # 2 s at 100/s, in bursts: batches of many kB
+            for data_ in sent[i : i + 10]:
+                sender.send(data_)
+            time.sleep(0.1)
         elapsed = time.monotonic() - started
         got_plain = received(plain, len(sent))
         got_limited = received(limited, len(sent), timeout=1.0)

@@ -82,12 +82,17 @@ async def salt_of(kv: Any, proposal: bytes) -> bytes:
         return bytes((await kv.get(rules.SALT_KEY)).value)
 
 
+#: the tap's receive size: the C link hands over whole batches (up to MAX_BATCH_BYTES)
+_TAP_READ = 65536
+
+
 def python_drain(sock: socket.socket, limit: int) -> list[tuple[int, bytes]]:
-    """Up to ``limit`` waiting datagrams as (source port, bytes) (NativeTap in Python)."""
+    """Up to ``limit`` waiting datagrams as (source port, bytes): copies of what a group
+    forwarded, bells, and the batches the C link hands to the relay logic."""
     out = []
     for _ in range(limit):
         try:
-            data, (_, port) = sock.recvfrom(2048)
+            data, (_, port) = sock.recvfrom(_TAP_READ)
         except (BlockingIOError, InterruptedError):
             break
         out.append((port, data))
