@@ -123,6 +123,11 @@ def test_from_two_vectors_degenerate_cases() -> None:
 @settings(max_examples=200, deadline=None)
 @given(vectors, vectors)
 @example(np.array([1e-5, -1.0, 0.0]), np.array([0.0, 1.0, 0.0]))  # nearly opposite
+# nearly opposite, their cross product between OPPOSITE_CROSS and 1e-8: once a rotation of
+# norm 0.82 (the norm was floored at EPS), and 6e-9 off (1 + cos cancelled); found by CI
+@example(np.array([0.0, 0.0, 1.0]), np.array([0.0, 3.29176434e-08, -4.0]))
+@example(np.array([0.0, 0.0, 1.0]), np.array([0.0, 3.29176434e-08, -1.0]))
+@example(np.array([0.0, 0.0, 1.0]), np.array([0.0, 2e-9, -1.0]))
 def test_from_two_vectors_property(a: np.ndarray, b: np.ndarray) -> None:
     q = quat.from_two_vectors(a, b)
     assert abs(np.linalg.norm(q) - 1.0) < 1e-12

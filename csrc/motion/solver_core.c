@@ -86,9 +86,11 @@ static void two_vectors(const double *a, const double *b, double *out) {
     if (na <= EPS || nb <= EPS) { qset(out, Q_IDENTITY); return; }
     double au[3] = {a[0] / na, a[1] / na, a[2] / na};
     double bu[3] = {b[0] / nb, b[1] / nb, b[2] / nb};
-    double w = 1.0 + dot3(au, bu);
+    double c = dot3(au, bu), w;
     double q[4];
     cross3(au, bu, q);
+    /* 1 + cos cancels when nearly opposite: sin^2 / (1 - cos) there (quat.from_two_vectors) */
+    w = c >= 0.0 ? 1.0 + c : dot3(q, q) / (1.0 - c);
     q[3] = w;
     /* only truly opposite vectors take the half turn (quat.OPPOSITE_CROSS, the same rule) */
     if (w <= 1e-10 && sqrt(dot3(q, q)) <= 1e-9) {
@@ -96,7 +98,7 @@ static void two_vectors(const double *a, const double *b, double *out) {
         q[3] = 0.0;
     }
     double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    if (n < EPS) n = EPS;
+    if (n < 1e-300) n = 1e-300; /* |q| >= |a x b| > 1e-9 here: no floor at EPS */
     out[0] = q[0] / n; out[1] = q[1] / n; out[2] = q[2] / n; out[3] = q[3] / n;
 }
 

@@ -128,15 +128,21 @@ def from_two_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     zero = (na <= EPS) | (nb <= EPS)
     au = a / np.where(zero, 1.0, na)
     bu = b / np.where(zero, 1.0, nb)
-    w = 1.0 + np.sum(au * bu, axis=-1, keepdims=True)
+    cos = np.sum(au * bu, axis=-1, keepdims=True)
     axis = np.cross(au, bu)
+    # w = 1 + cos, which cancels to rounding when the vectors are nearly opposite: there it
+    # is sin^2 / (1 - cos) instead, from the cross product (exact to its last bits)
+    sin2 = np.sum(axis * axis, axis=-1, keepdims=True)
+    w = np.where(cos >= 0.0, 1.0 + cos, sin2 / (1.0 - np.minimum(cos, 0.0)))
     q = np.concatenate((axis, w), axis=-1)
     # Only truly opposite vectors take the half turn: nearly opposite ones (w tiny, but the
     # cross product still well above rounding) keep the exact shortest arc.
     opposite = (w <= 1e-10) & (np.linalg.norm(axis, axis=-1, keepdims=True) <= OPPOSITE_CROSS)
     half_turn = np.concatenate((_perpendicular(au), np.zeros_like(w)), axis=-1)
     q = np.where(opposite, half_turn, q)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True).clip(EPS)
+    # |q| >= |a x b| > OPPOSITE_CROSS here (a floor of EPS left nearly opposite vectors with
+    # a cross product under it a rotation of norm below 1)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True).clip(1e-300)
     return np.where(zero, identity(q.shape[:-1]), q)
 
 
