@@ -128,6 +128,7 @@ def test_both_links_deliver_every_datagram_byte_for_byte_and_in_order(nats_serve
     for data, (sent, got, counts) in results.items():
         assert got == sent, f"{data}: {len(got)} of {len(sent)} arrived, or out of order"
         assert counts["a"]["data"] == data and counts["b"]["data"] == data
+        assert counts["a"]["data_connected"] is (True if data == "c" else None)
         assert counts["a"]["datagrams_out"] == len(sent) == counts["b"]["datagrams_in"]
         assert counts["b"]["bad_batches"] == 0 and counts["a"]["dropped_offline"] == 0
         # several datagrams share a NATS message

@@ -195,22 +195,20 @@ class Cluster(ClusterClaims):
         magic, limit = rules.BATCH_MAGIC, rules.MAX_BATCH_BYTES
         if self.link is not None and transport.tap_direct(magic, limit, self.batch_window):
             try:  # both directions in C
-                self._routes[group.port] = self.link.route(transport, subject, rules.BATCH_MAGIC,
+                self._routes[group.port] = self.link.route(transport, subject, magic,
                                                            self.tap_port)  # fmt: skip
-                return
             except OSError as exc:  # the group still serves its members here
                 log.warning("cluster: group %s not linked: %s", subject, exc)
-                return
+            return
         transport.tap_outbox()  # C engine: copies in memory, a 1-byte bell to the tap
         self._spawn(self._subscribe(subject))
 
     def closed(self, group: Group) -> None:
-        route = self._routes.pop(group.port, None) if self._groups.get(group.port) is group \
-            else None  # fmt: skip
-        if route is not None:
-            route.close(self.counts)
         if self._groups.get(group.port) is group:
             del self._groups[group.port]
+            route = self._routes.pop(group.port, None)
+            if route is not None:  # before the group's socket and tables go
+                route.close(self.counts)
         subject = rules.group_subject(group.ident)
         if self._by_subject.get(subject) is group:
             del self._by_subject[subject]
@@ -264,6 +262,7 @@ class Cluster(ClusterClaims):
             "node": self.node, "instance": self.instance, "connected": self.nc.is_connected,
             "nodes": self.liveness.nodes(now), "claims": len(self._claims),
             "groups": len(self._groups), "data": "c" if self.link is not None else "python",
+            "data_connected": self.link.connected if self.link is not None else None,
             **self.counts,
         }  # fmt: skip
 

@@ -23,9 +23,8 @@ if TYPE_CHECKING:
     from rinions.net.relay.relay_native import NativeDataPort
 
 #: what to do when libnats is missing
-INSTALL = ("install the NATS C client: apt install libnats3.4 (Debian, Ubuntu), or build "
-           "github.com/nats-io/nats.c; or set RINIONS_NATS_LIBRARY to its library "
-           "file")  # fmt: skip
+INSTALL = ("apt install libnats3.4 (Debian, Ubuntu), or build github.com/nats-io/nats.c; "
+           "or set RINIONS_NATS_LIBRARY to its library file")  # fmt: skip
 #: file names tried after ``ctypes.util.find_library("nats")``
 LIBRARIES = ("libnats.so.3.4", "libnats.so.3", "libnats.so", "libnats.dylib", "nats.dll")
 #: the counters a route keeps (csrc/net/nats_link.h), as named in Cluster.counts

@@ -43,6 +43,8 @@ class Tables:
         self.count = n
         #: the pinned member (the cluster's tap), whose copies C puts in the outbox; -1: none
         self.tap = next((i for i, m in enumerate(members) if m.pinned), -1)
+        #: every member but the tap (where the tap's copy goes into a direct outbox)
+        self.others = np.array([i for i in range(n) if i != self.tap], np.int32)
 
 
 __all__ = ["Tables"]

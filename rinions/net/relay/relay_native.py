@@ -98,7 +98,6 @@ class NativeDataPort:
         g.tap, g.bell = -1, 0
         self._outbox: Any = None  # the tap's copies, when tap_outbox is on
         self._direct = False  # tap_direct: the outbox is published by C
-        self._others: tuple[int, np.ndarray] = (-1, np.zeros(0, np.int32))
         self._taken: Any = None
         self._g_key: Any = None
         out = ffi.new("rn_relay_lock **")
@@ -231,7 +230,7 @@ class NativeDataPort:
             self._b_data[j], self._b_len[j] = cdata, len(data)
             self._b_idx[j], self._b_count[j] = picks, count
             self._items = j + 1
-            return count
+            return count + tapped
         sent = self._lib.rn_fanout_send(
             self.fd, ffi.from_buffer(data), len(data), tables.ip_c, tables.port_c, picks, count
         )
@@ -245,10 +244,7 @@ class NativeDataPort:
         (the others, 1 when the copy was taken)."""
         tap = tables.tap
         if idx is None:
-            if self._others[0] != tables.version:
-                keep = np.arange(tables.count, dtype=np.int32)
-                self._others = (tables.version, keep[keep != tap])
-            others = self._others[1]
+            others = tables.others
         elif (idx == tap).any():
             others = idx[idx != tap]
         else:
