@@ -17,6 +17,7 @@ import random
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -137,6 +138,48 @@ def test_both_links_deliver_every_datagram_byte_for_byte_and_in_order(nats_serve
     c_got, py_got = ([(d[2:4], d[HEADER_SIZE:]) for d in results[e][1]] for e in ("c", "python"))
     assert c_got == py_got
     assert results["c"][2]["b"]["handed_over"] == 0  # no rate limits: all of it in C
+
+
+def flood(sender: Member, count: int, size: int = 500) -> None:
+    """``count`` TRANSFERs as fast as one Python thread sends them, in bursts of 64."""
+    base = transfer(sender.uuid, 0, 0.5, key=sender.key, port=sender.port)[:HEADER_SIZE]
+    datagram = base + bytes(size)
+    for i in range(count):
+        sender.send(datagram)
+        if i % 64 == 63:
+            time.sleep(0.0002)
+
+
+def test_groups_publishing_at_once_never_cost_the_c_link_its_connection(nats_server):
+    """Three groups' data-port threads at node a publish at once, each writing its own
+    message to the one NATS connection, while the link's loop writes what a full socket
+    left: no writer may find the buffer empty (the client takes a write of 0 bytes for a
+    closed connection, reconnects and loses the copies meanwhile)."""
+    a, b = start_nodes(nats_server.url, "c")
+    try:
+        pairs = []
+        for g in range(3):
+            sender, receiver = Member(a, f"BUSY{g}"), Member(b, f"BUSY{g}")
+            assert sender.regist(make_uuid()) == Reply.OK
+            assert receiver.regist(make_uuid()) == Reply.OK
+            pairs.append((sender, receiver))
+        time.sleep(0.5)  # node b's subscriptions
+        for _ in range(3):
+            threads = [threading.Thread(target=flood, args=(s, 4000)) for s, _ in pairs]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+        assert wait_for(lambda: cluster(b)["datagrams_in"] >= cluster(a)["datagrams_out"] > 0,
+                        timeout=5)  # fmt: skip
+        counts_a, counts_b = cluster(a), cluster(b)
+        assert counts_a["data_reconnects"] == 0 and counts_b["data_reconnects"] == 0
+        assert counts_a["dropped_offline"] == 0
+        assert counts_b["datagrams_in"] == counts_a["datagrams_out"]
+        assert counts_a["datagrams_out"] > 3 * 3 * 4000 // 2  # most of the flood crossed
+    finally:
+        for node in (a, b):
+            node.stop()
 
 
 @pytest.mark.parametrize("data", ["c", "python"])

@@ -2,8 +2,10 @@
  *
  * Plain C99, no Python. A group's copies for the other nodes are published into the
  * group's NATS subject by the data-port thread itself, one message per receive batch
- * (relay_path.h's direct outbox); the other nodes' batches are sent to this node's members
- * by the NATS client's delivery thread. Neither goes through Python or its event loop. The
+ * (relay_path.h's direct outbox), which also writes it to the connection; the other nodes'
+ * batches are sent to this node's members by rn_nats_run, the one thread that reads the
+ * connection (the client runs on it as on an external event loop, natsOptions_SetEventLoop),
+ * with no hand-over to a delivery thread. Neither goes through Python or its event loop. The
  * rules are in rinions/net/relay/cluster_rules.py and cluster_peers.py (the Python
  * reference, nats-py); rinions/net/relay/cluster_link_native.py is the only caller.
  *
@@ -37,7 +39,13 @@ int rn_nats_load(const char *library, char *err, size_t errlen);
 int rn_nats_connect(const char *url, const char *name, rn_nats_link **out, char *err,
                     size_t errlen);
 int rn_nats_connected(rn_nats_link *link); /* 1 while connected */
-void rn_nats_close(rn_nats_link *link);    /* after every route is closed */
+int64_t rn_nats_reconnects(rn_nats_link *link); /* times it reconnected */
+/* The link's loop, on a thread of its own from connect to close: it reads the connection,
+ * sends what arrives to the routes' groups and writes what a publishing thread left. Returns
+ * once rn_nats_close was called. */
+void rn_nats_run(rn_nats_link *link);
+void rn_nats_close(rn_nats_link *link); /* after every route is closed: rn_nats_run returns */
+void rn_nats_free(rn_nats_link *link);  /* once rn_nats_run has returned */
 
 /* Route the group `g` (its lock, data socket fd) through `subject`: its tap copies are
  * published there (g's outbox must hold the batch magic in its first out_head bytes), and
@@ -49,8 +57,8 @@ int rn_nats_route_open(rn_nats_link *link, const char *subject, const unsigned c
                        uint16_t tap_port, rn_nats_route **out, char *err, size_t errlen);
 /* Holding the group's lock: add the route's counts to *into and zero them. */
 void rn_nats_route_take(rn_nats_route *route, rn_nats_counts *into);
-/* Stop both directions (takes the group's lock); the route is freed once the client has
- * delivered its last message to it. */
+/* Stop both directions (waits for a delivery in flight, takes the group's lock) and free
+ * the route. */
 void rn_nats_route_close(rn_nats_route *route);
 
 #endif

@@ -15,7 +15,8 @@ in :mod:`rinions.net.relay.cluster_rules`; this is the I/O, on the relay's event
   :data:`~rinions.net.relay.cluster_rules.DEAD_AFTER` seconds after its last heartbeat.
 * **Data in C** (``engine="c"``, :mod:`.cluster_link_native`): with the C engine and the NATS
   C client, a group's copies are published by its data-port thread and other nodes' batches
-  sent to its members by the client's delivery thread; nothing of it runs here but the
+  sent to its members by the link's own loop thread, which reads the client's socket;
+  nothing of it runs here but the
   batches the relay logic must decide (rate limits, members not yet proven, authenticated
   groups), which C hands to the tap as one datagram each. nats-py keeps the claims and the
   heartbeats. While NATS is away the C client drops (and counts) the copies, reconnects by
@@ -263,6 +264,7 @@ class Cluster(ClusterClaims):
             "nodes": self.liveness.nodes(now), "claims": len(self._claims),
             "groups": len(self._groups), "data": "c" if self.link is not None else "python",
             "data_connected": self.link.connected if self.link is not None else None,
+            "data_reconnects": self.link.reconnects if self.link is not None else None,
             **self.counts,
         }  # fmt: skip
 

@@ -1,8 +1,10 @@
 """Relay nodes' NATS data link in C (the only caller of ``csrc/net/nats_link.c``).
 
 With the C engine a group's datagrams cross NATS without Python: the data-port thread
-publishes one batch per receive batch, and the NATS C client's delivery thread sends the
-other nodes' batches to this node's members (``rn_fanout_packed``). nats-py, one event-loop
+publishes one batch per receive batch and writes it out itself, and the link's loop thread
+(``rn_nats_run``, started here: the client runs on it as on an event loop) reads the
+client's socket and sends the other nodes' batches to this node's members
+(``rn_fanout_packed``) with no hand-over to a delivery thread. nats-py, one event-loop
 hop per message at each end, stays the reference and the control link (claims, heartbeats).
 The NATS C client (libnats, the NATS project's "cnats") is loaded at run time: without it the
 relay carries the data through nats-py (``--cluster-engine auto``) or says what to install.
@@ -138,10 +140,18 @@ class NativeLink:
         if lib.rn_nats_connect(url.encode(), name.encode(), out, err, _ERR) != 0:
             raise OSError(ffi.string(err).decode(errors="replace"))
         self.handle: Any = out[0]
+        self._loop = threading.Thread(target=lib.rn_nats_run, args=(self.handle,),
+                                      name="rinions-nats-link", daemon=True)
+        self._loop.start()
 
     @property
     def connected(self) -> bool:
         return self.handle is not None and bool(self.lib.rn_nats_connected(self.handle))
+
+    @property
+    def reconnects(self) -> int:
+        """Times the connection was lost and made again (each loses the copies meanwhile)."""
+        return int(self.lib.rn_nats_reconnects(self.handle)) if self.handle is not None else 0
 
     def route(self, port: NativeDataPort, subject: str, magic: bytes, tap_port: int) -> NativeRoute:
         return NativeRoute(self, port, subject, magic, tap_port)
@@ -151,6 +161,8 @@ class NativeLink:
         handle, self.handle = self.handle, None
         if handle is not None:
             self.lib.rn_nats_close(handle)
+            self._loop.join()
+            self.lib.rn_nats_free(handle)
 
 
 __all__ = ["COUNTS", "INSTALL", "NativeLink", "NativeRoute", "available", "data_engine", "load"]
