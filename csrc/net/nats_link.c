@@ -42,6 +42,7 @@ typedef struct natsConnection natsConnection;
 typedef struct natsOptions natsOptions;
 typedef struct natsSubscription natsSubscription;
 typedef struct natsMsg natsMsg;
+typedef struct __natsStatistics natsStatistics;
 typedef int natsStatus;     /* an enum: NATS_OK is 0 */
 typedef int natsConnStatus; /* an enum */
 typedef void (*natsMsgHandler)(natsConnection *nc, natsSubscription *sub, natsMsg *msg,
@@ -98,6 +99,12 @@ typedef struct nl_table {
     int (*msg_len)(const natsMsg *msg);
     void (*msg_destroy)(natsMsg *msg);
     const char *(*status_text)(natsStatus s);
+    natsStatus (*stats_create)(natsStatistics **stats);
+    natsStatus (*get_stats)(natsConnection *nc, natsStatistics *stats);
+    natsStatus (*stats_counts)(const natsStatistics *stats, uint64_t *in_msgs,
+                               uint64_t *in_bytes, uint64_t *out_msgs, uint64_t *out_bytes,
+                               uint64_t *reconnects);
+    void (*stats_destroy)(natsStatistics *stats);
 } nl_table;
 static nl_table nl;
 
@@ -139,6 +146,10 @@ void rn_nats_header_check(void) /* each slot takes the client's function without
     nl.msg_len = natsMsg_GetDataLength;
     nl.msg_destroy = natsMsg_Destroy;
     nl.status_text = natsStatus_GetText;
+    nl.stats_create = natsStatistics_Create;
+    nl.get_stats = natsConnection_GetStats;
+    nl.stats_counts = natsStatistics_GetCounts;
+    nl.stats_destroy = natsStatistics_Destroy;
 }
 #endif
 
@@ -154,8 +165,10 @@ struct rn_nats_link {
     rn_relay_lock *write_lock; /* one writer at a time (see nl_write_out) */
     nl_socket wake; /* a loopback UDP socket connected to itself: wakes rn_nats_run */
     rn_relay_lock *routes_lock; /* routes, and every delivery */
-    rn_nats_route **routes;
+    rn_nats_route **routes; /* those that had messages lately first */
     int n_routes, cap_routes;
+    natsStatistics *stats;  /* rn_nats_run's: how many messages the client has read */
+    uint64_t in_msgs;
 };
 
 struct rn_nats_route {
@@ -302,6 +315,10 @@ int rn_nats_load(const char *library, char *err, size_t errlen)
         {"natsMsg_GetDataLength", offsetof(nl_table, msg_len)},
         {"natsMsg_Destroy", offsetof(nl_table, msg_destroy)},
         {"natsStatus_GetText", offsetof(nl_table, status_text)},
+        {"natsStatistics_Create", offsetof(nl_table, stats_create)},
+        {"natsConnection_GetStats", offsetof(nl_table, get_stats)},
+        {"natsStatistics_GetCounts", offsetof(nl_table, stats_counts)},
+        {"natsStatistics_Destroy", offsetof(nl_table, stats_destroy)},
     };
     nl_table table;
     size_t i;
@@ -356,6 +373,8 @@ static void nl_link_free(rn_nats_link *link)
         rn_relay_lock_destroy(link->write_lock);
     if (link->wake != NL_NO_SOCKET)
         nl_close_socket(link->wake);
+    if (link->stats != NULL)
+        nl.stats_destroy(link->stats);
     free(link->routes);
     free(link);
 }
@@ -403,7 +422,8 @@ int rn_nats_connect(const char *url, const char *name, rn_nats_link **out, char 
         goto no_memory;
     link->wake = NL_NO_SOCKET;
     if (rn_relay_lock_create(&link->lock) != 0 || rn_relay_lock_create(&link->routes_lock) != 0 ||
-        rn_relay_lock_create(&link->write_lock) != 0 || nl_wake_open(link) != 0) {
+        rn_relay_lock_create(&link->write_lock) != 0 || nl_wake_open(link) != 0 ||
+        nl.stats_create(&link->stats) != NL_NATS_OK) {
         nl_link_free(link);
         goto no_memory;
     }
@@ -542,16 +562,28 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
     }
 }
 
-/* Every message the last read left in the routes' subscriptions, to their groups. */
-static void nl_deliver_pending(rn_nats_link *link)
+/* How many messages the client has read so far. */
+static uint64_t nl_messages_read(rn_nats_link *link)
 {
-    int i;
+    uint64_t in_msgs = link->in_msgs;
+    if (nl.get_stats(link->nc, link->stats) == NL_NATS_OK)
+        nl.stats_counts(link->stats, &in_msgs, NULL, NULL, NULL, NULL);
+    return in_msgs;
+}
+
+/* The `arrived` messages the last read left in the routes' subscriptions, to their groups.
+ * Routes that had some move to the front, so that with many groups a read looks at the busy
+ * ones only; all are looked at when some cannot be found (a message for a route just closed,
+ * or one the client dropped). */
+static void nl_deliver_pending(rn_nats_link *link, uint64_t arrived)
+{
+    int i, busy = 0;
     rn_relay_lock_acquire(link->routes_lock);
-    for (i = 0; i < link->n_routes; i++) {
+    for (i = 0; i < link->n_routes && arrived > 0; i++) {
         rn_nats_route *r = link->routes[i];
         int msgs = 0;
         natsMsg *msg;
-        if (nl.get_pending(r->sub, &msgs, NULL) != NL_NATS_OK)
+        if (nl.get_pending(r->sub, &msgs, NULL) != NL_NATS_OK || msgs <= 0)
             continue;
         while (msgs-- > 0 && nl.next_msg(&msg, r->sub, 0) == NL_NATS_OK) {
             int len = nl.msg_len(msg);
@@ -561,7 +593,11 @@ static void nl_deliver_pending(rn_nats_link *link)
                 rn_relay_lock_release(r->lock);
             }
             nl.msg_destroy(msg);
+            if (arrived > 0)
+                arrived--;
         }
+        link->routes[i] = link->routes[busy];
+        link->routes[busy++] = r;
     }
     rn_relay_lock_release(link->routes_lock);
 }
@@ -642,8 +678,11 @@ void rn_nats_run(rn_nats_link *link)
             continue;
         }
         if (readable) {
+            uint64_t read_before = link->in_msgs;
             nl.process_read(link->nc);
-            nl_deliver_pending(link);
+            link->in_msgs = nl_messages_read(link);
+            if (link->in_msgs != read_before)
+                nl_deliver_pending(link, link->in_msgs - read_before);
         }
         if (writable)
             nl_write_out(link);
