@@ -225,12 +225,13 @@ def rules_burst() -> float:
 
 def hostile_payloads(rng: random.Random, good: bytes) -> list[bytes]:
     """Batches that are not whole: wrong or missing magic, cut lengths, lengths past the
-    end, random bytes; all must be dropped whole and counted."""
+    end, random bytes, more than a node ever packs; all must be dropped whole and counted."""
     magic = rules.BATCH_MAGIC
     entry = len(good).to_bytes(2, "big") + good
     bad = [b"", b"R", magic[:2], b"XX1" + entry, b"RN2" + entry, magic + b"\x00",
            magic + entry[:-1], magic + entry + b"\x05", magic + b"\xff\xff" + good,
-           magic + entry + entry[: len(entry) // 2]]  # fmt: skip
+           magic + entry + entry[: len(entry) // 2],
+           magic + entry * (rules.MAX_BATCH_BYTES // len(entry) + 1)]  # whole, but too long
     for _ in range(40):
         body = rng.randbytes(rng.randrange(1, 600))
         if body[:3] != magic:
@@ -238,6 +239,14 @@ def hostile_payloads(rng: random.Random, good: bytes) -> list[bytes]:
         cut = magic + entry * rng.randrange(1, 4)
         bad.append(cut[: rng.randrange(len(magic) + 1, len(cut))])
     return bad
+
+
+def test_the_c_link_and_the_rules_agree_on_the_longest_batch():
+    """A batch over it is counted bad by both links (the compiled library's number)."""
+    require_c("nats")
+    from rinions import _native
+
+    assert _native.lib.RN_NATS_MAX_BATCH == rules.MAX_BATCH_BYTES
 
 
 def publish(url: str, subject: str, payloads: list[bytes]) -> None:

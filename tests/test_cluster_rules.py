@@ -64,6 +64,18 @@ def test_foreign_payloads_are_refused():
         rules.unpack(b"hello")
 
 
+def test_no_batch_is_longer_than_a_node_packs():
+    entry = (1000).to_bytes(2, "big") + bytes(1000)
+    most = rules.BATCH_MAGIC + entry * ((rules.MAX_BATCH_BYTES - 3) // len(entry))
+    assert len(rules.unpack(most)) == len(most) // len(entry)
+    with pytest.raises(ValueError, match="more than a node packs"):
+        rules.unpack(most + entry)  # whole, one entry too many
+    biggest = bytes(rules.MAX_BATCH_BYTES - len(rules.BATCH_MAGIC) - 2)
+    assert [bytes(d) for d in rules.unpack(next(rules.pack([biggest])))] == [biggest]
+    with pytest.raises(ValueError, match="does not fit a batch"):
+        list(rules.pack([biggest + b"!"]))
+
+
 # -- names and keys ----------------------------------------------------------------------
 
 

@@ -520,7 +520,8 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
     size_t size = len - r->magic_len;
     c->messages_in++;
     c->bytes_in += (int64_t)len;
-    if (len < r->magic_len || memcmp(data, r->magic, r->magic_len) != 0) {
+    if (len < r->magic_len || len > RN_NATS_MAX_BATCH ||
+        memcmp(data, r->magic, r->magic_len) != 0) {
         c->bad_batches++;
         return;
     }
@@ -555,7 +556,7 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
         b = (unsigned char *)&port;
         b[0] = (unsigned char)(r->tap_port >> 8);
         b[1] = (unsigned char)(r->tap_port & 0xFF);
-        if (len <= 65507 && rn_fanout_send(r->fd, data, len, &ip, &port, NULL, 1) == 1)
+        if (rn_fanout_send(r->fd, data, len, &ip, &port, NULL, 1) == 1)
             c->handed_over++;
         else
             c->bad_batches++;

@@ -21,6 +21,10 @@
 
 #include "relay_path.h"
 
+/* A batch longer than this is not one of ours (rinions/net/relay/cluster_rules.py's
+ * MAX_BATCH_BYTES: no node packs more). */
+#define RN_NATS_MAX_BATCH 60000
+
 typedef struct rn_nats_link rn_nats_link;   /* one NATS connection */
 typedef struct rn_nats_route rn_nats_route; /* one group's subject on it */
 

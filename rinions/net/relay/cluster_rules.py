@@ -72,7 +72,8 @@ def relay_key(salt: bytes, name: bytes) -> bytes:
 
 def pack(datagrams: Iterable[bytes | memoryview], limit: int = MAX_BATCH_BYTES) -> Iterator[bytes]:
     """NATS payloads carrying ``datagrams`` in order: ``RN1`` then (u16 length, bytes) each,
-    every payload at most ``limit`` bytes (one datagram over it travels alone)."""
+    every payload at most ``limit`` bytes (one datagram over it travels alone; ValueError
+    for one that no batch of MAX_BATCH_BYTES holds)."""
     return (payload for payload, _ in pack_counted(datagrams, limit))
 
 
@@ -84,8 +85,8 @@ def pack_counted(
     size = len(BATCH_MAGIC)
     for datagram in datagrams:
         n = len(datagram)
-        if n > 0xFFFF:
-            raise ValueError(f"a datagram of {n} bytes does not fit a batch entry")
+        if len(BATCH_MAGIC) + 2 + n > MAX_BATCH_BYTES:
+            raise ValueError(f"a datagram of {n} bytes does not fit a batch")
         if size + 2 + n > limit and len(parts) > 1:
             yield b"".join(parts), (len(parts) - 1) // 2
             parts, size = [BATCH_MAGIC], len(BATCH_MAGIC)
@@ -96,9 +97,12 @@ def pack_counted(
 
 
 def body_of(payload: bytes) -> memoryview:
-    """A batch's entries after its magic; ValueError when it is not a batch of ours."""
+    """A batch's entries after its magic; ValueError when it is not a batch of ours (no node
+    packs more than MAX_BATCH_BYTES: a relay's datagrams are far shorter)."""
     if payload[: len(BATCH_MAGIC)] != BATCH_MAGIC:
         raise ValueError("not a rinions batch (or a newer version)")
+    if len(payload) > MAX_BATCH_BYTES:
+        raise ValueError(f"a batch of {len(payload)} bytes: more than a node packs")
     return memoryview(payload)[len(BATCH_MAGIC) :]
 
 
