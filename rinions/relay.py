@@ -153,6 +153,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--cluster", metavar="nats://HOST:4222",
                         help="be one relay node of those joined through this NATS server")
+    parser.add_argument("--cluster-file", metavar="FILE",
+                        help="as --cluster, with the NATS URL (and its password) on FILE's "
+                        "first line: not in the process list")
     parser.add_argument("--cluster-engine", choices=ENGINES, default="auto",
                         help="what carries datagrams between nodes: c (the NATS C client, "
                         "libnats, with --engine c), python (nats-py) or auto (c when "
@@ -284,10 +287,19 @@ def _check_options(args: argparse.Namespace) -> None:
     if not 0 <= args.cluster_batch_us <= 100_000:
         raise ConfigError(f"--cluster-batch-us {args.cluster_batch_us}: give 0 (no waiting) "
                           "to 100000 microseconds")  # fmt: skip
+    if args.cluster_file is not None:
+        from rinions.net.relay.cluster_link import url_from_file
+
+        if args.cluster is not None:
+            raise ConfigError("--cluster and --cluster-file: give one of them")
+        args.cluster = url_from_file(args.cluster_file)
+        option = f"--cluster-file {args.cluster_file}:"
+    else:
+        option = "--cluster"
     if args.cluster is not None:
         from rinions.net.relay.cluster import check_url
 
-        check_url(args.cluster)
+        check_url(args.cluster, option)
     if args.user:
         try:
             import pwd

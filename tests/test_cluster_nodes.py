@@ -5,11 +5,13 @@ key, REGIST_DUPLI, LOGOUT and expiry across nodes, a dead node's claim taken ove
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from client_support import make_uuid, transfer, wait_for
@@ -214,6 +216,45 @@ def test_a_nats_server_with_a_password_admits_only_nodes_that_give_it(tmp_path):
             node.stop()
     finally:
         server.stop()
+
+
+def test_the_nats_url_and_its_password_can_come_from_a_file(tmp_path):
+    """--cluster-file: the password is not on the command line (the process list); a file
+    other users may read is warned about; a missing file and both options are one line."""
+    server = NatsServer(tmp_path, credentials=("relay", "s3cret-pw")).start()
+    relay = [sys.executable, "-m", "rinions.relay", "-p", "0", "--stats", "0.3"]
+    try:
+        good = tmp_path / "cluster.url"
+        good.write_text(f"nats://relay:s3cret-pw@127.0.0.1:{server.port}\n")
+        good.chmod(0o600)
+        proc = subprocess.Popen([*relay, "--cluster-file", str(good)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            assert proc.stdout is not None
+            counters = json.loads(proc.stdout.readline())
+            assert counters["cluster"]["connected"]
+            assert "s3cret-pw" not in " ".join(Path(f"/proc/{proc.pid}/cmdline").read_text()
+                                               .split("\0"))  # fmt: skip
+        finally:
+            proc.terminate()
+            _, err = proc.communicate(timeout=20)
+        assert "chmod 600" not in err and "s3cret-pw" not in err
+        wrong = tmp_path / "readable.url"
+        wrong.write_text(f"nats://relay:wrong@127.0.0.1:{server.port}\n")
+        wrong.chmod(0o644)
+        run = subprocess.run([*relay, "--cluster-file", str(wrong)], capture_output=True,
+                             text=True, timeout=60)  # fmt: skip
+        lines = run.stderr.strip().splitlines()
+        assert run.returncode == 1 and len(lines) == 2, run.stderr
+        assert "other users may read it: chmod 600" in lines[0]
+        assert "NATS refused this node" in lines[1] and "wrong" not in run.stderr
+    finally:
+        server.stop()
+    for args in (["--cluster-file", str(tmp_path / "missing")],
+                 ["--cluster", "nats://127.0.0.1:4222", "--cluster-file", str(good)]):
+        run = subprocess.run([*relay, *args], capture_output=True, text=True, timeout=60)
+        assert run.returncode == 2 and run.stderr.strip().count("\n") == 0, run.stderr
+        assert "--cluster-file" in run.stderr and "Traceback" not in run.stderr
 
 
 def test_without_nats_py_the_error_names_the_extra(monkeypatch):

@@ -1,9 +1,11 @@
 """The NATS side of relay nodes (:mod:`rinions.net.relay.cluster`): the client package, the
-checks of ``--cluster``, the key-value bucket and its salt, and the tap read in Python."""
+checks of ``--cluster`` (and ``--cluster-file``), the key-value bucket and its salt, and the
+tap read in Python."""
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import socket
 from typing import Any
@@ -11,6 +13,7 @@ from typing import Any
 from rinions.errors import ConfigError
 from rinions.net.relay import cluster_rules as rules
 
+log = logging.getLogger("rinions.relay")
 
 def nats_client() -> Any:
     """The nats-py package, or a one-line ConfigError saying how to install it."""
@@ -99,9 +102,31 @@ def python_drain(sock: socket.socket, limit: int) -> list[tuple[int, bytes]]:
     return out
 
 
-def check_url(url: str) -> None:
-    """A one-line ConfigError for a ``--cluster`` value that is not a NATS URL, or when
-    nats-py is missing."""
+def url_from_file(path: str) -> str:
+    """The NATS URL on the first line of ``path`` (``--cluster-file``: a password there is not
+    in the process list, as one in ``--cluster`` is); a one-line ConfigError when it cannot be
+    read or its first line is empty, a warning when other users may read it."""
+    try:
+        with open(path, encoding="utf-8") as file:
+            url = file.readline().strip()
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        why = exc.strerror or exc
+        raise ConfigError(f"--cluster-file {path}: cannot read it ({why})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"--cluster-file {path}: not text: write the NATS URL on its first "
+                          "line (nats://USER:PASSWORD@HOST:4222)") from None  # fmt: skip
+    if not url:
+        raise ConfigError(f"--cluster-file {path}: its first line is empty: write the NATS URL "
+                          "there (nats://USER:PASSWORD@HOST:4222)")  # fmt: skip
+    if os.name == "posix" and mode & 0o077:
+        log.warning("--cluster-file %s: other users may read it: chmod 600 %s", path, path)
+    return url
+
+
+def check_url(url: str, option: str = "--cluster") -> None:
+    """A one-line ConfigError for a ``--cluster`` value that is not a NATS URL (``option``
+    names where it came from), or when nats-py is missing."""
     from urllib.parse import urlsplit
 
     try:
@@ -111,7 +136,7 @@ def check_url(url: str) -> None:
         parts, port = None, None
     if parts is None or parts.scheme not in ("nats", "tls") or not parts.hostname:
         shown = url if parts is None else redacted(url)
-        raise ConfigError(f"--cluster {shown!r}: give the NATS server as nats://HOST:4222")
+        raise ConfigError(f"{option} {shown!r}: give the NATS server as nats://HOST:4222")
     del port
     nats_client()
 
@@ -121,4 +146,4 @@ def default_node_name() -> str:
 
 
 __all__ = ["admitted", "bucket", "check_url", "default_node_name", "nats_client",
-           "python_drain", "reachable", "redacted", "salt_of"]  # fmt: skip
+           "python_drain", "reachable", "redacted", "salt_of", "url_from_file"]  # fmt: skip
