@@ -354,6 +354,25 @@ def test_c_and_python_engines_agree_on_recordings(name: str, upper: bool, config
     np.testing.assert_array_equal(limited[0][2], limited[1][2])  # flags
 
 
+@needs_c
+@pytest.mark.parametrize("delta", [2e-9, 5e-9, 3.3e-8, 1e-5])
+@pytest.mark.parametrize(("name", "axis"), [("mElbowLeft", 0), ("mElbowLeft", 2), ("mTorso", 1),
+                                            ("mKneeLeft", 0)])  # fmt: skip
+def test_a_joint_folded_back_on_itself_is_unit_and_alike_in_both_engines(name, axis, delta):
+    """A bone turned by 180 degrees less ``delta`` from its parent's: its direction and the
+    one carried from the parent are nearly opposite, the case where 1 + cos cancels and a
+    norm floor bent the swing (quat.from_two_vectors and its C twin, test_quat's examples)."""
+    local = np.tile([0.0, 0.0, 0.0, 1.0], (1, len(JOINT), 1))
+    local[0, JOINT[name]] = quat.from_axis_angle(np.eye(3)[axis], np.pi - delta)
+    pos, _ = forward_kinematics(local)
+    sdk = NITE.from_sl(pos, True)
+    out = [Solver(NITE, engine=e, filters=(), limits=False).solve_batch(sdk)[0]
+           for e in ("c", "python")]  # fmt: skip
+    for rotations in out:
+        np.testing.assert_allclose(np.linalg.norm(rotations, axis=-1), 1.0, atol=1e-12)
+    _same_rotations(out[0], out[1])
+
+
 def test_engine_option_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ConfigError):
         Solver("nite2", engine="gpu")
