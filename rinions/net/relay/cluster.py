@@ -16,11 +16,10 @@ in :mod:`rinions.net.relay.cluster_rules`; this is the I/O, on the relay's event
 * **Data in C** (``engine="c"``, :mod:`.cluster_link_native`): with the C engine and the NATS
   C client, a group's copies are published by its data-port thread and other nodes' batches
   sent to its members by the link's own loop thread, which reads the client's socket;
-  nothing of it runs here but the
-  batches the relay logic must decide (rate limits, members not yet proven, authenticated
-  groups), which C hands to the tap as one datagram each. nats-py keeps the claims and the
-  heartbeats. While NATS is away the C client drops (and counts) the copies, reconnects by
-  itself and subscribes again.
+  nothing of it runs here but the batches the relay logic must decide (rate limits, members
+  not yet proven, authenticated groups), which C hands to the tap as one datagram each.
+  nats-py keeps the claims and the heartbeats. While NATS is away the C client drops (and
+  counts) the copies, reconnects by itself and subscribes again.
 * **NATS lost**: local members keep being served (nothing local waits for NATS); datagrams
   for other nodes are dropped and counted, a REGIST is decided locally, and when NATS is
   back the node re-creates the bucket if it is gone and claims its members again (a UUID

@@ -15,6 +15,7 @@ from rinions.net.relay import cluster_rules as rules
 
 log = logging.getLogger("rinions.relay")
 
+
 def nats_client() -> Any:
     """The nats-py package, or a one-line ConfigError saying how to install it."""
     try:
