@@ -384,3 +384,26 @@ def test_the_serving_loop_keeps_expiry_stats_and_membership_right(engine):
         assert stats["datagrams_out"] >= sent + len(got_b)
     finally:
         relay.stop()
+
+
+def test_an_idle_ports_thread_sleeps_long_and_still_stops_at_once():
+    """An idle group's serving thread waits in C for WAIT_MS (a second: 150 idle groups
+    woken every 50 ms took 11 % of a core), and close() still stops it at once: an empty
+    datagram to its own port wakes it. Closing frees the port for the next group."""
+    from rinions.net.relay.relay_native import WAIT_MS
+
+    assert WAIT_MS >= 500
+    for _ in range(5):
+        port = new_port("c", 0)
+        group = Group(b"IDLE", KEY, port.port, port, RelayConfig(), 0.0)
+        port.attach(group)
+        time.sleep(0.05)  # the thread is waiting in rn_relay_serve
+        started = time.monotonic()
+        port.close()
+        port.join(WAIT_MS / 1000 + 1)
+        assert port.finished
+        assert time.monotonic() - started < 0.25 * WAIT_MS / 1000
+        assert not group.stats.drops  # the wake-up is no datagram of the group's
+        again = data_socket(HOST, port.port)  # the port is free again
+        assert again is not None
+        again.close()

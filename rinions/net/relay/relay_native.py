@@ -42,7 +42,9 @@ from rinions.net.relay.state import Destinations, Group, int_to_ip
 
 log = logging.getLogger("rinions.relay")
 
-WAIT_MS = 50  #: a data-port thread checks for shutdown this often
+#: a data-port thread checks for shutdown this often; close() wakes it at once (an idle
+#: group's thread wakes no more often than this: 50 ms cost 0.7 % of a core per idle group)
+WAIT_MS = 1000
 
 
 class NativeDataPort:
@@ -305,11 +307,16 @@ class NativeDataPort:
             self.sock.sendto(data, (int_to_ip(ip), port))
 
     def close(self) -> None:
-        """Stop the thread (within ``WAIT_MS``); it closes the socket on its way out."""
+        """Stop the thread (at once: an empty datagram to its own port wakes it; within
+        ``WAIT_MS`` if that is lost); it closes the socket on its way out."""
         self._stop = True
         if self._thread.ident is None:
             self._stop_helper()
             self.sock.close()
+            return
+        with contextlib.suppress(OSError), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            host, port = self.sock.getsockname()[:2]
+            s.sendto(b"", ("127.0.0.1" if host in ("0.0.0.0", "") else host, port))
 
     def join(self, timeout: float = 2.0) -> None:
         if self._thread.ident is not None:
@@ -334,6 +341,9 @@ class NativeDataPort:
                 r = lib.rn_relay_serve(fd, g, lock, buf, slot, batch, lens, ips, ports,
                                        self.split_min, spin, WAIT_MS, state, state + 1,
                                        when)  # fmt: skip
+                if r == need_python and self._stop:  # closing: close() woke it
+                    lib.rn_relay_lock_release(lock)
+                    break
                 if r == need_python:  # rn_relay_serve holds the lock
                     try:
                         self._handle_batch(state[0], when[0], start=state[1])
