@@ -15,31 +15,13 @@ from __future__ import annotations
 
 import argparse
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_cluster import cpu_of, member  # noqa: E402
-from bench_relay import HOST, ROOT, free_port  # noqa: E402
-
-
-class QuietRelay:
-    """A relay with a wide range of data ports (one per group)."""
-
-    def __init__(self, engine: str, groups: int) -> None:
-        self.login_port = free_port()
-        low = 20000 + free_port() % 20000
-        args = [sys.executable, "-m", "rinions.relay", "-p", str(self.login_port), "--bind",
-                HOST, "--min-port", str(low), "--max-port", str(low + groups + 50), "--engine",
-                engine]  # fmt: skip
-        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL)  # fmt: skip
-
-    def close(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(10)
+from bench_relay import Relay  # noqa: E402
 
 
 def share_of_a_core(pid: int, seconds: float) -> float:
@@ -54,7 +36,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--engine", default="c", choices=("c", "python"))
     args = parser.parse_args()
-    relay = QuietRelay(args.engine, args.groups)
+    relay = Relay(args.engine, low=20000, ports=args.groups + 50)  # one data port per group
     socks: list[socket.socket] = []
     try:
         time.sleep(1.0)

@@ -161,15 +161,19 @@ def drain(sock: socket.socket) -> None:
 
 
 class Relay:
-    """``python -m rinions.relay`` in a child process; counters via SIGUSR1."""
+    """``python -m rinions.relay`` in a child process; counters via SIGUSR1. ``python`` and
+    ``checkout`` run another revision (its modules come first from its folder); ``low`` and
+    ``ports``: its data ports."""
 
-    def __init__(self, engine: str, extra: list[str] | None = None) -> None:
+    def __init__(self, engine: str, extra: list[str] | None = None, *,
+                 python: str = sys.executable, checkout: Path = ROOT, low: int | None = None,
+                 ports: int = 50) -> None:  # fmt: skip
         self.login_port = free_port()
-        low = 30000 + os.getpid() % 20000
-        args = [sys.executable, "-m", "rinions.relay", "-p", str(self.login_port),
-                "--bind", HOST, "--min-port", str(low), "--max-port", str(low + 50)]  # fmt: skip
+        low = 30000 + os.getpid() % 20000 if low is None else low
+        args = [python, "-m", "rinions.relay", "-p", str(self.login_port),
+                "--bind", HOST, "--min-port", str(low), "--max-port", str(low + ports)]  # fmt: skip
         args += ["--engine", engine, *(extra or [])]
-        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE,
+        self.proc = subprocess.Popen(args, cwd=checkout, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)  # fmt: skip
         pin(self.proc.pid, FORWARDER_CPUS)
 

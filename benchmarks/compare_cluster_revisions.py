@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,25 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from batched_load import carried, measure_interleaved  # noqa: E402
 from bench_cluster import Nats, cpu_of, drain, member  # noqa: E402
-from bench_relay import HOST, ROOT, fine_timer_slack, free_port, packets  # noqa: E402
+from bench_relay import ROOT, Relay, fine_timer_slack, packets  # noqa: E402
 
 DELAY_COUNT = 20000  #: datagrams per set-up and run
-
-
-class Node:
-    """``python -m rinions.relay`` of one checkout (``cwd``: its modules come first)."""
-
-    def __init__(self, python: str, checkout: Path, extra: list[str], low: int) -> None:
-        self.login_port = free_port()
-        args = [python, "-m", "rinions.relay", "-p", str(self.login_port), "--bind", HOST,
-                "--min-port", str(low), "--max-port", str(low + 40), "--engine", "c",
-                *extra]  # fmt: skip
-        self.proc = subprocess.Popen(args, cwd=checkout, stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, text=True)  # fmt: skip
-
-    def close(self) -> None:
-        self.proc.kill()
-        self.proc.wait(10)
 
 
 def main() -> int:
@@ -68,20 +51,21 @@ def main() -> int:
     fine_timer_slack()
     nats = Nats(tempfile.mkdtemp(prefix="compare-cluster-"), args.nats_procs)
     low = 30000 + os.getpid() % 20000
-    made: list[Node] = []
+    made: list[Relay] = []
     setups: dict[str, tuple] = {}  # name -> (destination, datagrams, pids)
     rx: socket.socket | None = None
     try:
         checkouts = {"old": (args.old_python, args.old.resolve()), "new": (sys.executable, ROOT)}
         for k, (name, (python, checkout)) in enumerate(checkouts.items()):
-            pair = [Node(python, checkout, ["--cluster", nats.url, "--node-name", name + side],
-                         low + 100 * k + 50 * i) for i, side in enumerate("ab")]  # fmt: skip
+            pair = [Relay("c", ["--cluster", nats.url, "--node-name", name + side],
+                          python=python, checkout=checkout, low=low + 100 * k + 50 * i,
+                          ports=40) for i, side in enumerate("ab")]  # fmt: skip
             made += pair
             tx, key, (data, nat) = member(pair[0], f"{1:036d}", "P" + name.upper())
             rx = member(pair[1], f"{2:036d}", "P" + name.upper(), sock=rx)[0]
             pids = [pair[0].proc.pid, pair[1].proc.pid, nats.proc.pid]
             setups[name] = (data, packets(key, f"{1:036d}".encode(), nat), pids)
-        alone = Node(sys.executable, ROOT, [], low + 250)
+        alone = Relay("c", low=low + 250, ports=40)
         made.append(alone)
         tx, key, (data, nat) = member(alone, f"{1:036d}", "ALONE")
         member(alone, f"{2:036d}", "ALONE", sock=rx)

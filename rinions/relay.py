@@ -287,18 +287,15 @@ def _check_options(args: argparse.Namespace) -> None:
     if not 0 <= args.cluster_batch_us <= 100_000:
         raise ConfigError(f"--cluster-batch-us {args.cluster_batch_us}: give 0 (no waiting) "
                           "to 100000 microseconds")  # fmt: skip
-    if args.cluster_file is not None:
-        from rinions.net.relay.cluster_link import url_from_file
+    from rinions.net.relay.cluster_link import check_url, url_from_file
 
+    option = "--cluster"
+    if args.cluster_file is not None:
         if args.cluster is not None:
             raise ConfigError("--cluster and --cluster-file: give one of them")
         args.cluster = url_from_file(args.cluster_file)
         option = f"--cluster-file {args.cluster_file}:"
-    else:
-        option = "--cluster"
     if args.cluster is not None:
-        from rinions.net.relay.cluster import check_url
-
         check_url(args.cluster, option)
     if args.user:
         try:

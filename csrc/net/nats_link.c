@@ -15,7 +15,6 @@
 #ifdef _WIN32
 #include <winsock2.h>
 #include <windows.h>
-typedef SOCKET nl_socket;
 #define NL_NO_SOCKET INVALID_SOCKET
 #define nl_close_socket closesocket
 #else
@@ -26,7 +25,6 @@ typedef SOCKET nl_socket;
 #include <poll.h>
 #include <sys/socket.h>
 #include <unistd.h>
-typedef int nl_socket;
 #define NL_NO_SOCKET (-1)
 #define nl_close_socket close
 #endif
@@ -45,9 +43,6 @@ typedef struct natsMsg natsMsg;
 typedef struct __natsStatistics natsStatistics;
 typedef int natsStatus;     /* an enum: NATS_OK is 0 */
 typedef int natsConnStatus; /* an enum */
-typedef void (*natsMsgHandler)(natsConnection *nc, natsSubscription *sub, natsMsg *msg,
-                               void *closure);
-typedef void (*natsOnCompleteCB)(void *closure);
 #ifdef _WIN32
 typedef SOCKET natsSock;
 #else
@@ -163,7 +158,7 @@ struct rn_nats_link {
     int has_fd, want_read, want_write, stopping;
     int64_t reconnects;
     rn_relay_lock *write_lock; /* one writer at a time (see nl_write_out) */
-    nl_socket wake; /* a loopback UDP socket connected to itself: wakes rn_nats_run */
+    natsSock wake; /* a loopback UDP socket connected to itself: wakes rn_nats_run */
     rn_relay_lock *routes_lock; /* routes, and every delivery */
     rn_nats_route **routes; /* those that had messages lately first */
     int n_routes, cap_routes;
@@ -516,8 +511,8 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
 {
     rn_relay_group *g = r->g;
     rn_nats_counts *c = &r->counts;
-    const unsigned char *body = data + r->magic_len;
-    size_t size = len - r->magic_len;
+    const unsigned char *body;
+    size_t size;
     c->messages_in++;
     c->bytes_in += (int64_t)len;
     if (len < r->magic_len || len > RN_NATS_MAX_BATCH ||
@@ -525,6 +520,8 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
         c->bad_batches++;
         return;
     }
+    body = data + r->magic_len;
+    size = len - r->magic_len;
     if (g->members > 0 && !g->throttled) {
         int32_t n = 0, entries = 0;
         int j;

@@ -86,8 +86,8 @@ async def salt_of(kv: Any, proposal: bytes) -> bytes:
         return bytes((await kv.get(rules.SALT_KEY)).value)
 
 
-#: the tap's receive size: the C link hands over whole batches (up to MAX_BATCH_BYTES)
-_TAP_READ = 65536
+#: the tap's receive size: the C link hands over whole batches (no longer ones: it refuses them)
+_TAP_READ = rules.MAX_BATCH_BYTES
 
 
 def python_drain(sock: socket.socket, limit: int) -> list[tuple[int, bytes]]:
