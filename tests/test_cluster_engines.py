@@ -162,15 +162,26 @@ def test_a_full_outbox_drops_and_counts_and_writes_nothing_outside(kind, members
 
 # -- other nodes' batches -----------------------------------------------------------------
 
-BODIES = st.lists(st.binary(min_size=0, max_size=700), max_size=12)
+#: entries of every length around what a relay forwards (64-2048 bytes), with the group's key
+#: or another one in the key field
+ENTRIES = st.lists(st.tuples(st.one_of(st.integers(0, 700), st.integers(2000, 2100)),
+                             st.booleans(), st.binary(min_size=0, max_size=40)),
+                   max_size=12)  # fmt: skip
+
+
+def keyed_entry(n: int, ours: bool, noise: bytes) -> bytes:
+    key = KEY if ours else b"L" * len(KEY)
+    return (b"\x01\x00\x00\x00" + key + noise + bytes(n))[:n]
 
 
 @settings(
     max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
-@given(datagrams=BODIES, cut=st.one_of(st.none(), st.integers(0, 9000)))
-def test_a_packed_batch_is_parsed_and_sent_alike_or_refused_alike(kind, members, datagrams,
-                                                                  cut):  # fmt: skip
+@given(entries=ENTRIES, cut=st.one_of(st.none(), st.integers(0, 9000)), with_key=st.booleans())
+def test_a_packed_batch_is_parsed_and_sent_alike_or_refused_alike(kind, members, entries, cut,
+                                                                  with_key):  # fmt: skip
+    datagrams = [keyed_entry(*e) for e in entries]
+    key = KEY if with_key else None
     payload = b"".join(rules.pack(datagrams)) if datagrams else rules.BATCH_MAGIC
     body = rules.body_of(payload)
     if cut is not None:
@@ -182,16 +193,16 @@ def test_a_packed_batch_is_parsed_and_sent_alike_or_refused_alike(kind, members,
         port.feed([(d, (HOST, sport)) for k in range(2) for d, sport in _enrol(k, members)], 0.0)
         _received(members)
         try:
-            want = [bytes(d) for d in rules.unpack_body(body)]
+            want = [bytes(d) for d in rules.unpack_body(body, key)]
         except ValueError:
             want = None
         with port.hold():
             if want is None:
                 with pytest.raises(ValueError):
-                    port.fanout_packed(body, group.dests, None)
+                    port.fanout_packed(body, group.dests, None, key)
                 sent = 0
             else:
-                sent, count = port.fanout_packed(body, group.dests, np.array([1]))
+                sent, count = port.fanout_packed(body, group.dests, np.array([1]), key)
                 assert count == len(want) and sent == len(want)
         got = _received(members, {members[1].getsockname(): sent})
         assert got[members[0].getsockname()] == []  # not picked

@@ -25,7 +25,7 @@ from client_support import make_uuid, transfer, wait_for
 from cluster_support import Member, RelayNode, require_nats_c
 from conftest import require_c
 
-from rinions.formats import HEADER_SIZE, Command, Reply
+from rinions.formats import HDR_OFF_KEY, HEADER_SIZE, KEY_LENGTH, Command, Reply
 from rinions.net import codec as protocol
 from rinions.net.relay import cluster_rules as rules
 from rinions.net.relay.config import RelayConfig
@@ -225,13 +225,22 @@ def rules_burst() -> float:
 
 def hostile_payloads(rng: random.Random, good: bytes) -> list[bytes]:
     """Batches that are not whole: wrong or missing magic, cut lengths, lengths past the
-    end, random bytes, more than a node ever packs; all must be dropped whole and counted."""
+    end, random bytes, more than a node ever packs; and whole ones with a datagram no relay
+    forwards (shorter than a header, longer than 2048 bytes, another group's key) after a
+    good one; all must be dropped whole and counted."""
     magic = rules.BATCH_MAGIC
     entry = len(good).to_bytes(2, "big") + good
+
+    def whole(*datagrams: bytes) -> bytes:
+        return magic + b"".join(len(d).to_bytes(2, "big") + d for d in datagrams)
+
+    stranger = good[:HDR_OFF_KEY] + b"Z" * KEY_LENGTH + good[HDR_OFF_KEY + KEY_LENGTH :]
     bad = [b"", b"R", magic[:2], b"XX1" + entry, b"RN2" + entry, magic + b"\x00",
            magic + entry[:-1], magic + entry + b"\x05", magic + b"\xff\xff" + good,
            magic + entry + entry[: len(entry) // 2],
-           magic + entry * (rules.MAX_BATCH_BYTES // len(entry) + 1)]  # whole, but too long
+           magic + entry * (rules.MAX_BATCH_BYTES // len(entry) + 1),  # whole, but too long
+           whole(good, good[: HEADER_SIZE - 1]), whole(good, good.ljust(2049, b"\0")),
+           whole(good, stranger)]  # fmt: skip
     for _ in range(40):
         body = rng.randbytes(rng.randrange(1, 600))
         if body[:3] != magic:

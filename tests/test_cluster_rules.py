@@ -12,7 +12,7 @@ from client_support import transfer
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rinions.formats import KEY_LENGTH, Command, Reply
+from rinions.formats import HDR_OFF_KEY, HEADER_SIZE, KEY_LENGTH, RELAY_DATAGRAM_MAX, Command, Reply
 from rinions.net import codec as protocol
 from rinions.net.relay import cluster_rules as rules
 from rinions.net.relay.cluster_rules import Claim, Decision
@@ -25,7 +25,12 @@ _ALPHABET = set(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789
 # -- batches ---------------------------------------------------------------------------
 
 
-@given(st.lists(st.binary(min_size=0, max_size=2048), max_size=40), st.integers(64, 9000))
+#: what a relay forwards, so what a batch may hold: a header at least, at most the
+#: original's 2048-byte buffer
+FORWARDED = st.binary(min_size=HEADER_SIZE, max_size=RELAY_DATAGRAM_MAX)
+
+
+@given(st.lists(FORWARDED, max_size=40), st.integers(64, 9000))
 def test_batches_carry_every_datagram_in_order_within_the_limit(datagrams, limit):
     payloads = list(rules.pack(datagrams, limit))
     back = [bytes(d) for p in payloads for d in rules.unpack(p)]
@@ -43,7 +48,8 @@ def test_one_message_carries_many_small_datagrams():
     assert len(payloads[0]) == len(rules.BATCH_MAGIC) + 100 * (2 + 200)
 
 
-@given(st.lists(st.binary(min_size=1, max_size=300), min_size=1, max_size=5), st.data())
+@given(st.lists(st.binary(min_size=HEADER_SIZE, max_size=300), min_size=1, max_size=5),
+       st.data())
 def test_a_cut_batch_is_refused_never_misread(datagrams, data):
     payload = next(rules.pack(datagrams))
     cut = data.draw(st.integers(len(rules.BATCH_MAGIC), len(payload) - 1))
@@ -71,9 +77,35 @@ def test_no_batch_is_longer_than_a_node_packs():
     with pytest.raises(ValueError, match="more than a node packs"):
         rules.unpack(most + entry)  # whole, one entry too many
     biggest = bytes(rules.MAX_BATCH_BYTES - len(rules.BATCH_MAGIC) - 2)
-    assert [bytes(d) for d in rules.unpack(next(rules.pack([biggest])))] == [biggest]
+    assert len(next(rules.pack([biggest]))) == rules.MAX_BATCH_BYTES
     with pytest.raises(ValueError, match="does not fit a batch"):
         list(rules.pack([biggest + b"!"]))
+
+
+KEY = b"K" * KEY_LENGTH
+
+
+def keyed(n: int, key: bytes = KEY) -> bytes:
+    """n bytes with ``key`` in the header's key field (as much of it as fits)."""
+    return (bytes(HDR_OFF_KEY) + key + bytes(max(0, n)))[:n]
+
+
+@given(st.lists(st.tuples(st.integers(0, RELAY_DATAGRAM_MAX + 60), st.booleans()), min_size=1,
+                max_size=6), st.booleans())  # fmt: skip
+def test_a_batch_holds_only_what_a_relay_forwards_or_none_of_it_is_read(entries, with_key):
+    """Each entry a relay would forward (a header at least, the original's 2048 bytes at most,
+    with the group's key when the key is asked for), or the batch is refused whole: no node
+    packs anything else, so it comes from a stranger."""
+    datagrams = [keyed(n, KEY if ours else b"L" * KEY_LENGTH) for n, ours in entries]
+    payload = rules.BATCH_MAGIC + b"".join(len(d).to_bytes(2, "big") + d for d in datagrams)
+    key = KEY if with_key else None
+    forwarded = all(HEADER_SIZE <= n <= RELAY_DATAGRAM_MAX and (ours or not with_key)
+                    for n, ours in entries)  # fmt: skip
+    if forwarded:
+        assert [bytes(d) for d in rules.unpack(payload, key)] == datagrams
+    else:
+        with pytest.raises(ValueError, match="no relay forwards one|another group's key"):
+            rules.unpack(payload, key)
 
 
 # -- names and keys ----------------------------------------------------------------------

@@ -288,7 +288,7 @@ int rn_recv_batch(intptr_t fd, unsigned char *buf, size_t slot, int max,
 
 long rn_fanout_packed(intptr_t fd, const unsigned char *body, size_t len, int32_t *idx,
                       int32_t count, const uint32_t *ip_be, const uint16_t *port_be,
-                      int table_n, int32_t *entries)
+                      int table_n, const unsigned char *key, int32_t *entries)
 {
     void *data[RN_FANOUT_BATCH];
     size_t lens[RN_FANOUT_BATCH];
@@ -304,7 +304,10 @@ long rn_fanout_packed(intptr_t fd, const unsigned char *body, size_t len, int32_
         if (at + 2 > len)
             return -1;
         n = ((size_t)body[at] << 8) | body[at + 1];
-        if (at + 2 + n > len)
+        if (at + 2 + n > len || n < RN_WIRE_HEADER_SIZE || n > RN_FANOUT_SLOT)
+            return -1;
+        if (key != NULL &&
+            memcmp(body + at + 2 + RN_WIRE_OFF_KEY, key, RN_WIRE_KEY_LENGTH) != 0)
             return -1;
         at += 2 + n;
         k++;

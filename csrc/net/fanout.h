@@ -34,10 +34,12 @@ long rn_fanout_batch(intptr_t fd, void **data, const size_t *len, int32_t **idx,
 /* Send every datagram of a packed body, (u16 big-endian length, bytes) entries back to back
  * (a relay-cluster batch after its magic), in order, each to the count destinations idx
  * (NULL: 0..count-1) of a table of table_n. *entries gets the number of datagrams. Returns
- * the sends done, or -1 (nothing sent) when the body is not a whole number of entries. */
+ * the sends done, or -1 (nothing sent) when the body is not a whole number of entries or
+ * one is not what a relay forwards: shorter than a header, longer than RN_FANOUT_SLOT, or
+ * (key not NULL) with another key in its 16-byte key field. */
 long rn_fanout_packed(intptr_t fd, const unsigned char *body, size_t len, int32_t *idx,
                       int32_t count, const uint32_t *ip_be, const uint16_t *port_be,
-                      int table_n, int32_t *entries);
+                      int table_n, const unsigned char *key, int32_t *entries);
 
 /* Receive up to max datagrams without blocking into buf (max slots of `slot` bytes).
  * lens[i] is the datagram size, or -1 when it was larger than a slot (truncated).

@@ -530,7 +530,7 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
             if (j != g->tap)
                 g->picks[n++] = j;
         sent = rn_fanout_packed(r->fd, body, size, g->picks, n, g->ip_be, g->port_be,
-                                g->members, &entries);
+                                g->members, g->key, &entries);
         if (sent < 0) {
             c->bad_batches++;
             return;

@@ -93,11 +93,11 @@ class PinnedMembers:
         body = rules.body_of(payload)
         local = self._local_members()
         if not self.throttled and len(local):
-            sent, count = self.transport.fanout_packed(body, self.dests, local)
+            sent, count = self.transport.fanout_packed(body, self.dests, local, self.key)
             self.stats.datagrams_out += sent
             self.stats.bytes_out += sent * (len(body) - 2 * count) // max(count, 1)
             return count
-        datagrams = rules.unpack_body(body)
+        datagrams = rules.unpack_body(body, self.key)
         self.deliver(datagrams, now)
         return len(datagrams)
 

@@ -25,7 +25,7 @@ import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
-from rinions.formats import KEY_LENGTH
+from rinions.formats import HDR_OFF_KEY, HEADER_SIZE, KEY_LENGTH, RELAY_DATAGRAM_MAX
 
 BUCKET = "rinions"  #: the JetStream key-value bucket of claims and the salt
 SALT_KEY = "salt"
@@ -106,14 +106,17 @@ def body_of(payload: bytes) -> memoryview:
     return memoryview(payload)[len(BATCH_MAGIC) :]
 
 
-def unpack(payload: bytes) -> list[memoryview]:
+def unpack(payload: bytes, key: bytes | None = None) -> list[memoryview]:
     """The datagrams of one batch; ValueError when it is not a whole batch of ours."""
-    return unpack_body(body_of(payload))
+    return unpack_body(body_of(payload), key)
 
 
-def unpack_body(body: bytes | memoryview) -> list[memoryview]:
+def unpack_body(body: bytes | memoryview, key: bytes | None = None) -> list[memoryview]:
     """The datagrams of a batch's entries ((u16 length, bytes) each; the C engine's
-    ``rn_fanout_packed`` parses the same); ValueError when one is cut."""
+    ``rn_fanout_packed`` parses the same); ValueError when one is cut or is not what a
+    relay forwards: shorter than a header, longer than the original's 2048-byte buffer, or
+    (``key`` given: the group's) with another key. A node packs only what its group
+    forwards, so such a batch was never packed by a node: none of it reaches a member."""
     view = memoryview(body)
     out = []
     at, end = 0, len(view)
@@ -124,6 +127,10 @@ def unpack_body(body: bytes | memoryview) -> list[memoryview]:
         at += 2
         if at + n > end:
             raise ValueError("batch cut inside a datagram")
+        if not HEADER_SIZE <= n <= RELAY_DATAGRAM_MAX:
+            raise ValueError(f"a datagram of {n} bytes: no relay forwards one")
+        if key is not None and view[at + HDR_OFF_KEY : at + HDR_OFF_KEY + KEY_LENGTH] != key:
+            raise ValueError("a datagram with another group's key")
         out.append(view[at : at + n])
         at += n
     return out

@@ -47,11 +47,16 @@ class DataPort(Transport, Protocol):
         """:meth:`fanout` of each datagram in order; returns the datagrams sent."""
 
     def fanout_packed(
-        self, body: bytes | memoryview, dests: Destinations, idx: np.ndarray | None
+        self,
+        body: bytes | memoryview,
+        dests: Destinations,
+        idx: np.ndarray | None,
+        key: bytes | None = None,
     ) -> tuple[int, int]:
         """:meth:`fanout_many` of the datagrams of a packed batch body
-        (:func:`~rinions.net.relay.cluster_rules.unpack_body`): (sends, datagrams);
-        ValueError, nothing sent, when it is cut."""
+        (:func:`~rinions.net.relay.cluster_rules.unpack_body`, with the group's ``key``):
+        (sends, datagrams); ValueError, nothing sent, when it is cut or holds a datagram no
+        relay forwards."""
 
     def tap_outbox(self, capacity: int = 4 << 20) -> bool:
         """Collect the pinned member's copies in memory (True), or keep sending them to it
@@ -167,9 +172,13 @@ class PythonDataPort(asyncio.DatagramProtocol):
         return sum(self.fanout(data, dests, idx) for data in datagrams)
 
     def fanout_packed(
-        self, body: bytes | memoryview, dests: Destinations, idx: np.ndarray | None
+        self,
+        body: bytes | memoryview,
+        dests: Destinations,
+        idx: np.ndarray | None,
+        key: bytes | None = None,
     ) -> tuple[int, int]:
-        datagrams = unpack_body(body)
+        datagrams = unpack_body(body, key)
         return self.fanout_many(datagrams, dests, idx), len(datagrams)
 
     def tap_outbox(self, capacity: int = 4 << 20) -> bool:

@@ -280,21 +280,23 @@ class NativeDataPort:
             self.group.stats.drops["send_failed"] += failed
         return sent
 
-    def fanout_packed(self, body: bytes | memoryview, dests: Destinations,
-                      idx: np.ndarray | None) -> tuple[int, int]:  # fmt: skip
+    def fanout_packed(self, body: bytes | memoryview, dests: Destinations, idx: np.ndarray | None,
+                      key: bytes | None = None) -> tuple[int, int]:  # fmt: skip
         """Each datagram of a packed body ((u16 length, bytes) entries, a cluster batch after
         its magic) to ``idx`` (None: all) in order, parsed and sent in C: (sends, datagrams);
-        ValueError (nothing sent) when the body is cut (called under :meth:`hold`)."""
+        ValueError (nothing sent) when the body is cut or holds a datagram no relay forwards
+        (with ``key``: one of another group) (called under :meth:`hold`)."""
         count = dests.count if idx is None else len(idx)
         ffi = self._ffi
         picks = ffi.NULL if idx is None else ffi.from_buffer("int32_t[]", idx.astype(np.int32))
         tables = self._tables_for(dests)
         entries = ffi.new("int32_t *")
+        keyed = ffi.NULL if key is None else ffi.from_buffer(key.ljust(KEY_LENGTH, b"\0"))
         sent = self._lib.rn_fanout_packed(self.fd, ffi.from_buffer(body), len(body), picks,
                                           count, tables.ip_c, tables.port_c, tables.count,
-                                          entries)  # fmt: skip
+                                          keyed, entries)  # fmt: skip
         if sent < 0:
-            raise ValueError("batch cut inside an entry")
+            raise ValueError("batch cut inside an entry, or one no relay forwards")
         failed = entries[0] * count - sent
         if failed and self.group is not None:
             self.group.stats.drops["send_failed"] += failed
