@@ -151,6 +151,9 @@ void rn_nats_header_check(void) /* each slot takes the client's function without
 /* The connection runs on the relay's own event loop (natsOptions_SetEventLoop): one thread,
  * rn_nats_run, reads the socket and sends each batch to the members itself, with no hand-over
  * to a delivery thread; a publishing thread writes its own message out. */
+#define NL_SPENT_MAX 256 /* delivered messages kept before they are destroyed together */
+#define NL_SPENT_AGE 0.02 /* s: or once the oldest is this old, at the thread's next wake */
+
 struct rn_nats_link {
     natsConnection *nc;
     rn_relay_lock *lock; /* fd, wants, stopping, reconnects */
@@ -164,6 +167,12 @@ struct rn_nats_link {
     int n_routes, cap_routes;
     natsStatistics *stats;  /* rn_nats_run's: how many messages the client has read */
     uint64_t in_msgs;
+    /* Messages delivered, destroyed together (rn_nats_run's): natsMsg_Destroy hands each to
+     * the client's collector thread and wakes it when it waits, one more thread woken per
+     * message; a few dozen at a time cost one wake-up. */
+    natsMsg *spent[NL_SPENT_MAX];
+    int n_spent;
+    double spent_since;
 };
 
 struct rn_nats_route {
@@ -560,6 +569,25 @@ static void nl_deliver(rn_nats_route *r, const unsigned char *data, size_t len)
     }
 }
 
+/* Destroy the delivered messages kept (rn_nats_run's thread, or after it ended). */
+static void nl_spent_free(rn_nats_link *link)
+{
+    int i;
+    for (i = 0; i < link->n_spent; i++)
+        nl.msg_destroy(link->spent[i]);
+    link->n_spent = 0;
+}
+
+/* Keep a delivered message to destroy with others (all at once when full). */
+static void nl_spent_keep(rn_nats_link *link, natsMsg *msg)
+{
+    if (link->n_spent == NL_SPENT_MAX)
+        nl_spent_free(link);
+    if (link->n_spent == 0)
+        link->spent_since = rn_relay_now();
+    link->spent[link->n_spent++] = msg;
+}
+
 /* How many messages the client has read so far. */
 static uint64_t nl_messages_read(rn_nats_link *link)
 {
@@ -590,7 +618,7 @@ static void nl_deliver_pending(rn_nats_link *link, uint64_t arrived)
                 nl_deliver(r, (const unsigned char *)nl.msg_data(msg), (size_t)len);
                 rn_relay_lock_release(r->lock);
             }
-            nl.msg_destroy(msg);
+            nl_spent_keep(link, msg);
             if (arrived > 0)
                 arrived--;
         }
@@ -682,6 +710,8 @@ void rn_nats_run(rn_nats_link *link)
             if (link->in_msgs != read_before)
                 nl_deliver_pending(link, link->in_msgs - read_before);
         }
+        if (link->n_spent > 0 && rn_relay_now() - link->spent_since >= NL_SPENT_AGE)
+            nl_spent_free(link);
         if (writable)
             nl_write_out(link);
     }
@@ -702,6 +732,7 @@ void rn_nats_free(rn_nats_link *link)
 {
     if (link == NULL)
         return;
+    nl_spent_free(link);
     nl.destroy(link->nc);
     nl_link_free(link);
 }
