@@ -1,147 +1,154 @@
 """A load generator and receivers that cost the machine little, for bench_cluster.py.
 
-On this 2-core machine one Python ``sendto`` per datagram costs about 10 us and one
-``recv`` about 5 us: at 100k datagrams/s the harness alone would take 1.5 cores from the
-relays it measures. Here the feeder wakes every ``TICK`` seconds and sends every datagram
-then due at once, stamped as it leaves: on Linux as UDP segmentation offload (one
-``sendmsg`` with ``UDP_SEGMENT`` for up to 64 datagrams of one size, which the kernel cuts
-into the same datagrams before the relay's socket gets them), else in one ``sendmmsg`` (the
-C core's ``rn_fanout_batch``); the receivers read with ``recvmmsg`` (``rn_recv_wait``).
-Arrivals at the relay come in bursts of at most ``TICK`` of traffic, as from many clients
+On this 2-core machine the relays share the cores with the load that measures them. A
+Python feeder waking every 100 us and a Python receiver took 11.3 us of CPU per datagram at
+75k/s, 0.85 of a core. Here both are C (``batched_load.c``, built with cffi on first use
+into the temporary folder) and run without the GIL: 7.4 us, most of it the feeder's 10,000
+timer wake-ups a second (about 30 us of CPU each on this virtual machine), and the
+receiver's wake-ups are no longer in the figures:
+
+* the feeder wakes every ``TICK`` seconds (absolute ticks, no drift) and sends every
+  datagram then due at once, stamped as it leaves: runs of one size as UDP segmentation
+  offload (one ``sendmsg`` with ``UDP_SEGMENT`` for up to 64 datagrams, which the kernel
+  cuts into the same datagrams before the relay's socket gets them), else one ``sendmmsg``;
+* the receiver (a thread) drains its socket every ``LAZY`` seconds with ``recvmmsg``, and
+  takes each datagram's arrival from the kernel (``SO_TIMESTAMPNS``): the delay runs from
+  the feeder's send to the datagram reaching the member's socket, and the receiver's own
+  wake-up neither adds to it nor competes with the relays for a core while they forward.
+
+Arrivals at a relay come in bursts of at most ``TICK`` of traffic, as from many clients
 whose frames fall into the same instant.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import hashlib
+import importlib
+import resource
 import socket
+import sys
+import tempfile
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
-from rinions import _native
-
 TICK = 100e-6  #: s between the feeder's wake-ups
-_CAP = 256  #: datagrams per sendmmsg call
-_SEGMENTS = 64  #: datagrams per UDP_SEGMENT send (the kernel's limit)
-_UDP_SEGMENT = 103  #: linux/udp.h
+LAZY = 1e-3  #: s between the receiver's drains (the kernel's timestamps keep the delays)
+QUIET_MS = 1000  #: the receiver gives up after this much silence
+
+_CDEF = """
+double ld_feed(int fd, uint32_t ip_be, uint16_t port_be, unsigned char *const *data,
+               const int32_t *len, int n_data, long count, double rate, long tick_ns,
+               int64_t *stamps);
+long ld_receive(int fd, long count, int quiet_ms, long lazy_us, int64_t *arrivals,
+                int64_t *last);
+"""
+_SOURCE = Path(__file__).with_suffix(".c")
+_built = None
 
 
-def _segmenter(sock: socket.socket, dest: tuple[str, int]):
-    """A function sending datagrams of one size in one UDP_SEGMENT send, or None where the
-    kernel has none (then sendmmsg is used)."""
-    if not hasattr(socket, "SOL_UDP"):
-        return None
-    import struct
+def _lib():
+    """The compiled load generator (ffi, lib), built once per version of its source."""
+    global _built
+    if _built is None:
+        if not sys.platform.startswith("linux"):
+            raise SystemExit("the benchmarks' load generator needs Linux (recvmmsg, UDP_SEGMENT)")
+        from cffi import FFI
 
-    def send(datagrams: list[bytes]) -> None:
-        size = struct.pack("H", len(datagrams[0]))
-        sock.sendmsg([b"".join(datagrams)], [(socket.SOL_UDP, _UDP_SEGMENT, size)], 0, dest)
+        source = _SOURCE.read_text()
+        name = "_rinions_bench_load_" + hashlib.sha1((_CDEF + source).encode()).hexdigest()[:12]
+        folder = Path(tempfile.gettempdir()) / "rinions-bench-load"
+        folder.mkdir(exist_ok=True)
+        if not any(folder.glob(name + ".*so")):
+            ffi = FFI()
+            ffi.cdef(_CDEF)
+            ffi.set_source(name, source, extra_compile_args=["-O2"])
+            ffi.compile(tmpdir=str(folder), verbose=False)
+        sys.path.insert(0, str(folder))
+        module = importlib.import_module(name)
+        _built = module.ffi, module.lib
+    return _built
 
-    try:
-        send([b"\0"] * 2)  # probe (the relay drops it: shorter than a header)
-    except OSError:
-        return None
-    return send
+
+class Datagrams:
+    """``pkts`` as the C feeder takes them (pointers and lengths, made once)."""
+
+    def __init__(self, pkts: list[bytes]) -> None:
+        ffi, _ = _lib()
+        self._keep = [ffi.from_buffer("unsigned char[]", p) for p in pkts]
+        self.data = ffi.new("unsigned char *[]", self._keep)
+        self.lens = ffi.new("int32_t[]", [len(p) for p in pkts])
+        self.count = len(pkts)
 
 
 def _ipv4(host: str) -> int:
     return int.from_bytes(socket.inet_aton(host), "little")  # network order in memory
 
 
-def feed(sock: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: float,
-         count: int, stamps: np.ndarray | None = None, tick: float = TICK) -> float:  # fmt: skip
-    """Send ``count`` of ``pkts`` (cycling) paced at ``rate``/s, waking every ``tick`` s;
-    the achieved rate. When ``stamps`` is given, stamps[i] gets datagram i's send time
-    (perf_counter_ns)."""
-    ffi, lib = _native.require("fanout")
-    keep = [ffi.from_buffer(p) for p in pkts]
-    data, lens = ffi.new("void *[]", _CAP), ffi.new("size_t[]", _CAP)
-    idx, counts = ffi.new("int32_t *[]", _CAP), ffi.new("int32_t[]", _CAP)
-    failed = ffi.new("int32_t[]", _CAP)
-    ip = ffi.new("uint32_t[]", [_ipv4(dest[0])])
-    port = ffi.new("uint16_t[]", [socket.htons(dest[1])])
-    for j in range(_CAP):
-        idx[j], counts[j] = ffi.NULL, 1
-    fd, n_pkts, interval = sock.fileno(), len(pkts), 1.0 / rate
-    clock, now_ns = time.perf_counter, time.perf_counter_ns
-    segmented = _segmenter(sock, dest)
-    t0, i = clock(), 0
-    while i < count:
-        due = min(count, int((clock() - t0) / interval) + 1)
-        if due <= i:
-            time.sleep(tick)
-            continue
-        while segmented is not None and i < due:
-            chunk = [pkts[(i + j) % n_pkts] for j in range(min(_SEGMENTS, due - i))]
-            chunk = chunk[: next((j for j, p in enumerate(chunk) if len(p) != len(chunk[0])),
-                                 len(chunk))]  # fmt: skip
-            if stamps is not None:
-                stamps[i : i + len(chunk)] = now_ns()
-            try:
-                segmented(chunk)
-            except BlockingIOError:  # the send buffer is full: wait for room
-                time.sleep(TICK)
-                continue
-            i += len(chunk)
-        while i < due:
-            k = min(_CAP, due - i)
-            for j in range(k):
-                p = keep[(i + j) % n_pkts]
-                data[j], lens[j] = p, len(p)
-            if stamps is not None:
-                stamps[i : i + k] = now_ns()
-            if lib.rn_fanout_batch(fd, data, lens, idx, counts, k, ip, port, 0, 1, failed) < k:
-                for j in range(k):  # the send buffer was full (sendmmsg does not wait)
-                    if failed[j]:
-                        sock.sendto(pkts[(i + j) % n_pkts], dest)
-            i += k
-    return count / (clock() - t0)
+def feed(sock: socket.socket, dest: tuple[str, int], pkts: Datagrams, rate: float, count: int,
+         stamps: np.ndarray | None = None, tick: float = TICK, first: int = 0) -> float:
+    """Send ``count`` of ``pkts`` from ``first`` on (cycling) paced at ``rate``/s, waking every
+    ``tick`` s; the achieved rate. When ``stamps`` is given, stamps[i] gets the send time
+    (CLOCK_REALTIME ns) of datagram first + i."""
+    ffi, lib = _lib()
+    out = ffi.NULL if stamps is None else ffi.from_buffer("int64_t[]", stamps)
+    port = socket.htons(dest[1])
+    seconds = lib.ld_feed(sock.fileno(), _ipv4(dest[0]), port, pkts.data + first,
+                          pkts.lens + first, pkts.count - first, count, rate, int(tick * 1e9),
+                          out)  # fmt: skip
+    return count / seconds
 
 
-def _receive(sock: socket.socket, count: int, conn, timed: bool) -> None:  # pragma: no cover
-    """Child process: until ``count`` datagrams or 1 s of silence. Timed: the arrival time
-    (ns) of each sequence number (msec field); else how many came and when the last did."""
-    ffi, lib = _native.require("fanout")
-    slot, batch = lib.RN_FANOUT_SLOT, 64
-    buf = ffi.new("unsigned char[]", slot * batch)
-    view = np.frombuffer(ffi.buffer(buf), np.uint8).reshape(batch, slot)
-    lens, ips = ffi.new("int32_t[]", batch), ffi.new("uint32_t[]", batch)
-    ports = ffi.new("uint16_t[]", batch)
-    arrivals = np.zeros(65536, np.int64) if timed else None
-    got, last = 0, 0
-    fd = sock.fileno()
-    sock.setblocking(False)
-    while got < count:
-        r = lib.rn_recv_wait(fd, buf, slot, batch, lens, ips, ports, 0, 1000)
-        if r <= 0:
-            break
-        last = time.perf_counter_ns()
-        if arrivals is not None:
-            seq = view[:r, 2].astype(np.int64) * 256 + view[:r, 3]
-            arrivals[seq] = last
-        got += r
-    conn.send(arrivals if timed else (got, last))
+class _Receiver(threading.Thread):
+    """Drains ``sock`` until ``count`` datagrams or ``QUIET_MS`` of silence (C, no GIL)."""
+
+    def __init__(self, sock: socket.socket, count: int, timed: bool) -> None:
+        super().__init__(daemon=True)
+        self.sock, self.count = sock, count
+        self.arrivals = np.zeros(65536, np.int64) if timed else None
+        self.got, self.last = 0, 0
+
+    def run(self) -> None:
+        ffi, lib = _lib()
+        last = ffi.new("int64_t *")
+        out = ffi.NULL if self.arrivals is None else ffi.from_buffer("int64_t[]", self.arrivals)
+        self.got = lib.ld_receive(self.sock.fileno(), self.count, QUIET_MS, int(LAZY * 1e6), out,
+                                  last)  # fmt: skip
+        self.last = last[0]
 
 
-def carried(receiver: socket.socket, dest: tuple[str, int], pkts: list[bytes], rate: float,
+def wake_cost(seconds: float = 0.3, tick: float = TICK) -> float:
+    """CPU (us) one timer wake-up of the feeder costs this machine: a thread sleeping ``tick``
+    at a time for ``seconds``, sending two datagrams."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink:
+        sink.bind(("127.0.0.1", 0))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            before = resource.getrusage(resource.RUSAGE_THREAD)
+            feed(tx, sink.getsockname(), Datagrams([bytes(8)]), 1 / seconds, 2, tick=tick)
+            after = resource.getrusage(resource.RUSAGE_THREAD)
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    return cpu / (seconds / tick) * 1e6
+
+
+def carried(receiver: socket.socket, dest: tuple[str, int], pkts: Datagrams, rate: float,
             count: int, tick: float = 2.5 * TICK) -> tuple[float, int, float]:  # fmt: skip
     """Feed ``count`` datagrams at ``rate``: (achieved rate, received, lag in s from the
     feed's end to the last arrival: a rate the relays keep up with leaves no backlog). The
     feeder wakes less often than for delays (``tick``): it costs the relays less CPU."""
-    parent, child = mp.Pipe()
-    proc = mp.Process(target=_receive, args=(receiver, count, child, False))
-    proc.start()
-    time.sleep(0.3)
+    rx = _Receiver(receiver, count, timed=False)
+    rx.start()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         achieved = feed(tx, dest, pkts, rate, count, tick=tick)
-        ended = time.perf_counter_ns()
-    got, last = parent.recv()
-    proc.join(5)
-    return achieved, got, max(0, last - ended) / 1e9
+        ended = time.time_ns()
+    rx.join()
+    if rx.got < 0:
+        raise OSError(-rx.got, "the receiver failed")
+    return achieved, rx.got, max(0, rx.last - ended) / 1e9
 
 
-Turn = tuple[tuple[str, int], list[bytes]]  #: (destination, datagrams)
+Turn = tuple[tuple[str, int], Datagrams]  #: (destination, datagrams)
 
 
 def measure_interleaved(receiver: socket.socket, turns: list[Turn], rate: float, count: int,
@@ -153,23 +160,21 @@ def measure_interleaved(receiver: socket.socket, turns: list[Turn], rate: float,
     span = 65536 // len(turns)
     count = min(count, span)
     stamps = np.zeros(65536, np.int64)
-    parent, child = mp.Pipe()
-    proc = mp.Process(target=_receive, args=(receiver, count * len(turns), child, True))
-    proc.start()
-    time.sleep(0.3)
+    rx = _Receiver(receiver, count * len(turns), timed=True)
+    rx.start()
     per_turn, done = max(1, int(rate * window)), 0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         while done < count:
             n = min(per_turn, count - done)
             for k, (dest, pkts) in enumerate(turns):
                 at = k * span + done
-                feed(tx, dest, pkts[at : at + n], rate, n, stamps[at : at + n])
+                feed(tx, dest, pkts, rate, n, stamps[at : at + n], first=at)
             done += n
-    arrivals = parent.recv()
-    proc.join(5)
+    rx.join()
     out = []
     for k in range(len(turns)):
-        got, sent = arrivals[k * span : k * span + count], stamps[k * span : k * span + count]
+        got = rx.arrivals[k * span : k * span + count]
+        sent = stamps[k * span : k * span + count]
         ok = got > 0
         if not ok.any():
             out.append((float("nan"), float("nan")))

@@ -11,15 +11,24 @@ Printed: member datagrams per second carried from A to B at the highest rate the
 got (nearly) all of with no backlog left (the last datagram in within ``MAX_LAG`` of the
 feed's end: deep buffers would otherwise pass off a queue growing for seconds as carried),
 504-byte TRANSFERs, a 21-member group's frame size, and the same for one relay alone; how
-many shared one NATS message; the delay p50/p99 (feeder send -> receiver) at half the
+many shared one NATS message; the delay p50/p99 (feeder send -> the member's socket) at half the
 pair's rate, at half one relay's and at a light 5000/s for both set-ups and the difference
 (the added delay); the CPU per datagram of the nodes, NATS and the load generator; and the
 bytes crossing NATS per member
 datagram, counted by the NATS server itself (``/varz``): into it once, out of it once per
 remote *node*, with three members at node B (not once per remote member).
 
-The load comes from :mod:`batched_load` (``sendmmsg``/``recvmmsg``): a Python ``sendto`` per
-datagram would take half the machine at these rates.
+The load comes from :mod:`batched_load` (C, ``UDP_SEGMENT``/``recvmmsg``, arrival times from
+the kernel): a Python ``sendto`` per datagram would take half the machine at these rates.
+It runs at ``--load-nice`` (10): it yields the cores to the relays and NATS, as clients on
+other machines take none of theirs.
+
+The floor, in the same alternating turns: one minimal C forwarder (``rn_forward_loop``:
+``recvmmsg``, then ``sendmmsg`` to one address) against three of them in series, each its
+own process. A datagram crossing a node pair passes three processes (node a, nats-server,
+node b) where within one relay it passes one; what the three minimal forwarders add is the
+least any such path adds on this machine, whatever each process does. Also printed: the CPU
+one timer wake-up costs here (on a virtual machine, many times what it costs on bare metal).
 
 Usage: python benchmarks/bench_cluster.py [--quick] [--engine c|python]
        [--cluster-engine c|python|auto]
@@ -45,8 +54,16 @@ from urllib.request import urlopen
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from batched_load import carried, measure_interleaved  # noqa: E402
-from bench_relay import HOST, Relay, fine_timer_slack, free_port, login, packets  # noqa: E402
+from batched_load import Datagrams, carried, measure_interleaved, wake_cost  # noqa: E402
+from bench_relay import (  # noqa: E402
+    HOST,
+    Relay,
+    fine_timer_slack,
+    free_port,
+    login,
+    packets,
+    start_c_forwarder,
+)
 
 from rinions.formats import Command, Reply  # noqa: E402
 from rinions.net import codec as protocol  # noqa: E402
@@ -54,8 +71,34 @@ from rinions.net import codec as protocol  # noqa: E402
 LOSSLESS = 0.995  #: share of the datagrams the receiver must get for a rate to count
 MAX_LAG = 0.05  #: s after the feed's end by which the last datagram must be in
 DELAY_COUNT = 20000
-REPEATS = 3  #: delay runs per set-up
+REPEATS = 5  #: delay runs per set-up (the median is printed)
+TARGET_ADDED_US = 1000.0  #: the issue's: added p99 at half the pair's rate
 LIGHT = 5000.0  #: a light load too: 8 full groups (21 members at 30 fps) crossing
+#: The load yields the cores to the relays, as clients on other machines take none of theirs
+#: (its sends are stamped as they leave: a late feeder delays no figure).
+LOAD_NICE = 10
+
+
+class Floor:
+    """Minimal C forwarders to ``dest``: ``one`` alone, and ``three`` in series (the address
+    of the first), each in its own process."""
+
+    def __init__(self, dest: tuple[str, int]) -> None:
+        self.procs: list[subprocess.Popen] = []
+        self.one = self._forwarder(dest)
+        self.three = dest
+        for _ in range(3):
+            self.three = self._forwarder(self.three)
+
+    def _forwarder(self, dest: tuple[str, int]) -> tuple[str, int]:
+        proc, port = start_c_forwarder([dest], 1 << 40, idle_ms=1 << 30)
+        self.procs.append(proc)
+        return HOST, port
+
+    def close(self) -> None:
+        for proc in self.procs:
+            proc.kill()
+            proc.wait(5)
 
 
 class Nats:
@@ -209,6 +252,8 @@ def main() -> int:
     parser.add_argument("--engine", default="c", choices=("c", "python"))
     parser.add_argument("--cluster-engine", default="auto", choices=("auto", "c", "python"),
                         help="what carries datagrams between the nodes")
+    parser.add_argument("--load-nice", type=int, default=LOAD_NICE, metavar="N",
+                        help="the feeder's and receiver's niceness (0: as the relays)")
     parser.add_argument("--nats-procs", type=int, default=1, metavar="N",
                         help="GOMAXPROCS of nats-server (0: Go's default, one per core); "
                         "default 1: it shares the 2 cores with both nodes and the load")
@@ -221,6 +266,7 @@ def main() -> int:
     link = ["--cluster-engine", args.cluster_engine]
     node_a = Relay(args.engine, ["--cluster", nats.url, "--node-name", "a", *link])
     node_b = Relay(args.engine, ["--cluster", nats.url, "--node-name", "b", *link])
+    floor: Floor | None = None
     try:
         # pair: the sender at node a, the timed member at node b (two more join later)
         tx_pair, key_pair, (data_pair, nat_pair) = member(node_a, f"{1:036d}")
@@ -230,8 +276,12 @@ def main() -> int:
         tx_alone, key_alone, (data_alone, nat_alone) = member(alone, f"{1:036d}")
         rx_alone = member(alone, f"{2:036d}", sock=rx_pair[0])[0]
         time.sleep(0.5)  # node b's subscription to the group's subject
-        pkts_alone = packets(key_alone, f"{1:036d}".encode(), nat_alone)
-        pkts_pair = packets(key_pair, f"{1:036d}".encode(), nat_pair)
+        pkts_alone = Datagrams(packets(key_alone, f"{1:036d}".encode(), nat_alone))
+        pkts_pair = Datagrams(packets(key_pair, f"{1:036d}".encode(), nat_pair))
+
+        floor = Floor(rx_pair[0].getsockname())
+        if args.load_nice:  # after every process of the set-ups has started (they inherit it)
+            os.nice(args.load_nice)
 
         rates = (10e3, 25e3, 50e3, 75e3, 100e3, 115e3, 130e3, 150e3, 175e3, 200e3)
         pair_pids = [node_a.proc.pid, node_b.proc.pid, nats.proc.pid]
@@ -251,20 +301,21 @@ def main() -> int:
         half = best / 2
         drain(rx_alone)
         drain(rx_pair[0])
-        delays = {}  # rate -> (alone p50/p99, pair p50/p99, added p99)
-        turns = [(data_alone, pkts_alone), (data_pair, pkts_pair)]
+        delays = {}  # rate -> (alone, pair, one forwarder, three in series: p50/p99 each)
+        turns = [(data_alone, pkts_alone), (data_pair, pkts_pair), (floor.one, pkts_alone),
+                 (floor.three, pkts_alone)]  # fmt: skip
         # half the pair's rate (the issue's), half one relay's (both well within what they
         # carry), and a light load
         rows = {half: f"half the pair's {best:.0f}/s", best_alone / 2: f"half one relay's "
                 f"{best_alone:.0f}/s", LIGHT: "8 full groups"}  # fmt: skip
+        added = {}  # rate -> added p99 of the pair, of three forwarders (median of the runs)
         for rate in rows:
             runs = []  # each alternating 0.2 s turns, the median of the runs
             for _ in range(REPEATS):
                 runs.append(measure_interleaved(rx_pair[0], turns, rate, DELAY_COUNT))
                 drain(rx_pair[0])
-            delays[rate] = (tuple(np.median([r[0] for r in runs], axis=0)),
-                            tuple(np.median([r[1] for r in runs], axis=0)),
-                            float(np.median([p[1] - a[1] for a, p in runs])))  # fmt: skip
+            delays[rate] = np.median(np.array(runs), axis=0)  # (set-up, p50|p99)
+            added[rate] = np.median([(r[1][1] - r[0][1], r[3][1] - r[2][1]) for r in runs], axis=0)
         # bytes through NATS with three members at node b: still one copy per remote node
         rx_pair += [member(node_b, f"{i:036d}")[0] for i in (3, 4)]
         time.sleep(0.3)
@@ -275,21 +326,36 @@ def main() -> int:
         in_b = (after["in_bytes"] - before["in_bytes"]) / count
         out_b = (after["out_bytes"] - before["out_bytes"]) / count
         stats_a = node_a.stats()["cluster"]
-        floor = nats_floor(nats.url)
+        hop = nats_floor(nats.url)
+        wake = wake_cost()
         print()
         procs = args.nats_procs or "Go's default"
         print(f"engine {args.engine}, data between nodes by {stats_a.get('data', 'python')} "
               "(c: the NATS C client), 504-byte TRANSFERs, loopback, 2 cores shared by every "
-              f"process of the run, nats-server with GOMAXPROCS={procs}")  # fmt: skip
+              f"process of the run, nats-server with GOMAXPROCS={procs}, the load at nice "
+              f"{args.load_nice}")  # fmt: skip
         print(f"carried node a -> node b:   {best:9.0f} datagrams/s  (target >= 100000); one "
               f"relay alone: {best_alone:.0f}/s")  # fmt: skip
-        print(f"delay (us, feeder send -> receiver; added = pair p99 - alone p99, median of "
-              f"{REPEATS} runs of alternating 0.2 s turns; target < 1000 at half the pair's "
-              "rate):")  # fmt: skip
+        print(f"delay (us, feeder send -> the member's socket; added = pair p99 - alone p99, "
+              f"median of {REPEATS} runs of alternating 0.2 s turns; target < 1000 at half the "
+              "pair's rate):")  # fmt: skip
         for rate, label in rows.items():
-            (a50, a99), (p50, p99), added = delays[rate]
+            (a50, a99), (p50, p99), (o50, o99), (t50, t99) = delays[rate]
             print(f"  {rate:7.0f}/s ({label}): alone p50 {a50:7.1f} p99 {a99:7.1f}; pair p50 "
-                  f"{p50:7.1f} p99 {p99:7.1f}; added p99 {added:7.1f}")  # fmt: skip
+                  f"{p50:7.1f} p99 {p99:7.1f}; added p99 {added[rate][0]:7.1f}")  # fmt: skip
+            print(f"  {'':7s}   floor: one forwarder p50 {o50:7.1f} p99 {o99:7.1f}; three in "
+                  f"series p50 {t50:7.1f} p99 {t99:7.1f}; "
+                  f"added p99 {added[rate][1]:7.1f}")  # fmt: skip
+        pair_added, floor_added = added[half]
+        verdict = "met" if pair_added < TARGET_ADDED_US else "not met"
+        if half > 0.8 * best_alone:  # then one relay's own queueing makes its p99
+            verdict += (f" (but one relay alone runs at {half / best_alone:.0%} of what it "
+                        "carries here, so its p99 is its own queueing)")  # fmt: skip
+        print(f"added p99 at half the pair's rate: {pair_added:.0f} us, target {verdict}; "
+              f"three minimal forwarders add {floor_added:.0f} us here ("
+              + ("below the target: the rest is the nodes' and NATS's" if floor_added <
+                 TARGET_ADDED_US else "over the target: no path through three processes "
+                 "meets it on this machine") + ")")  # fmt: skip
         print(f"CPU per datagram: pair {cpu_pair * 1e6:5.1f} us at {best:.0f}/s (both nodes and "
               f"nats-server), i.e. about {2 / max(cpu_pair, 1e-9):.0f} datagrams/s on 2 idle "
               f"cores; one relay {cpu_alone * 1e6:5.1f} us at {cpu_alone_at:.0f}/s (one "
@@ -298,8 +364,10 @@ def main() -> int:
               *(cpu_parts * 1e6)))  # fmt: skip
         print(f"  and the load (feeder, receiver) {load_cpu_pair * 1e6:.1f} us: at {best:.0f}/s "
               f"{(cpu_pair + load_cpu_pair) * best:.2f} of the 2 cores in all")  # fmt: skip
-        print(f"one nats-py hop (floor):    p50 {floor[0]:7.1f} us  p99 {floor[1]:7.1f} us "
+        print(f"one nats-py hop:            p50 {hop[0]:7.1f} us  p99 {hop[1]:7.1f} us "
               "(publish -> callback, no relay)")  # fmt: skip
+        print(f"one timer wake-up costs     {wake:7.1f} us of CPU here (a thread sleeping "
+              "100 us at a time)")  # fmt: skip
         print(f"NATS bytes per datagram:    in {in_b:.0f}, out {out_b:.0f} (504-byte datagram; "
               f"3 members at the one remote node: {out_b / 504:.2f} copies)")  # fmt: skip
         per_message = stats_a["datagrams_out"] / max(stats_a["messages_out"], 1)
@@ -307,6 +375,8 @@ def main() -> int:
     finally:
         for relay in (alone, node_a, node_b):
             relay.close()
+        if floor is not None:
+            floor.close()
         nats.close()
         shutil.rmtree(folder, ignore_errors=True)
     return 0

@@ -213,8 +213,10 @@ def join_group(relay: Relay, receivers: list[socket.socket]) -> tuple[bytes, int
     return h.key, h.port
 
 
-def start_c_forwarder(dests: list[tuple[str, int]], count: int) -> tuple[subprocess.Popen, int]:
-    """The C ceiling forwarder in a child process (placed as the relay), for ``count``."""
+def start_c_forwarder(dests: list[tuple[str, int]], count: int,
+                      idle_ms: int = 700) -> tuple[subprocess.Popen, int]:  # fmt: skip
+    """The C ceiling forwarder in a child process (placed as the relay), for ``count``
+    datagrams or until ``idle_ms`` pass without one."""
     port = free_port()
     code = (
         "import socket,sys;from rinions._native import ffi,lib;import numpy as np\n"
@@ -225,7 +227,7 @@ def start_c_forwarder(dests: list[tuple[str, int]], count: int) -> tuple[subproc
         "pt=np.array([socket.htons(p) for _,p in d],np.uint16)\n"
         "print('ready',flush=True);sent=ffi.new('long*')\n"
         f"n=lib.rn_forward_loop(s.fileno(),ffi.from_buffer('uint32_t[]',ip),"
-        f"ffi.from_buffer('uint16_t[]',pt),{len(dests)},{count},700,sent)\n"
+        f"ffi.from_buffer('uint16_t[]',pt),{len(dests)},{count},{idle_ms},sent)\n"
         "print(n,sent[0],flush=True)\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,

@@ -5,15 +5,18 @@
 server joins four nodes: a pair from an old checkout (with its own Python) and a pair from
 this one, each pair sharing a group; one relay alone of this checkout is the floor. The
 feeder sends in alternating 0.2 s turns to the three set-ups and one receiver, so bursts of
-other work hit all alike. Printed for each rate: delay p50/p99 (feeder send -> receiver) of
-each set-up, median of ``--runs``, and new/old ratios; then CPU per datagram of each pair's
-nodes (and NATS) at ``--cpu-rate``, in alternating rounds, with the share received.
+other work hit all alike. Printed for each rate: delay p50/p99 (feeder send -> the member's
+socket) of each set-up, median of ``--runs``, and new/old ratios; then CPU per datagram of
+each pair's nodes (and NATS) at ``--cpu-rate``, in alternating rounds, with the share
+received.
 
     python -m venv --system-site-packages /tmp/venv-old
     git worktree add /tmp/old-main <revision>
     (cd /tmp/old-main && /tmp/venv-old/bin/pip install --no-build-isolation -e .)
     python benchmarks/compare_cluster_revisions.py --old /tmp/old-main \\
         --old-python /tmp/venv-old/bin/python
+
+Or one checkout with two settings: ``--new-options '--cluster-batch-us 150'`` (no ``--old``).
 
 Needs what bench_cluster.py needs (nats-server; the NATS C client for the C link).
 """
@@ -31,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from batched_load import carried, measure_interleaved  # noqa: E402
-from bench_cluster import Nats, cpu_of, drain, member  # noqa: E402
+from batched_load import Datagrams, carried, measure_interleaved  # noqa: E402
+from bench_cluster import LOAD_NICE, Nats, cpu_of, drain, member  # noqa: E402
 from bench_relay import ROOT, Relay, fine_timer_slack, packets  # noqa: E402
 
 DELAY_COUNT = 20000  #: datagrams per set-up and run
@@ -40,13 +43,20 @@ DELAY_COUNT = 20000  #: datagrams per set-up and run
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--old", type=Path, required=True, help="the old checkout")
+    parser.add_argument("--old", type=Path, default=ROOT,
+                        help="the old checkout (default: this one, to compare options)")
+    parser.add_argument("--old-options", default="", metavar="OPTIONS",
+                        help="relay options of the old pair, e.g. '--cluster-batch-us 150'")
+    parser.add_argument("--new-options", default="", metavar="OPTIONS",
+                        help="relay options of the new pair")
     parser.add_argument("--old-python", default=sys.executable,
                         help="a Python with the old checkout installed")  # fmt: skip
     parser.add_argument("--rates", type=float, nargs="+", default=[5000.0, 20000.0, 37500.0])
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--cpu-rate", type=float, default=60000.0)
     parser.add_argument("--nats-procs", type=int, default=1, metavar="N")
+    parser.add_argument("--load-nice", type=int, default=LOAD_NICE, metavar="N",
+                        help="the feeder's and receiver's niceness (0: as the relays)")
     args = parser.parse_args()
     fine_timer_slack()
     nats = Nats(tempfile.mkdtemp(prefix="compare-cluster-"), args.nats_procs)
@@ -55,27 +65,31 @@ def main() -> int:
     setups: dict[str, tuple] = {}  # name -> (destination, datagrams, pids)
     rx: socket.socket | None = None
     try:
-        checkouts = {"old": (args.old_python, args.old.resolve()), "new": (sys.executable, ROOT)}
-        for k, (name, (python, checkout)) in enumerate(checkouts.items()):
-            pair = [Relay("c", ["--cluster", nats.url, "--node-name", name + side],
+        checkouts = {"old": (args.old_python, args.old.resolve(), args.old_options.split()),
+                     "new": (sys.executable, ROOT, args.new_options.split())}  # fmt: skip
+        for k, (name, (python, checkout, options)) in enumerate(checkouts.items()):
+            pair = [Relay("c", ["--cluster", nats.url, "--node-name", name + side, *options],
                           python=python, checkout=checkout, low=low + 100 * k + 50 * i,
                           ports=40) for i, side in enumerate("ab")]  # fmt: skip
             made += pair
             tx, key, (data, nat) = member(pair[0], f"{1:036d}", "P" + name.upper())
             rx = member(pair[1], f"{2:036d}", "P" + name.upper(), sock=rx)[0]
             pids = [pair[0].proc.pid, pair[1].proc.pid, nats.proc.pid]
-            setups[name] = (data, packets(key, f"{1:036d}".encode(), nat), pids)
+            setups[name] = (data, Datagrams(packets(key, f"{1:036d}".encode(), nat)), pids)
         alone = Relay("c", low=low + 250, ports=40)
         made.append(alone)
         tx, key, (data, nat) = member(alone, f"{1:036d}", "ALONE")
         member(alone, f"{2:036d}", "ALONE", sock=rx)
-        setups["alone"] = (data, packets(key, f"{1:036d}".encode(), nat), [alone.proc.pid])
+        setups["alone"] = (data, Datagrams(packets(key, f"{1:036d}".encode(), nat)),
+                           [alone.proc.pid])
         assert rx is not None
         time.sleep(1.0)  # the nodes' subscriptions
+        if args.load_nice:  # after the set-ups' processes started (they would inherit it)
+            os.nice(args.load_nice)
         names = list(setups)
         turns = [(setups[n][0], setups[n][1]) for n in names]
-        print(f"delay (us, feeder send -> receiver), median of {args.runs} runs of alternating "
-              "0.2 s turns; old: " + str(args.old))  # fmt: skip
+        print(f"delay (us, feeder send -> the member's socket), median of {args.runs} runs of "
+              "alternating 0.2 s turns; old: " + str(args.old))  # fmt: skip
         for rate in args.rates:
             runs = []
             for _ in range(args.runs):

@@ -1,0 +1,230 @@
+/* The benchmarks' load generator in C (Linux): a paced feeder and a timed receiver whose own
+ * cost stays small beside the relays they measure. Built by batched_load.py with cffi on
+ * first use; not part of the package.
+ *
+ * The feeder wakes at fixed ticks (absolute, so its rate does not drift) and sends every
+ * datagram then due, stamped (CLOCK_REALTIME) just before it leaves: runs of one size as one
+ * UDP_SEGMENT send (the kernel cuts them into the same datagrams), else one sendmmsg.
+ * The receiver drains its socket with recvmmsg and takes each datagram's arrival time from
+ * the kernel (SO_TIMESTAMPNS: when it reached the socket, also CLOCK_REALTIME), so it may
+ * wake seldom: its own wake-up is neither in the figures nor competing with the relays for
+ * a core at the moment they forward. */
+#ifndef _GNU_SOURCE
+#define _GNU_SOURCE
+#endif
+#include <errno.h>
+#include <netinet/in.h>
+#include <netinet/udp.h>
+#include <poll.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <time.h>
+
+#ifndef UDP_SEGMENT
+#define UDP_SEGMENT 103
+#endif
+
+#define LD_CHUNK 64 /* datagrams per send (the kernel's UDP_SEGMENT limit) */
+#define LD_BATCH 256 /* datagrams per recvmmsg */
+#define LD_SLOT 2048
+
+static int64_t ld_now_ns(clockid_t clock)
+{
+    struct timespec t;
+    clock_gettime(clock, &t);
+    return (int64_t)t.tv_sec * 1000000000 + t.tv_nsec;
+}
+
+/* One send of data[0..n): as segments when all but the last have the first's size and the
+ * kernel takes them (*gso cleared when it does not), else sendmmsg. The datagrams sent (the
+ * first ones), or -1 when the socket had room for none. */
+static int ld_send(int fd, const struct sockaddr_in *to, unsigned char *const *data,
+                   const int32_t *len, int n, int *gso)
+{
+    int i, same = 1;
+    for (i = 1; i < n - 1; i++)
+        same &= len[i] == len[0];
+    if (*gso && n > 1 && same && len[n - 1] <= len[0]) {
+        struct iovec iov[LD_CHUNK];
+        char control[CMSG_SPACE(sizeof(uint16_t))];
+        struct msghdr m;
+        struct cmsghdr *c;
+        uint16_t size = (uint16_t)len[0];
+        memset(&m, 0, sizeof m);
+        memset(control, 0, sizeof control);
+        for (i = 0; i < n; i++) {
+            iov[i].iov_base = data[i];
+            iov[i].iov_len = (size_t)len[i];
+        }
+        m.msg_name = (void *)to;
+        m.msg_namelen = sizeof *to;
+        m.msg_iov = iov;
+        m.msg_iovlen = (size_t)n;
+        m.msg_control = control;
+        m.msg_controllen = sizeof control;
+        c = CMSG_FIRSTHDR(&m);
+        c->cmsg_level = SOL_UDP;
+        c->cmsg_type = UDP_SEGMENT;
+        c->cmsg_len = CMSG_LEN(sizeof size);
+        memcpy(CMSG_DATA(c), &size, sizeof size);
+        if (sendmsg(fd, &m, 0) >= 0)
+            return n;
+        if (errno == EAGAIN || errno == ENOBUFS)
+            return -1;
+        *gso = 0; /* no UDP_SEGMENT here: sendmmsg from now on */
+    }
+    {
+        struct mmsghdr mm[LD_CHUNK];
+        struct iovec iov[LD_CHUNK];
+        int r;
+        memset(mm, 0, sizeof mm);
+        for (i = 0; i < n; i++) {
+            iov[i].iov_base = data[i];
+            iov[i].iov_len = (size_t)len[i];
+            mm[i].msg_hdr.msg_name = (void *)to;
+            mm[i].msg_hdr.msg_namelen = sizeof *to;
+            mm[i].msg_hdr.msg_iov = &iov[i];
+            mm[i].msg_hdr.msg_iovlen = 1;
+        }
+        r = sendmmsg(fd, mm, (unsigned)n, 0);
+        return r > 0 ? r : -1; /* part of them: the rest go in the next send */
+    }
+}
+
+/* Send count datagrams, data[i % n_data], to ip_be:port_be at rate/s, waking every tick_ns;
+ * stamps (may be NULL) gets datagram i's send time. A full send buffer is waited out. The
+ * seconds it took. */
+double ld_feed(int fd, uint32_t ip_be, uint16_t port_be, unsigned char *const *data,
+               const int32_t *len, int n_data, long count, double rate, long tick_ns,
+               int64_t *stamps)
+{
+    struct sockaddr_in to;
+    unsigned char *chunk[LD_CHUNK];
+    int32_t sizes[LD_CHUNK];
+    int gso = 1;
+    long i = 0;
+    int64_t start = ld_now_ns(CLOCK_MONOTONIC), tick = start;
+    memset(&to, 0, sizeof to);
+    to.sin_family = AF_INET;
+    to.sin_addr.s_addr = ip_be;
+    to.sin_port = port_be;
+    while (i < count) {
+        long due = (long)((double)(ld_now_ns(CLOCK_MONOTONIC) - start) * 1e-9 * rate) + 1;
+        if (due > count)
+            due = count;
+        while (i < due) {
+            int k = due - i < LD_CHUNK ? (int)(due - i) : LD_CHUNK, j, sent;
+            int64_t at;
+            for (j = 0; j < k; j++) {
+                chunk[j] = data[(i + j) % n_data];
+                sizes[j] = len[(i + j) % n_data];
+            }
+            at = ld_now_ns(CLOCK_REALTIME);
+            sent = ld_send(fd, &to, chunk, sizes, k, &gso);
+            if (sent < 0) { /* no room: wait for some, send the whole chunk again */
+                struct pollfd p;
+                p.fd = fd;
+                p.events = POLLOUT;
+                poll(&p, 1, 1);
+                continue;
+            }
+            if (stamps != NULL)
+                for (j = 0; j < sent; j++)
+                    stamps[i + j] = at;
+            i += sent;
+        }
+        if (i < count) {
+            struct timespec t;
+            tick += tick_ns;
+            t.tv_sec = (time_t)(tick / 1000000000);
+            t.tv_nsec = (long)(tick % 1000000000);
+            while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &t, NULL) == EINTR)
+                ;
+        }
+    }
+    return (double)(ld_now_ns(CLOCK_MONOTONIC) - start) * 1e-9;
+}
+
+/* Receive until count datagrams or quiet_ms of silence, draining the socket every lazy_us.
+ * With arrivals (65536 entries, may be NULL), arrivals[seq] = the kernel's arrival time of
+ * the datagram whose bytes 2-3 (the msec field) carry seq. Datagrams received; *last = the
+ * newest arrival time (CLOCK_REALTIME ns), -errno when the socket failed. */
+long ld_receive(int fd, long count, int quiet_ms, long lazy_us, int64_t *arrivals,
+                int64_t *last)
+{
+    unsigned char (*buf)[LD_SLOT] = malloc(sizeof(unsigned char[LD_BATCH][LD_SLOT]));
+    char (*control)[CMSG_SPACE(sizeof(struct timespec))] =
+        malloc(sizeof(char[LD_BATCH][CMSG_SPACE(sizeof(struct timespec))]));
+    struct mmsghdr mm[LD_BATCH];
+    struct iovec iov[LD_BATCH];
+    long got = 0;
+    int on = 1, i;
+    *last = 0;
+    if (buf == NULL || control == NULL) {
+        free(buf);
+        free(control);
+        return -ENOMEM;
+    }
+    if (setsockopt(fd, SOL_SOCKET, SO_TIMESTAMPNS, &on, sizeof on) != 0)
+        got = -errno;
+    while (got >= 0 && got < count) {
+        struct pollfd p;
+        int r;
+        p.fd = fd;
+        p.events = POLLIN;
+        r = poll(&p, 1, quiet_ms);
+        if (r == 0)
+            break;
+        if (r < 0) {
+            if (errno == EINTR)
+                continue;
+            got = -errno;
+            break;
+        }
+        for (;;) {
+            memset(mm, 0, sizeof mm);
+            for (i = 0; i < LD_BATCH; i++) {
+                iov[i].iov_base = buf[i];
+                iov[i].iov_len = LD_SLOT;
+                mm[i].msg_hdr.msg_iov = &iov[i];
+                mm[i].msg_hdr.msg_iovlen = 1;
+                mm[i].msg_hdr.msg_control = control[i];
+                mm[i].msg_hdr.msg_controllen = sizeof control[i];
+            }
+            r = recvmmsg(fd, mm, LD_BATCH, MSG_DONTWAIT, NULL);
+            if (r <= 0)
+                break;
+            for (i = 0; i < r; i++) {
+                struct cmsghdr *c;
+                int64_t at = 0;
+                for (c = CMSG_FIRSTHDR(&mm[i].msg_hdr); c != NULL;
+                     c = CMSG_NXTHDR(&mm[i].msg_hdr, c))
+                    if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SCM_TIMESTAMPNS) {
+                        struct timespec t;
+                        memcpy(&t, CMSG_DATA(c), sizeof t);
+                        at = (int64_t)t.tv_sec * 1000000000 + t.tv_nsec;
+                    }
+                if (at == 0)
+                    at = ld_now_ns(CLOCK_REALTIME);
+                if (at > *last)
+                    *last = at;
+                if (arrivals != NULL && mm[i].msg_len >= 4)
+                    arrivals[(buf[i][2] << 8) | buf[i][3]] = at;
+            }
+            got += r;
+            if (r < LD_BATCH)
+                break;
+        }
+        if (lazy_us > 0 && got < count) {
+            struct timespec t;
+            t.tv_sec = lazy_us / 1000000;
+            t.tv_nsec = (lazy_us % 1000000) * 1000;
+            nanosleep(&t, NULL);
+        }
+    }
+    free(buf);
+    free(control);
+    return got;
+}
