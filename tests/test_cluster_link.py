@@ -466,3 +466,29 @@ def test_an_authenticated_groups_members_at_two_nodes_see_each_other(nats_server
     finally:
         for node in (a, b):
             node.stop()
+
+
+@pytest.mark.parametrize("data", ["c", "python"])
+def test_a_group_first_opened_while_nats_is_away_crosses_once_it_is_back(nats_server, data):
+    """Members log in to a new group at two nodes during a NATS outage: each node serves its
+    own members at once (the claims are decided locally), and once NATS is back the group's
+    datagrams cross between the nodes."""
+    a, b = start_nodes(nats_server.url, data)
+    try:
+        nats_server.stop()
+        assert wait_for(lambda: not cluster(a)["connected"] and not cluster(b)["connected"],
+                        timeout=10)  # fmt: skip
+        sender, receiver = Member(a, "OUTAGE"), Member(b, "OUTAGE")
+        assert sender.regist(make_uuid()) == Reply.OK
+        assert receiver.regist(make_uuid()) == Reply.OK
+        nats_server.start()
+        datagram = transfer(sender.uuid, 7, 0.25, key=sender.key, port=sender.port)
+
+        def crossed() -> bool:
+            sender.send(datagram)
+            return bool(received(receiver, 1, timeout=0.2))
+
+        assert wait_for(crossed, timeout=15), (cluster(a), cluster(b))
+    finally:
+        for node in (a, b):
+            node.stop()
