@@ -28,7 +28,7 @@ The floor, in the same alternating turns: one minimal C forwarder (``rn_forward_
 own process. A datagram crossing a node pair passes three processes (node a, nats-server,
 node b) where within one relay it passes one; what the three minimal forwarders add is the
 least any such path adds on this machine, whatever each process does. Also printed: the CPU
-one timer wake-up costs here (on a virtual machine, many times what it costs on bare metal).
+one timer wake-up costs here (about 30 us on the 2-core virtual machine this was written on).
 
 Usage: python benchmarks/bench_cluster.py [--quick] [--engine c|python]
        [--cluster-engine c|python|auto]
@@ -354,8 +354,8 @@ def main() -> int:
         print(f"added p99 at half the pair's rate: {pair_added:.0f} us, target {verdict}; "
               f"three minimal forwarders add {floor_added:.0f} us here ("
               + ("below the target: the rest is the nodes' and NATS's" if floor_added <
-                 TARGET_ADDED_US else "over the target: no path through three processes "
-                 "meets it on this machine") + ")")  # fmt: skip
+                 TARGET_ADDED_US else "over the target: in this run no path through three "
+                 "processes could meet it") + ")")  # fmt: skip
         print(f"CPU per datagram: pair {cpu_pair * 1e6:5.1f} us at {best:.0f}/s (both nodes and "
               f"nats-server), i.e. about {2 / max(cpu_pair, 1e-9):.0f} datagrams/s on 2 idle "
               f"cores; one relay {cpu_alone * 1e6:5.1f} us at {cpu_alone_at:.0f}/s (one "
