@@ -37,16 +37,17 @@ static int64_t ld_now_ns(clockid_t clock)
     return (int64_t)t.tv_sec * 1000000000 + t.tv_nsec;
 }
 
-/* One send of data[0..n): as segments when all but the last have the first's size and the
- * kernel takes them (*gso cleared when it does not), else sendmmsg. The datagrams sent (the
- * first ones), or -1 when the socket had room for none. */
-static int ld_send(int fd, const struct sockaddr_in *to, unsigned char *const *data,
+/* One send of data[0..n), all to to[0] or (spread) datagram i to to[i]: to one address as
+ * segments when all but the last have the first's size and the kernel takes them (*gso
+ * cleared when it does not), else sendmmsg. The datagrams sent (the first ones), or -1 when
+ * the socket had room for none. */
+static int ld_send(int fd, const struct sockaddr_in *to, int spread, unsigned char *const *data,
                    const int32_t *len, int n, int *gso)
 {
     int i, same = 1;
     for (i = 1; i < n - 1; i++)
         same &= len[i] == len[0];
-    if (*gso && n > 1 && same && len[n - 1] <= len[0]) {
+    if (*gso && !spread && n > 1 && same && len[n - 1] <= len[0]) {
         struct iovec iov[LD_CHUNK];
         char control[CMSG_SPACE(sizeof(uint16_t))];
         struct msghdr m;
@@ -83,7 +84,7 @@ static int ld_send(int fd, const struct sockaddr_in *to, unsigned char *const *d
         for (i = 0; i < n; i++) {
             iov[i].iov_base = data[i];
             iov[i].iov_len = (size_t)len[i];
-            mm[i].msg_hdr.msg_name = (void *)to;
+            mm[i].msg_hdr.msg_name = (void *)&to[spread ? i : 0];
             mm[i].msg_hdr.msg_namelen = sizeof *to;
             mm[i].msg_hdr.msg_iov = &iov[i];
             mm[i].msg_hdr.msg_iovlen = 1;
@@ -93,23 +94,23 @@ static int ld_send(int fd, const struct sockaddr_in *to, unsigned char *const *d
     }
 }
 
-/* Send count datagrams, data[i % n_data], to ip_be:port_be at rate/s, waking every tick_ns;
- * stamps (may be NULL) gets datagram i's send time. A full send buffer is waited out. The
- * seconds it took. */
-double ld_feed(int fd, uint32_t ip_be, uint16_t port_be, unsigned char *const *data,
-               const int32_t *len, int n_data, long count, double rate, long tick_ns,
-               int64_t *stamps)
+/* Send count datagrams, data[i % n_data] to address i % n_dest of ip_be/port_be (as many
+ * groups' members send at once), at rate/s, waking every tick_ns; stamps (may be NULL) gets
+ * datagram i's send time. A full send buffer is waited out. The seconds it took. */
+double ld_feed(int fd, const uint32_t *ip_be, const uint16_t *port_be, int n_dest,
+               unsigned char *const *data, const int32_t *len, int n_data, long count,
+               double rate, long tick_ns, int64_t *stamps)
 {
-    struct sockaddr_in to;
+    struct sockaddr_in to[LD_CHUNK];
     unsigned char *chunk[LD_CHUNK];
     int32_t sizes[LD_CHUNK];
-    int gso = 1;
+    int gso = 1, spread = n_dest > 1;
     long i = 0;
     int64_t start = ld_now_ns(CLOCK_MONOTONIC), tick = start;
-    memset(&to, 0, sizeof to);
-    to.sin_family = AF_INET;
-    to.sin_addr.s_addr = ip_be;
-    to.sin_port = port_be;
+    memset(to, 0, sizeof to);
+    to[0].sin_family = AF_INET;
+    to[0].sin_addr.s_addr = ip_be[0];
+    to[0].sin_port = port_be[0];
     while (i < count) {
         long due = (long)((double)(ld_now_ns(CLOCK_MONOTONIC) - start) * 1e-9 * rate) + 1;
         if (due > count)
@@ -120,9 +121,14 @@ double ld_feed(int fd, uint32_t ip_be, uint16_t port_be, unsigned char *const *d
             for (j = 0; j < k; j++) {
                 chunk[j] = data[(i + j) % n_data];
                 sizes[j] = len[(i + j) % n_data];
+                if (spread) {
+                    to[j].sin_family = AF_INET;
+                    to[j].sin_addr.s_addr = ip_be[(i + j) % n_dest];
+                    to[j].sin_port = port_be[(i + j) % n_dest];
+                }
             }
             at = ld_now_ns(CLOCK_REALTIME);
-            sent = ld_send(fd, &to, chunk, sizes, k, &gso);
+            sent = ld_send(fd, to, spread, chunk, sizes, k, &gso);
             if (sent < 0) { /* no room: wait for some, send the whole chunk again */
                 struct pollfd p;
                 p.fd = fd;

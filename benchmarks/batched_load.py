@@ -39,9 +39,9 @@ LAZY = 1e-3  #: s between the receiver's drains (the kernel's timestamps keep th
 QUIET_MS = 1000  #: the receiver gives up after this much silence
 
 _CDEF = """
-double ld_feed(int fd, uint32_t ip_be, uint16_t port_be, unsigned char *const *data,
-               const int32_t *len, int n_data, long count, double rate, long tick_ns,
-               int64_t *stamps);
+double ld_feed(int fd, const uint32_t *ip_be, const uint16_t *port_be, int n_dest,
+               unsigned char *const *data, const int32_t *len, int n_data, long count,
+               double rate, long tick_ns, int64_t *stamps);
 long ld_receive(int fd, long count, int quiet_ms, long lazy_us, int64_t *arrivals,
                 int64_t *last);
 """
@@ -87,15 +87,19 @@ def _ipv4(host: str) -> int:
     return int.from_bytes(socket.inet_aton(host), "little")  # network order in memory
 
 
-def feed(sock: socket.socket, dest: tuple[str, int], pkts: Datagrams, rate: float, count: int,
-         stamps: np.ndarray | None = None, tick: float = TICK, first: int = 0) -> float:
+def feed(sock: socket.socket, dest: tuple[str, int] | list[tuple[str, int]], pkts: Datagrams,
+         rate: float, count: int, stamps: np.ndarray | None = None, tick: float = TICK,
+         first: int = 0) -> float:  # fmt: skip
     """Send ``count`` of ``pkts`` from ``first`` on (cycling) paced at ``rate``/s, waking every
-    ``tick`` s; the achieved rate. When ``stamps`` is given, stamps[i] gets the send time
-    (CLOCK_REALTIME ns) of datagram first + i."""
+    ``tick`` s, to ``dest``, or datagram i to dest[i % len(dest)] for a list; the achieved
+    rate. When ``stamps`` is given, stamps[i] gets the send time (CLOCK_REALTIME ns) of
+    datagram first + i."""
     ffi, lib = _lib()
     out = ffi.NULL if stamps is None else ffi.from_buffer("int64_t[]", stamps)
-    port = socket.htons(dest[1])
-    seconds = lib.ld_feed(sock.fileno(), _ipv4(dest[0]), port, pkts.data + first,
+    dests = dest if isinstance(dest, list) else [dest]
+    ips = ffi.new("uint32_t[]", [_ipv4(host) for host, _ in dests])
+    ports = ffi.new("uint16_t[]", [socket.htons(port) for _, port in dests])
+    seconds = lib.ld_feed(sock.fileno(), ips, ports, len(dests), pkts.data + first,
                           pkts.lens + first, pkts.count - first, count, rate, int(tick * 1e9),
                           out)  # fmt: skip
     return count / seconds
