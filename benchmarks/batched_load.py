@@ -122,6 +122,12 @@ class _Receiver(threading.Thread):
                                   last)  # fmt: skip
         self.last = last[0]
 
+    def finish(self) -> None:
+        """Wait for the end; OSError when the socket failed."""
+        self.join()
+        if self.got < 0:
+            raise OSError(-self.got, "the receiver failed")
+
 
 def wake_cost(seconds: float = 0.3, tick: float = TICK) -> float:
     """CPU (us) one timer wake-up of the feeder costs this machine: a thread sleeping ``tick``
@@ -146,9 +152,7 @@ def carried(receiver: socket.socket, dest: tuple[str, int], pkts: Datagrams, rat
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         achieved = feed(tx, dest, pkts, rate, count, tick=tick)
         ended = time.time_ns()
-    rx.join()
-    if rx.got < 0:
-        raise OSError(-rx.got, "the receiver failed")
+    rx.finish()
     return achieved, rx.got, max(0, rx.last - ended) / 1e9
 
 
@@ -174,7 +178,7 @@ def measure_interleaved(receiver: socket.socket, turns: list[Turn], rate: float,
                 at = k * span + done
                 feed(tx, dest, pkts, rate, n, stamps[at : at + n], first=at)
             done += n
-    rx.join()
+    rx.finish()
     out = []
     for k in range(len(turns)):
         got = rx.arrivals[k * span : k * span + count]
