@@ -12,9 +12,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -33,6 +35,7 @@ from test_relay_fast import (
     new_port,
 )
 
+from rinions.formats import Command
 from rinions.net.relay import cluster_rules as rules
 from rinions.net.relay.config import RelayConfig
 from rinions.net.relay.state import Group
@@ -158,6 +161,77 @@ def test_a_full_outbox_drops_and_counts_and_writes_nothing_outside(kind, members
         assert rig.tapped()[1] == [sent[0]]
     finally:
         rig.close()
+
+
+def test_a_nodes_own_members_get_a_receive_batch_after_it_is_published(members):
+    """With a NATS route the serving thread (``rn_relay_serve``) publishes each receive
+    batch before this node's own members get their copies, the sender's echo included: the
+    other nodes' path is the longer one. At each publish the members hold no copy of that
+    batch yet; afterwards every member has every TRANSFER once, in order."""
+    from rinions._native import ffi
+
+    port = new_port("c", 0)
+    group = Group(b"G", KEY, port.port, port, RelayConfig(), 0.0)
+    tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tap.bind((HOST, 0))
+    group.pin(LOOPBACK, tap.getsockname()[1], LABEL)
+    port.tap_direct(rules.BATCH_MAGIC, 1 << 16)
+    published: list[tuple[list[bytes], list[int]]] = []  # (batch, copies members held then)
+    got: list[list[bytes]] = [[] for _ in members]
+
+    def drain() -> list[int]:
+        held = []
+        for k, m in enumerate(members):
+            m.setblocking(False)
+            before = len(got[k])
+            with contextlib.suppress(BlockingIOError):
+                while True:
+                    got[k].append(m.recv(4096))
+            held.append(len(got[k]) - before)
+        return held
+
+    @ffi.callback("void(void *, const unsigned char *, size_t, int32_t)")
+    def publish(ctx, batch, size, count):  # the data-port thread, holding the group's lock
+        body = ffi.buffer(batch, size)[len(rules.BATCH_MAGIC) :]
+        published.append(([bytes(d) for d in rules.unpack_body(body)], drain()))
+
+    try:
+        port.attach(group)
+        for k in range(3):
+            for data, _ in _enrol(k, members):
+                members[k].sendto(data, (HOST, port.port))
+        deadline = time.monotonic() + 2
+        while len(group.members) - group.pinned < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        drain()  # the replies and DELETE announcements
+        g = port.cluster_handles()[0]
+        with port.hold():
+            g.publish, g.publish_ctx = publish, ffi.NULL
+        sent = [_transfer(0, i, members) for i in range(60)]
+        for burst in range(0, len(sent), 20):  # bursts: receive batches of several
+            for data in sent[burst : burst + 20]:
+                members[0].sendto(data, (HOST, port.port))
+            time.sleep(0.05)
+        deadline = time.monotonic() + 2
+        while sum(len(b) for b, _ in published) < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with port.hold():
+            g.publish = ffi.NULL
+        time.sleep(0.05)
+        drain()
+        assert [d for batch, _ in published for d in batch] == sent
+        before, seen = 0, np.zeros(len(members), int)  # published before; members got
+        for batch, held in published:
+            seen += held
+            assert (seen[:3] <= before).all()  # nothing of this batch yet, nor of later ones
+            before += len(batch)
+        assert len(published) < len(sent)  # several datagrams per receive batch
+        for k in range(3):
+            assert [d for d in got[k] if d[0] == Command.TRANSFER] == sent
+    finally:
+        port.close()
+        port.join()
+        tap.close()
 
 
 # -- other nodes' batches -----------------------------------------------------------------

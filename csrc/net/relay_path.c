@@ -310,6 +310,25 @@ double rn_relay_now(void)
     return (double)rn_wire_now_ns() / 1e9;
 }
 
+/* Send the collected datagrams (one rn_fanout_batch, in order), taking failures back from
+ * the counts (collected sends were counted as sent). */
+static void rp_send_collected(intptr_t fd, rn_relay_group *g)
+{
+    int32_t failed[RN_FANOUT_BATCH];
+    int j, k = g->items;
+    if (k == 0)
+        return;
+    g->items = 0;
+    (void)rn_fanout_batch(fd, g->item_data, g->item_len, g->item_idx, g->item_count, k, g->ip_be,
+                          g->port_be, 0, g->members, failed);
+    for (j = 0; j < k; j++)
+        if (failed[j] > 0) {
+            g->datagrams_out -= failed[j];
+            g->bytes_out -= (int64_t)failed[j] * (int64_t)g->item_len[j];
+            g->send_failed += failed[j];
+        }
+}
+
 int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned char *buf,
                    size_t slot, int max, int32_t *lens, uint32_t *ip_be, uint16_t *port_be,
                    int split_min, int spin_us, int timeout_ms, int *count, int *next,
@@ -340,13 +359,27 @@ int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned
             *next = 0;
             return RN_RELAY_PYTHON;
         }
-        g->collect = 0;
-        i = rn_relay_transfers(fd, g, buf, slot, lens, ip_be, port_be, 0, r, *now);
+        /* With a NATS route, this node's own members get their copies after the batch is
+         * published: the other nodes' path is the longer one, and one call sends them all */
+        g->collect = g->publish != NULL && g->item_data != NULL &&
+                     g->max_items > 0 && g->max_items <= RN_FANOUT_BATCH;
+        g->items = 0;
+        i = 0;
+        for (;;) {
+            i = rn_relay_transfers(fd, g, buf, slot, lens, ip_be, port_be, i, r, *now);
+            if (!g->collect || i == r || g->items < g->max_items)
+                break;
+            rp_send_collected(fd, g); /* the arrays are full: these first, then the rest */
+        }
         if (i < r) {
+            rp_send_collected(fd, g); /* before the relay logic handles datagram i */
+            g->collect = 0;
             *next = i;
             return RN_RELAY_PYTHON;
         }
         due = rp_tap_due(g, *now); /* one NATS message per receive batch, or per window */
+        rp_send_collected(fd, g);
+        g->collect = 0;
         rn_relay_lock_release(lock);
     }
 }

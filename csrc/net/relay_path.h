@@ -37,9 +37,11 @@ typedef struct rn_relay_group {
     /* counters, added to (the caller folds them into its Stats and zeroes them) */
     int64_t datagrams_in, bytes_in, datagrams_out, bytes_out, send_failed;
     /* collect mode (a big batch whose sends are split between two threads, see
-     * rn_fanout_batch): instead of sending, item `items` gets the datagram (a pointer into
-     * buf), its size, its destinations (NULL: all, else a copy in item_picks) and their
-     * count, counted as sent; the fast path stops when max_items are collected */
+     * rn_fanout_batch; and in rn_relay_serve with a publisher, so that this node's members
+     * get a receive batch after it is published): instead of sending, item `items` gets
+     * the datagram (a pointer into buf), its size, its destinations (NULL: all, else a copy
+     * in item_picks) and their count, counted as sent; the fast path stops when max_items
+     * are collected */
     int collect;
     int items, max_items;
     void **item_data;
@@ -93,7 +95,8 @@ double rn_relay_now(void);
  * *now) needs the relay logic, or the whole batch does (*next 0: a batch of at least
  * split_min sends, when split_min > 0, or a group without members); the caller handles the
  * rest of the batch and releases the lock. Returns RN_RELAY_IDLE or a negative errno without
- * the lock. */
+ * the lock. With a publisher (a NATS route) the members of this node get a batch's copies
+ * after it is published (or left for the window), all in one rn_fanout_batch call. */
 int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned char *buf,
                    size_t slot, int max, int32_t *lens, uint32_t *ip_be, uint16_t *port_be,
                    int split_min, int spin_us, int timeout_ms, int *count, int *next,
