@@ -17,6 +17,7 @@
 #include <netinet/udp.h>
 #include <poll.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
@@ -233,4 +234,220 @@ long ld_receive(int fd, long count, int quiet_ms, long lazy_us, int64_t *arrival
     free(buf);
     free(control);
     return got;
+}
+
+/* The least a path through NATS costs (bench_cluster.py's NATS floor): two minimal NATS
+ * clients in C, each one thread on blocking calls, speaking the protocol's text frames
+ * (PUB, MSG, PING/PONG) on a connection the caller opened and subscribed. ld_nats_in packs
+ * each receive batch into one message as a relay node does: `magic`, then a 2-byte
+ * big-endian length before each datagram; with `echo` it then sends each datagram back to
+ * its source, as a relay forwards a TRANSFER to its sender too. ld_nats_out sends every
+ * datagram of each message (after its first magic_len bytes) to one address, so it may
+ * also listen to a node pair's group. Both run until their connection closes: the
+ * datagrams forwarded, or -errno. */
+#define LD_LINE 160 /* room for one PUB line */
+
+static int ld_write_all(int fd, const char *data, size_t len)
+{
+    while (len > 0) {
+        ssize_t n = send(fd, data, len, MSG_NOSIGNAL);
+        if (n < 0) {
+            if (errno == EINTR)
+                continue;
+            return -errno;
+        }
+        data += n;
+        len -= (size_t)n;
+    }
+    return 0;
+}
+
+/* Answer each whole PING line in data[0..len) (the server's keep-alive). */
+static int ld_pong(int tcp, const char *data, size_t len)
+{
+    const char *at = data, *end = data + len;
+    while ((at = memmem(at, (size_t)(end - at), "PING\r\n", 6)) != NULL) {
+        int r = ld_write_all(tcp, "PONG\r\n", 6);
+        if (r < 0)
+            return r;
+        at += 6;
+    }
+    return 0;
+}
+
+long ld_nats_in(int udp, int tcp, const char *subject, const char *magic, int echo)
+{
+    struct sockaddr_in from[LD_BATCH];
+    size_t room = LD_LINE + (size_t)LD_BATCH * (LD_SLOT + 2) + 2;
+    unsigned char (*buf)[LD_SLOT] = malloc(sizeof(unsigned char[LD_BATCH][LD_SLOT]));
+    char *out = malloc(room), in[4096];
+    struct mmsghdr mm[LD_BATCH];
+    struct iovec iov[LD_BATCH];
+    long forwarded = 0;
+    int i;
+    size_t magic_len = strlen(magic);
+    if (buf == NULL || out == NULL || strlen(subject) > LD_LINE - 32 || magic_len > 16) {
+        free(buf);
+        free(out);
+        return -EINVAL;
+    }
+    for (;;) {
+        struct pollfd p[2];
+        int r;
+        p[0].fd = udp;
+        p[0].events = POLLIN;
+        p[1].fd = tcp;
+        p[1].events = POLLIN;
+        p[0].revents = p[1].revents = 0;
+        if (poll(p, 2, -1) < 0) {
+            if (errno == EINTR)
+                continue;
+            forwarded = -errno;
+            break;
+        }
+        if (p[1].revents) {
+            ssize_t n = recv(tcp, in, sizeof in, MSG_DONTWAIT);
+            if (n == 0 || (n < 0 && errno != EAGAIN && errno != EINTR))
+                break;
+            if (n > 0 && (r = ld_pong(tcp, in, (size_t)n)) < 0) {
+                forwarded = r;
+                break;
+            }
+        }
+        if (!(p[0].revents & POLLIN))
+            continue;
+        memset(mm, 0, sizeof mm);
+        for (i = 0; i < LD_BATCH; i++) {
+            iov[i].iov_base = buf[i];
+            iov[i].iov_len = LD_SLOT;
+            mm[i].msg_hdr.msg_iov = &iov[i];
+            mm[i].msg_hdr.msg_iovlen = 1;
+            mm[i].msg_hdr.msg_name = &from[i];
+            mm[i].msg_hdr.msg_namelen = sizeof from[i];
+        }
+        r = recvmmsg(udp, mm, LD_BATCH, MSG_DONTWAIT, NULL);
+        if (r > 0) {
+            size_t body = magic_len, at;
+            int got = r;
+            for (i = 0; i < got; i++)
+                body += 2 + mm[i].msg_len;
+            at = (size_t)snprintf(out, LD_LINE, "PUB %s %zu\r\n", subject, body);
+            memcpy(out + at, magic, magic_len);
+            at += magic_len;
+            for (i = 0; i < got; i++) {
+                out[at++] = (char)(mm[i].msg_len >> 8);
+                out[at++] = (char)(mm[i].msg_len & 0xFF);
+                memcpy(out + at, buf[i], mm[i].msg_len);
+                at += mm[i].msg_len;
+            }
+            out[at++] = '\r';
+            out[at++] = '\n';
+            if ((r = ld_write_all(tcp, out, at)) < 0) {
+                forwarded = r;
+                break;
+            }
+            forwarded += got;
+            if (echo) { /* then each back to its sender, as the relay's rule has it */
+                for (i = 0; i < got; i++)
+                    iov[i].iov_len = mm[i].msg_len;
+                (void)sendmmsg(udp, mm, (unsigned)got, 0);
+            }
+        }
+    }
+    free(buf);
+    free(out);
+    return forwarded;
+}
+
+/* Send the datagrams packed in one message body to `to`: how many; -1 when malformed. */
+static int ld_unpack_send(int udp, const struct sockaddr_in *to, const unsigned char *body,
+                          size_t len)
+{
+    struct mmsghdr mm[LD_BATCH];
+    struct iovec iov[LD_BATCH];
+    size_t at = 0;
+    int n = 0, sent = 0;
+    memset(mm, 0, sizeof mm);
+    while (at < len) {
+        size_t size;
+        if (len - at < 2)
+            return -1;
+        size = ((size_t)body[at] << 8) | body[at + 1];
+        if (len - at - 2 < size)
+            return -1;
+        iov[n].iov_base = (void *)(body + at + 2);
+        iov[n].iov_len = size;
+        mm[n].msg_hdr.msg_name = (void *)to;
+        mm[n].msg_hdr.msg_namelen = sizeof *to;
+        mm[n].msg_hdr.msg_iov = &iov[n];
+        mm[n].msg_hdr.msg_iovlen = 1;
+        at += 2 + size;
+        if (++n == LD_BATCH || at == len) {
+            int r = sendmmsg(udp, mm, (unsigned)n, 0);
+            sent += r > 0 ? r : 0;
+            n = 0;
+        }
+    }
+    return sent;
+}
+
+long ld_nats_out(int tcp, int udp, uint32_t ip_be, uint16_t port_be, size_t magic_len)
+{
+    size_t cap = 1 << 20, have = 0;
+    char *buf = malloc(cap);
+    struct sockaddr_in to;
+    long forwarded = 0;
+    if (buf == NULL)
+        return -ENOMEM;
+    memset(&to, 0, sizeof to);
+    to.sin_family = AF_INET;
+    to.sin_addr.s_addr = ip_be;
+    to.sin_port = port_be;
+    for (;;) {
+        size_t at = 0;
+        ssize_t n = recv(tcp, buf + have, cap - have, 0);
+        if (n < 0 && errno == EINTR)
+            continue;
+        if (n <= 0) {
+            if (n < 0)
+                forwarded = -errno;
+            break;
+        }
+        have += (size_t)n;
+        for (;;) { /* each whole frame: MSG <subject> <sid> [reply] <size>\r\n<body>\r\n */
+            char *line = buf + at, *eol = memmem(line, have - at, "\r\n", 2), *size_at;
+            size_t line_len, size, whole;
+            int r;
+            if (eol == NULL)
+                break;
+            line_len = (size_t)(eol - line);
+            if (line_len < 4 || memcmp(line, "MSG ", 4) != 0) {
+                if (line_len == 4 && memcmp(line, "PING", 4) == 0 &&
+                    (r = ld_write_all(tcp, "PONG\r\n", 6)) < 0) {
+                    free(buf);
+                    return r;
+                }
+                at += line_len + 2; /* INFO, +OK, PONG */
+                continue;
+            }
+            for (size_at = eol; size_at > line && size_at[-1] != ' '; size_at--)
+                ;
+            size = (size_t)strtoul(size_at, NULL, 10);
+            whole = line_len + 2 + size + 2;
+            if (whole > cap) {
+                free(buf);
+                return -EMSGSIZE;
+            }
+            if (have - at < whole)
+                break;
+            r = size < magic_len ? 0 : ld_unpack_send(udp, &to, (const unsigned char *)eol + 2 +
+                                                      magic_len, size - magic_len);
+            forwarded += r > 0 ? r : 0;
+            at += whole;
+        }
+        memmove(buf, buf + at, have - at);
+        have -= at;
+    }
+    free(buf);
+    return forwarded;
 }

@@ -44,6 +44,8 @@ double ld_feed(int fd, const uint32_t *ip_be, const uint16_t *port_be, int n_des
                double rate, long tick_ns, int64_t *stamps);
 long ld_receive(int fd, long count, int quiet_ms, long lazy_us, int64_t *arrivals,
                 int64_t *last);
+long ld_nats_in(int udp, int tcp, const char *subject, const char *magic, int echo);
+long ld_nats_out(int tcp, int udp, uint32_t ip_be, uint16_t port_be, size_t magic_len);
 """
 _SOURCE = Path(__file__).with_suffix(".c")
 _built = None
@@ -154,6 +156,47 @@ def carried(receiver: socket.socket, dest: tuple[str, int], pkts: Datagrams, rat
         ended = time.time_ns()
     rx.finish()
     return achieved, rx.got, max(0, rx.last - ended) / 1e9
+
+
+def _nats_connection(port: int, subscribe: str | None) -> socket.socket:
+    """A connection to the nats-server at 127.0.0.1:``port``, CONNECT sent (and SUB to
+    ``subscribe``) and answered by the server's PONG: ready for ``ld_nats_in``/``_out``."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    hello = b'CONNECT {"verbose":false,"pedantic":false,"echo":false}\r\n'
+    if subscribe is not None:
+        hello += f"SUB {subscribe} 1\r\n".encode()
+    sock.sendall(hello + b"PING\r\n")
+    seen = b""
+    while not seen.endswith(b"PONG\r\n"):
+        chunk = sock.recv(4096)
+        if not chunk or b"-ERR" in chunk:
+            raise OSError(f"nats-server refused the connection: {(seen + chunk)[-200:]!r}")
+        seen += chunk
+    sock.settimeout(None)
+    return sock
+
+
+def nats_hop(nats_port: int, subject: str, listen: int | None = None,
+             to: tuple[str, int] | None = None, magic: bytes = b"RN1",
+             echo: bool = True) -> None:  # fmt: skip
+    """One minimal NATS client (``batched_load.c``), in its own process until nats-server
+    closes the connection: datagrams arriving at 127.0.0.1:``listen`` into ``subject``, or
+    ``subject``'s messages to ``to``; batches as a relay node's (``magic``: its
+    ``BATCH_MAGIC``, then the entries), and with ``echo`` each datagram also back to its
+    source, as a node forwards a TRANSFER to its sender too. Prints ``ready`` once
+    subscribed or listening."""
+    ffi, lib = _lib()
+    tcp = _nats_connection(nats_port, subject if to is not None else None)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    if to is None:
+        udp.bind(("127.0.0.1", listen or 0))
+    print("ready", flush=True)
+    if to is None:
+        lib.ld_nats_in(udp.fileno(), tcp.fileno(), subject.encode(), magic, echo)
+    else:
+        lib.ld_nats_out(tcp.fileno(), udp.fileno(), _ipv4(to[0]), socket.htons(to[1]), len(magic))
 
 
 Turn = tuple[tuple[str, int], Datagrams]  #: (destination, datagrams)

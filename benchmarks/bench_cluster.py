@@ -27,8 +27,13 @@ The floor, in the same alternating turns: one minimal C forwarder (``rn_forward_
 ``recvmmsg``, then ``sendmmsg`` to one address) against three of them in series, each its
 own process. A datagram crossing a node pair passes three processes (node a, nats-server,
 node b) where within one relay it passes one; what the three minimal forwarders add is the
-least any such path adds on this machine, whatever each process does. Also printed: the CPU
-one timer wake-up costs here (about 30 us on the 2-core virtual machine this was written on).
+least any such path adds on this machine, whatever each process does. And the least a path
+through NATS adds: two minimal NATS clients in C (``batched_load.c``: blocking calls, the
+protocol's text frames, no library), one from UDP into a subject (each receive batch one
+message, packed as a node packs it, then each datagram back to its sender as a relay's rule
+has it) and one from the subject to the member, with the same nats-server between: what a
+node pair does, and nothing more. Also printed: the CPU one timer wake-up costs here (about
+30 us on the 2-core virtual machine this was written on).
 
 Usage: python benchmarks/bench_cluster.py [--quick] [--engine c|python]
        [--cluster-engine c|python|auto]
@@ -81,19 +86,34 @@ LOAD_NICE = 10
 
 class Floor:
     """Minimal C forwarders to ``dest``: ``one`` alone, and ``three`` in series (the address
-    of the first), each in its own process."""
+    of the first), each in its own process; and ``nats``, the address of the least a path
+    through the nats-server at ``nats_port`` costs: a minimal NATS client from UDP into a
+    subject, nats-server, and one from the subject to ``dest`` (three processes, as a node
+    pair; ``batched_load.nats_hop``)."""
 
-    def __init__(self, dest: tuple[str, int]) -> None:
+    def __init__(self, dest: tuple[str, int], nats_port: int) -> None:
         self.procs: list[subprocess.Popen] = []
         self.one = self._forwarder(dest)
         self.three = dest
         for _ in range(3):
             self.three = self._forwarder(self.three)
+        self._nats_hop(nats_port, to=dest)  # subscribed before the first datagram comes
+        listen = free_port()
+        self._nats_hop(nats_port, listen=listen)
+        self.nats = HOST, listen
 
     def _forwarder(self, dest: tuple[str, int]) -> tuple[str, int]:
         proc, port = start_c_forwarder([dest], 1 << 40, idle_ms=1 << 30)
         self.procs.append(proc)
         return HOST, port
+
+    def _nats_hop(self, nats_port: int, **where: object) -> None:
+        code = (f"import sys;sys.path.insert(0,{str(Path(__file__).resolve().parent)!r});"
+                f"import batched_load;batched_load.nats_hop({nats_port},'floor',**{where!r})")
+        proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        self.procs.append(proc)
+        if proc.stdout.readline().strip() != "ready":
+            raise SystemExit("a minimal NATS client of the floor did not start")
 
     def close(self) -> None:
         for proc in self.procs:
@@ -279,7 +299,7 @@ def main() -> int:
         pkts_alone = Datagrams(packets(key_alone, f"{1:036d}".encode(), nat_alone))
         pkts_pair = Datagrams(packets(key_pair, f"{1:036d}".encode(), nat_pair))
 
-        floor = Floor(rx_pair[0].getsockname())
+        floor = Floor(rx_pair[0].getsockname(), nats.port)
         if args.load_nice:  # after every process of the set-ups has started (they inherit it)
             os.nice(args.load_nice)
 
@@ -301,9 +321,10 @@ def main() -> int:
         half = best / 2
         drain(rx_alone)
         drain(rx_pair[0])
-        delays = {}  # rate -> (alone, pair, one forwarder, three in series: p50/p99 each)
+        delays = {}  # rate -> (alone, pair, one forwarder, three in series, the
+        # minimal NATS path: p50/p99 each)
         turns = [(data_alone, pkts_alone), (data_pair, pkts_pair), (floor.one, pkts_alone),
-                 (floor.three, pkts_alone)]  # fmt: skip
+                 (floor.three, pkts_alone), (floor.nats, pkts_alone)]  # fmt: skip
         # half the pair's rate (the issue's), half one relay's (both well within what they
         # carry), and a light load
         rows = {half: f"half the pair's {best:.0f}/s", best_alone / 2: f"half one relay's "
@@ -315,7 +336,8 @@ def main() -> int:
                 runs.append(measure_interleaved(rx_pair[0], turns, rate, DELAY_COUNT))
                 drain(rx_pair[0])
             delays[rate] = np.median(np.array(runs), axis=0)  # (set-up, p50|p99)
-            added[rate] = np.median([(r[1][1] - r[0][1], r[3][1] - r[2][1]) for r in runs], axis=0)
+            added[rate] = np.median([(r[1][1] - r[0][1], r[3][1] - r[2][1], r[4][1] - r[2][1])
+                                     for r in runs], axis=0)  # fmt: skip
         # bytes through NATS with three members at node b: still one copy per remote node
         rx_pair += [member(node_b, f"{i:036d}")[0] for i in (3, 4)]
         time.sleep(0.3)
@@ -340,13 +362,15 @@ def main() -> int:
               f"median of {REPEATS} runs of alternating 0.2 s turns; target < 1000 at half the "
               "pair's rate):")  # fmt: skip
         for rate, label in rows.items():
-            (a50, a99), (p50, p99), (o50, o99), (t50, t99) = delays[rate]
+            (a50, a99), (p50, p99), (o50, o99), (t50, t99), (n50, n99) = delays[rate]
             print(f"  {rate:7.0f}/s ({label}): alone p50 {a50:7.1f} p99 {a99:7.1f}; pair p50 "
                   f"{p50:7.1f} p99 {p99:7.1f}; added p99 {added[rate][0]:7.1f}")  # fmt: skip
             print(f"  {'':7s}   floor: one forwarder p50 {o50:7.1f} p99 {o99:7.1f}; three in "
                   f"series p50 {t50:7.1f} p99 {t99:7.1f}; "
                   f"added p99 {added[rate][1]:7.1f}")  # fmt: skip
-        pair_added, floor_added = added[half]
+            print(f"  {'':7s}   minimal NATS path: p50 {n50:7.1f} p99 {n99:7.1f}; added p99 "
+                  f"{added[rate][2]:7.1f}")  # fmt: skip
+        pair_added, floor_added, nats_added = added[half]
         verdict = "met" if pair_added < TARGET_ADDED_US else "not met"
         if half > 0.8 * best_alone:  # then one relay's own queueing makes its p99
             verdict += (f" (but one relay alone runs at {half / best_alone:.0%} of what it "
@@ -355,7 +379,8 @@ def main() -> int:
               f"three minimal forwarders add {floor_added:.0f} us here ("
               + ("below the target: the rest is the nodes' and NATS's" if floor_added <
                  TARGET_ADDED_US else "over the target: in this run no path through three "
-                 "processes could meet it") + ")")  # fmt: skip
+                 "processes could meet it") + f"), the minimal NATS path {nats_added:.0f} us ("
+              + ("below" if nats_added < TARGET_ADDED_US else "over") + " the target)")
         print(f"CPU per datagram: pair {cpu_pair * 1e6:5.1f} us at {best:.0f}/s (both nodes and "
               f"nats-server), i.e. about {2 / max(cpu_pair, 1e-9):.0f} datagrams/s on 2 idle "
               f"cores; one relay {cpu_alone * 1e6:5.1f} us at {cpu_alone_at:.0f}/s (one "
