@@ -163,14 +163,16 @@ def test_a_full_outbox_drops_and_counts_and_writes_nothing_outside(kind, members
         rig.close()
 
 
-def test_a_nodes_own_members_get_a_receive_batch_after_it_is_published(members):
-    """With a NATS route the serving thread (``rn_relay_serve``) publishes each receive
-    batch before this node's own members get their copies, the sender's echo included: the
-    other nodes' path is the longer one. At each publish the members hold no copy of that
-    batch yet; afterwards every member has every TRANSFER once, in order."""
+@pytest.mark.parametrize("split_min", [0, 2], ids=["c-direct", "c-split"])
+def test_a_nodes_own_members_get_a_receive_batch_after_it_is_published(members, split_min):
+    """With a NATS route the serving thread publishes each receive batch before this node's
+    own members get their copies, the sender's echo included: the other nodes' path is the
+    longer one. So in C (``rn_relay_serve``) and where a big batch's sends are collected and
+    split between two threads (``split_min``). At each publish the members hold no copy of
+    that batch yet; afterwards every member has every TRANSFER once, in order."""
     from rinions._native import ffi
 
-    port = new_port("c", 0)
+    port = new_port("c", split_min)
     group = Group(b"G", KEY, port.port, port, RelayConfig(), 0.0)
     tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tap.bind((HOST, 0))

@@ -392,14 +392,14 @@ class NativeDataPort:
         except Exception:  # never let one datagram stop the relay
             count_internal_error(group.stats)
         finally:
+            if self._direct:  # this receive batch's copies for the other nodes, published
+                self._lib.rn_relay_tap_flush(self._g)  # first: theirs is the longer path
             if collect:
                 self._collect = False
                 try:
                     self._flush()
                 except Exception:
                     count_internal_error(group.stats)
-            if self._direct:  # this receive batch's copies for the other nodes
-                self._lib.rn_relay_tap_flush(self._g)
             self._pull()  # the counters into the group's Stats
 
     def _fast_path(self, start: int, n: int, now: float) -> int:
