@@ -17,6 +17,9 @@ received.
         --old-python /tmp/venv-old/bin/python
 
 Or one checkout with two settings: ``--new-options '--cluster-batch-us 150'`` (no ``--old``).
+``--local-members N`` adds N members at each node a, as in a group spread over nodes: node a
+then sends each datagram to them too, and the delay to node b tells whether those sends
+hold the other nodes' copy back.
 
 Needs what bench_cluster.py needs (nats-server; the NATS C client for the C link).
 """
@@ -55,6 +58,9 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--cpu-rate", type=float, default=60000.0)
     parser.add_argument("--nats-procs", type=int, default=1, metavar="N")
+    parser.add_argument("--local-members", type=int, default=0, metavar="N",
+                        help="members at each pair's node a besides the sender: each datagram "
+                        "also goes to them (their sockets are not read)")
     parser.add_argument("--load-nice", type=int, default=LOAD_NICE, metavar="N",
                         help="the feeder's and receiver's niceness (0: as the relays)")
     args = parser.parse_args()
@@ -64,6 +70,7 @@ def main() -> int:
     made: list[Relay] = []
     setups: dict[str, tuple] = {}  # name -> (destination, datagrams, pids)
     rx: socket.socket | None = None
+    local: list[socket.socket] = []  # kept open: node a sends to them
     try:
         checkouts = {"old": (args.old_python, args.old.resolve(), args.old_options.split()),
                      "new": (sys.executable, ROOT, args.new_options.split())}  # fmt: skip
@@ -74,6 +81,8 @@ def main() -> int:
             made += pair
             tx, key, (data, nat) = member(pair[0], f"{1:036d}", "P" + name.upper())
             rx = member(pair[1], f"{2:036d}", "P" + name.upper(), sock=rx)[0]
+            local += [member(pair[0], f"{3 + i:036d}", "P" + name.upper())[0]
+                      for i in range(args.local_members)]  # fmt: skip
             pids = [pair[0].proc.pid, pair[1].proc.pid, nats.proc.pid]
             setups[name] = (data, Datagrams(packets(key, f"{1:036d}".encode(), nat)), pids)
         alone = Relay("c", low=low + 250, ports=40)
@@ -89,7 +98,8 @@ def main() -> int:
         names = list(setups)
         turns = [(setups[n][0], setups[n][1]) for n in names]
         print(f"delay (us, feeder send -> the member's socket), median of {args.runs} runs of "
-              "alternating 0.2 s turns; old: " + str(args.old))  # fmt: skip
+              f"alternating 0.2 s turns; old: {args.old}; {args.local_members} more members at "
+              "each node a")  # fmt: skip
         for rate in args.rates:
             runs = []
             for _ in range(args.runs):
@@ -119,6 +129,8 @@ def main() -> int:
     finally:
         for node in made:
             node.close()
+        for sock in local:
+            sock.close()
         nats.close()
     return 0
 
