@@ -154,6 +154,19 @@ double ld_feed(int fd, const uint32_t *ip_be, const uint16_t *port_be, int n_des
     return (double)(ld_now_ns(CLOCK_MONOTONIC) - start) * 1e-9;
 }
 
+/* mm[0..LD_BATCH) cleared, each receiving into its slot of buf. */
+static void ld_slots(struct mmsghdr *mm, struct iovec *iov, unsigned char (*buf)[LD_SLOT])
+{
+    int i;
+    memset(mm, 0, sizeof(struct mmsghdr) * LD_BATCH);
+    for (i = 0; i < LD_BATCH; i++) {
+        iov[i].iov_base = buf[i];
+        iov[i].iov_len = LD_SLOT;
+        mm[i].msg_hdr.msg_iov = &iov[i];
+        mm[i].msg_hdr.msg_iovlen = 1;
+    }
+}
+
 /* Receive until count datagrams or quiet_ms of silence, draining the socket every lazy_us.
  * With arrivals (65536 entries, may be NULL), arrivals[seq] = the kernel's arrival time of
  * the datagram whose bytes 2-3 (the msec field) carry seq. Datagrams received; *last = the
@@ -191,12 +204,8 @@ long ld_receive(int fd, long count, int quiet_ms, long lazy_us, int64_t *arrival
             break;
         }
         for (;;) {
-            memset(mm, 0, sizeof mm);
+            ld_slots(mm, iov, buf);
             for (i = 0; i < LD_BATCH; i++) {
-                iov[i].iov_base = buf[i];
-                iov[i].iov_len = LD_SLOT;
-                mm[i].msg_hdr.msg_iov = &iov[i];
-                mm[i].msg_hdr.msg_iovlen = 1;
                 mm[i].msg_hdr.msg_control = control[i];
                 mm[i].msg_hdr.msg_controllen = sizeof control[i];
             }
@@ -316,12 +325,8 @@ long ld_nats_in(int udp, int tcp, const char *subject, const char *magic, int ec
         }
         if (!(p[0].revents & POLLIN))
             continue;
-        memset(mm, 0, sizeof mm);
+        ld_slots(mm, iov, buf);
         for (i = 0; i < LD_BATCH; i++) {
-            iov[i].iov_base = buf[i];
-            iov[i].iov_len = LD_SLOT;
-            mm[i].msg_hdr.msg_iov = &iov[i];
-            mm[i].msg_hdr.msg_iovlen = 1;
             mm[i].msg_hdr.msg_name = &from[i];
             mm[i].msg_hdr.msg_namelen = sizeof from[i];
         }
