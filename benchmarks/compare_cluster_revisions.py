@@ -44,6 +44,11 @@ from bench_relay import ROOT, Relay, fine_timer_slack, packets  # noqa: E402
 DELAY_COUNT = 20000  #: datagrams per set-up and run
 
 
+#: members that only receive stay registered however long the runs take (at 1000/s, seven
+#: runs of three set-ups outlast the default 600 s)
+LONG_RUN = ["--registrant-timeout", "86400"]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--old", type=Path, default=ROOT,
@@ -75,6 +80,7 @@ def main() -> int:
         checkouts = {"old": (args.old_python, args.old.resolve(), args.old_options.split()),
                      "new": (sys.executable, ROOT, args.new_options.split())}  # fmt: skip
         for k, (name, (python, checkout, options)) in enumerate(checkouts.items()):
+            options = [*LONG_RUN, *options]
             pair = [Relay("c", ["--cluster", nats.url, "--node-name", name + side, *options],
                           python=python, checkout=checkout, low=low + 100 * k + 50 * i,
                           ports=40) for i, side in enumerate("ab")]  # fmt: skip
@@ -85,7 +91,7 @@ def main() -> int:
                       for i in range(args.local_members)]  # fmt: skip
             pids = [pair[0].proc.pid, pair[1].proc.pid, nats.proc.pid]
             setups[name] = (data, Datagrams(packets(key, f"{1:036d}".encode(), nat)), pids)
-        alone = Relay("c", low=low + 250, ports=40)
+        alone = Relay("c", LONG_RUN, low=low + 250, ports=40)
         made.append(alone)
         tx, key, (data, nat) = member(alone, f"{1:036d}", "ALONE")
         member(alone, f"{2:036d}", "ALONE", sock=rx)
