@@ -360,17 +360,12 @@ int rn_relay_serve(intptr_t fd, rn_relay_group *g, rn_relay_lock *lock, unsigned
             return RN_RELAY_PYTHON;
         }
         /* With a NATS route, this node's own members get their copies after the batch is
-         * published: the other nodes' path is the longer one, and one call sends them all */
-        g->collect = g->publish != NULL && g->item_data != NULL &&
-                     g->max_items > 0 && g->max_items <= RN_FANOUT_BATCH;
+         * published: the other nodes' path is the longer one, and one call sends them all
+         * (the arrays hold a whole receive batch) */
+        g->collect = g->publish != NULL && g->item_data != NULL && max <= g->max_items &&
+                     g->max_items <= RN_FANOUT_BATCH;
         g->items = 0;
-        i = 0;
-        for (;;) {
-            i = rn_relay_transfers(fd, g, buf, slot, lens, ip_be, port_be, i, r, *now);
-            if (!g->collect || i == r || g->items < g->max_items)
-                break;
-            rp_send_collected(fd, g); /* the arrays are full: these first, then the rest */
-        }
+        i = rn_relay_transfers(fd, g, buf, slot, lens, ip_be, port_be, 0, r, *now);
         if (i < r) {
             rp_send_collected(fd, g); /* before the relay logic handles datagram i */
             g->collect = 0;
